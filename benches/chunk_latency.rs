@@ -1,0 +1,185 @@
+//! Per-chunk latency of the MoWAM sampler through ONNX Runtime, K = 1..32, on the committed
+//! tiny bundle and on a medium bundle (hidden 512, 8 layers per branch) exported at bench time.
+//!
+//! Besides criterion's own report, the same run times the same chunks through the Python
+//! reference sampler (onnxruntime + numpy) and prints mowam / Python as a ratio, with the
+//! runtime overhead (chunk wall time minus time inside ONNX Runtime's `run`) and the machine.
+//!
+//!     cargo bench --bench chunk_latency                 # everything
+//!     MOWAM_BENCH_K=1,8 cargo bench --bench chunk_latency
+//!     MOWAM_BENCH_BUNDLES=tiny cargo bench --bench chunk_latency
+//!
+//! The medium bundle needs the exporter env (`scripts/setup.sh --export`); without it the bench
+//! says so and measures the tiny bundle only.
+
+use std::{
+    path::{Path, PathBuf},
+    process::Command,
+    time::Duration,
+};
+
+use criterion::{BenchmarkId, Criterion};
+use mowam::{
+    bundle::Bundle,
+    engine::{Engine, EngineConfig},
+    npz,
+    policy::{Noise, Policy},
+};
+
+fn repo() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn list_env<T: std::str::FromStr>(name: &str, default: &[T]) -> Vec<T>
+where
+    T: Clone,
+{
+    std::env::var(name)
+        .ok()
+        .map(|v| v.split(',').filter_map(|s| s.trim().parse().ok()).collect())
+        .unwrap_or_else(|| default.to_vec())
+}
+
+/// Exports the medium bundle once into target/bench-bundles; `None` if the exporter env is absent.
+fn medium_bundle() -> Option<PathBuf> {
+    let dir = repo().join("target/bench-bundles/mowam-medium");
+    if dir.join("mowam.toml").is_file() {
+        return Some(dir);
+    }
+    let py = repo().join(".venv-export/bin/python");
+    if !py.exists() {
+        eprintln!("medium bundle skipped: it is exported at bench time with torch; run scripts/setup.sh --export first");
+        return None;
+    }
+    eprintln!("exporting the medium bundle (hidden 512, 8+8 layers) into {} ...", dir.display());
+    let status = Command::new(py)
+        .current_dir(repo().join("models"))
+        .args(["-m", "mowam_ref.export", "--preset", "medium", "--threads", "2", "--out"])
+        .arg(&dir)
+        .status()
+        .expect("run exporter");
+    assert!(status.success(), "medium export failed");
+    Some(dir)
+}
+
+struct Case {
+    name: &'static str,
+    dir: PathBuf,
+}
+
+fn percentile(sorted: &[f64], p: f64) -> f64 {
+    let i = ((sorted.len() - 1) as f64 * p).round() as usize;
+    sorted[i]
+}
+
+/// Python reference: per-chunk p50 in ms over `iters` chunks.
+fn python_p50(dir: &Path, k: usize, iters: usize, obs: &Path) -> Option<f64> {
+    let py = repo().join(".venv/bin/python");
+    let json = tempfile_path(&format!("ref-{k}.json"));
+    let out = Command::new(py)
+        .current_dir(repo().join("models"))
+        .args(["-m", "mowam_ref.reference_sampler", "--model"])
+        .arg(dir)
+        .arg("--obs")
+        .arg(obs)
+        .args(["--instruction", "pick up the red cube", "--candidates", &k.to_string()])
+        .args(["--time", &iters.to_string(), "--warmup", "2", "--json"])
+        .arg(&json)
+        .output()
+        .ok()?;
+    if !out.status.success() {
+        eprintln!("python reference failed: {}", String::from_utf8_lossy(&out.stderr));
+        return None;
+    }
+    let text = std::fs::read_to_string(&json).ok()?;
+    let key = "\"p50_ms\":";
+    let start = text.find(key)? + key.len();
+    let rest = text[start..].trim_start();
+    let end = rest.find([',', '}']).unwrap_or(rest.len());
+    rest[..end].trim().parse().ok()
+}
+
+fn tempfile_path(name: &str) -> PathBuf {
+    let dir = repo().join("target/bench-bundles");
+    std::fs::create_dir_all(&dir).unwrap();
+    dir.join(name)
+}
+
+fn machine() -> String {
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|s| s.lines().find(|l| l.starts_with("model name")).map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string()))
+        .unwrap_or_else(|| "unknown CPU".into());
+    let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
+    format!("{cpu}, {cores} cores, {}", std::env::consts::ARCH)
+}
+
+fn main() {
+    let full = std::env::args().any(|a| a == "--bench");
+    let mut criterion = Criterion::default()
+        .sample_size(10)
+        .warm_up_time(Duration::from_secs(1))
+        .measurement_time(Duration::from_secs(5))
+        .configure_from_args();
+    let ks: Vec<usize> = list_env("MOWAM_BENCH_K", &[1, 4, 8, 16, 32]);
+    let which: Vec<String> = list_env("MOWAM_BENCH_BUNDLES", &["tiny".to_string(), "medium".to_string()]);
+    let mut cases = vec![];
+    if which.iter().any(|w| w == "tiny") {
+        cases.push(Case { name: "tiny", dir: repo().join("models/mowam-tiny") });
+    }
+    if full && which.iter().any(|w| w == "medium") {
+        if let Some(dir) = medium_bundle() {
+            cases.push(Case { name: "medium", dir });
+        }
+    }
+
+    let engine = Engine::load(EngineConfig::default()).expect("ONNX Runtime: run scripts/setup.sh");
+    let obs_path = repo().join("models/samples/mowam-tiny-obs.npz");
+    let obs = npz::read_observation(&obs_path).unwrap();
+    let mut table = vec![];
+    for case in &cases {
+        let bundle = Bundle::open(&case.dir).unwrap();
+        let lang = bundle.instruction("pick up the red cube").unwrap().language.clone();
+        let mut policy = Policy::load(bundle, &engine).unwrap();
+        let mut group = criterion.benchmark_group(format!("chunk/{}", case.name));
+        for &k in &ks {
+            group.bench_with_input(BenchmarkId::from_parameter(k), &k, |b, &k| {
+                b.iter(|| policy.infer(&obs, &lang, k, &Noise::Seeded(1)).unwrap())
+            });
+        }
+        group.finish();
+        if !full {
+            continue;
+        }
+        // Same chunks, own stopwatch, for the side-by-side ratio and the overhead split.
+        for &k in &ks {
+            let iters = if case.name == "tiny" { 20 } else { 5 };
+            let _ = policy.infer(&obs, &lang, k, &Noise::Seeded(1)).unwrap();
+            let mut total = vec![];
+            let mut overhead = vec![];
+            for i in 0..iters {
+                let chunk = policy.infer(&obs, &lang, k, &Noise::Seeded(i as u64)).unwrap();
+                total.push(chunk.timing.total.as_secs_f64() * 1e3);
+                overhead.push(chunk.timing.overhead().as_secs_f64() * 1e3);
+            }
+            total.sort_by(f64::total_cmp);
+            overhead.sort_by(f64::total_cmp);
+            let ours = percentile(&total, 0.5);
+            let ovh = percentile(&overhead, 0.5);
+            let theirs = python_p50(&case.dir, k, iters, &obs_path);
+            table.push((case.name, k, ours, ovh, theirs));
+        }
+    }
+    criterion.final_summary();
+    if full {
+        println!("\nper-chunk latency, p50 (machine: {})", machine());
+        println!("{:<8} {:>3} {:>12} {:>12} {:>14} {:>16}", "bundle", "K", "mowam ms", "python ms", "mowam/python", "overhead ms (%)");
+        for (name, k, ours, ovh, theirs) in table {
+            let (py, ratio) = match theirs {
+                Some(t) => (format!("{t:.2}"), format!("{:.3}", ours / t)),
+                None => ("-".into(), "-".into()),
+            };
+            println!("{name:<8} {k:>3} {ours:>12.2} {py:>12} {ratio:>14} {:>9.3} ({:.2}%)", ovh, 100.0 * ovh / ours);
+        }
+    }
+}

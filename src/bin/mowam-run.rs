@@ -1,0 +1,174 @@
+//! `mowam-run`: parses the command line, calls the library, maps errors to exit codes.
+
+use std::{path::PathBuf, process::ExitCode};
+
+use anyhow::Context;
+use clap::{Args, Parser, Subcommand};
+use mowam::{
+    bundle::Bundle,
+    commands::{
+        doctor,
+        infer::{self, InferRequest, LanguageChoice},
+        inspect,
+    },
+    config::Config,
+    engine::{EngineConfig, Fallback, Provider},
+};
+
+#[derive(Parser)]
+#[command(name = "mowam-run", version, about = "On-robot runtime for MoWAM World Action Models")]
+struct Cli {
+    #[command(flatten)]
+    runtime: RuntimeArgs,
+    /// Log filter (e.g. `info`, `mowam=debug,ort=warn`); also RUST_LOG.
+    #[arg(long, global = true, default_value = "warn")]
+    log: String,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Args)]
+struct RuntimeArgs {
+    /// TOML config file ([runtime], [model]); flags override it.
+    #[arg(long, global = true, value_name = "FILE")]
+    config: Option<PathBuf>,
+    /// Execution provider for every graph.
+    #[arg(long, global = true, value_enum)]
+    provider: Option<Provider>,
+    /// Run on this provider instead when the requested one cannot run (logged as a warning).
+    #[arg(long, global = true, value_enum)]
+    fallback: Option<Fallback>,
+    /// ONNX Runtime library (file, or folder holding libonnxruntime.so).
+    #[arg(long, global = true, value_name = "PATH")]
+    ort_lib: Option<PathBuf>,
+    /// Threads within an operator.
+    #[arg(long, global = true, value_name = "N")]
+    intra_threads: Option<usize>,
+    /// Threads across operators.
+    #[arg(long, global = true, value_name = "N")]
+    inter_threads: Option<usize>,
+    /// GPU index for cuda / tensorrt.
+    #[arg(long, global = true, value_name = "N")]
+    device_id: Option<i32>,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Produce one action chunk from an observation file.
+    Infer(InferArgs),
+    /// Validate a bundle and describe its graphs, dims and instructions (no ONNX Runtime needed).
+    Inspect {
+        /// Bundle directory.
+        #[arg(long, value_name = "DIR")]
+        model: Option<PathBuf>,
+    },
+    /// Show the ONNX Runtime library found and which execution providers work here.
+    Doctor,
+}
+
+#[derive(Args)]
+struct InferArgs {
+    /// Bundle directory.
+    #[arg(long, value_name = "DIR")]
+    model: Option<PathBuf>,
+    /// Observation: `images` uint8 [V,H,W,3], `state` float32 [state_dim] (raw units).
+    #[arg(long, value_name = "OBS.npz")]
+    obs: PathBuf,
+    /// Instruction text as listed in the bundle.
+    #[arg(long, conflicts_with = "lang")]
+    instruction: Option<String>,
+    /// Language embedding: float32 [L, D] .npy (or .npz with `lang` and `mask`).
+    #[arg(long, value_name = "LANG.npy")]
+    lang: Option<PathBuf>,
+    /// Candidates K (taken from --noise when given).
+    #[arg(long, short = 'k')]
+    candidates: Option<usize>,
+    /// Initial noise: `action` [K,H,A], `motion` [K,H,Vm,10].
+    #[arg(long, value_name = "NOISE.npz")]
+    noise: Option<PathBuf>,
+    /// Seed for generated noise.
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Where to write the chunk.
+    #[arg(long, value_name = "OUT.npz")]
+    out: PathBuf,
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let filter = std::env::var("RUST_LOG").unwrap_or_else(|_| cli.log.clone());
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::try_new(&filter).unwrap_or_else(|_| "warn".into()))
+        .with_writer(std::io::stderr)
+        .init();
+    match run(cli) {
+        Ok(report) => {
+            print!("{report}");
+            ExitCode::SUCCESS
+        }
+        Err(err) => {
+            eprintln!("error: {err:#}");
+            let code = err.downcast_ref::<mowam::Error>().map_or(1, mowam::Error::exit_code);
+            ExitCode::from(code as u8)
+        }
+    }
+}
+
+fn run(cli: Cli) -> anyhow::Result<String> {
+    let config = match &cli.runtime.config {
+        Some(path) => Config::load(path).map_err(mowam::Error::from)?,
+        None => Config::default(),
+    };
+    let engine = engine_config(&cli.runtime, config.runtime.clone());
+    let model = |flag: Option<PathBuf>| {
+        flag.or_else(|| config.model.dir.clone())
+            .context("no bundle given: pass --model DIR (or set [model] dir in --config)")
+    };
+    match cli.command {
+        Command::Inspect { model: m } => {
+            let bundle = Bundle::open(model(m)?).map_err(mowam::Error::from)?;
+            Ok(inspect::render(&bundle))
+        }
+        Command::Doctor => Ok(doctor::run(engine).map_err(mowam::Error::from)?),
+        Command::Infer(a) => {
+            let language = match (a.instruction, a.lang, config.model.instruction.clone()) {
+                (Some(text), _, _) => LanguageChoice::Instruction(text),
+                (None, Some(path), _) => LanguageChoice::File(path),
+                (None, None, Some(text)) => LanguageChoice::Instruction(text),
+                (None, None, None) => anyhow::bail!("no language given: pass --instruction TEXT or --lang LANG.npy"),
+            };
+            let req = InferRequest {
+                model: model(a.model)?,
+                obs: a.obs,
+                language,
+                candidates: a.candidates.or(config.model.candidates),
+                noise: a.noise,
+                seed: a.seed.or(config.model.seed).unwrap_or(0),
+                out: a.out,
+            };
+            Ok(infer::run(&req, engine)?)
+        }
+    }
+}
+
+fn engine_config(flags: &RuntimeArgs, mut from_file: EngineConfig) -> EngineConfig {
+    if let Some(p) = flags.provider {
+        from_file.provider = p;
+    }
+    if flags.fallback.is_some() {
+        from_file.fallback = flags.fallback;
+    }
+    if flags.ort_lib.is_some() {
+        from_file.ort_lib = flags.ort_lib.clone();
+    }
+    if flags.intra_threads.is_some() {
+        from_file.intra_threads = flags.intra_threads;
+    }
+    if flags.inter_threads.is_some() {
+        from_file.inter_threads = flags.inter_threads;
+    }
+    if let Some(d) = flags.device_id {
+        from_file.device_id = d;
+    }
+    from_file
+}

@@ -1,0 +1,400 @@
+//! `mowam.toml`: the bundle manifest, parsed strictly.
+//!
+//! Unknown keys are errors rather than ignored: a misspelt `rate_hz` silently falling back to a
+//! default would change how the arm moves.
+
+use std::collections::BTreeMap;
+
+use serde::Deserialize;
+
+/// The only manifest format this runtime reads.
+pub const SUPPORTED_FORMAT: u32 = 1;
+
+/// Number of motion components per view and step (`m_dyn` 6 + `m_str` 4).
+pub const MOTION_COMPONENTS: usize = 10;
+
+/// The parsed manifest, before cross-checks against the files.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Manifest {
+    /// Bundle format version; must be [`SUPPORTED_FORMAT`].
+    pub format: u32,
+    /// Human-readable model name.
+    pub name: String,
+    /// Camera views, image size and robot state.
+    pub observation: ObservationSpec,
+    /// Language embedding size and the precomputed instructions.
+    pub language: LanguageSpec,
+    /// Action chunk size and de-normalisation.
+    pub action: ActionSpec,
+    /// Predicted motion views and de-normalisation.
+    pub motion: MotionSpec,
+    /// Flow-matching schedule.
+    pub sampler: SamplerSpec,
+    /// Control rate and execution horizon.
+    pub control: ControlSpec,
+    /// Graph file names by role.
+    pub graphs: GraphFiles,
+    /// sha256 (hex) of every file the manifest names, keyed by path inside the bundle.
+    pub checksums: BTreeMap<String, String>,
+}
+
+/// `[observation]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ObservationSpec {
+    /// Camera order in the `images` tensor.
+    pub views: Vec<String>,
+    /// Image height in pixels, per view.
+    pub height: usize,
+    /// Image width in pixels, per view.
+    pub width: usize,
+    /// Robot state size.
+    pub state_dim: usize,
+    /// model state = (raw - offset) / scale.
+    pub state_offset: Vec<f32>,
+    /// See `state_offset`.
+    pub state_scale: Vec<f32>,
+}
+
+/// `[language]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LanguageSpec {
+    /// L: tokens per instruction.
+    pub tokens: usize,
+    /// D: embedding width.
+    pub dim: usize,
+    /// Precomputed instructions.
+    #[serde(default)]
+    pub instructions: Vec<InstructionEntry>,
+}
+
+/// One `[[language.instructions]]` entry.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct InstructionEntry {
+    /// The instruction text, matched exactly by `--instruction`.
+    pub text: String,
+    /// `.npy` or `.npz` file inside the bundle.
+    pub file: String,
+}
+
+/// `[action]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ActionSpec {
+    /// A: action dimensions.
+    pub dim: usize,
+    /// H: actions per chunk.
+    pub horizon: usize,
+    /// raw action = model * scale + offset.
+    pub offset: Vec<f32>,
+    /// See `offset`.
+    pub scale: Vec<f32>,
+}
+
+/// `[motion]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MotionSpec {
+    /// Vm views with predicted motion; a subset of the observation views.
+    pub views: Vec<String>,
+    /// pixels = model * scale + offset, per component (10 numbers).
+    pub offset: Vec<f32>,
+    /// See `offset`.
+    pub scale: Vec<f32>,
+}
+
+/// `[sampler]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SamplerSpec {
+    /// N: flow-matching steps.
+    pub steps: usize,
+    /// Schedule shift; 1.0 is the plain linear schedule.
+    pub shift: f64,
+    /// Factor from sigma to the timestep fed to the denoiser.
+    pub time_scale: f64,
+}
+
+/// `[control]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ControlSpec {
+    /// Actions per second.
+    pub rate_hz: f64,
+    /// Actions executed per chunk before the next takes over.
+    pub execute: usize,
+}
+
+/// `[graphs]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GraphFiles {
+    /// Observation pass.
+    pub encoder: String,
+    /// One flow step.
+    pub denoiser: String,
+    /// Optional candidate scorer.
+    pub verifier: Option<String>,
+}
+
+/// A semantic problem in a manifest that parsed.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FieldProblem {
+    /// Dotted key, e.g. `action.scale`.
+    pub key: String,
+    /// What is wrong and what would be right.
+    pub problem: String,
+}
+
+impl Manifest {
+    /// Checks every constraint that needs only the manifest itself.
+    pub fn check_fields(&self) -> Vec<FieldProblem> {
+        let mut out = Vec::new();
+        let mut bad = |key: &str, problem: String| {
+            out.push(FieldProblem {
+                key: key.to_string(),
+                problem,
+            })
+        };
+        if self.format != SUPPORTED_FORMAT {
+            bad(
+                "format",
+                format!(
+                    "is {}, but this runtime reads format {SUPPORTED_FORMAT} only; re-export the bundle or upgrade mowam",
+                    self.format
+                ),
+            );
+        }
+        let obs = &self.observation;
+        if obs.views.is_empty() {
+            bad("observation.views", "is empty; list at least one camera".into());
+        }
+        if let Some(dup) = first_duplicate(&obs.views) {
+            bad("observation.views", format!("names view {dup:?} twice"));
+        }
+        for (key, v) in [("observation.height", obs.height), ("observation.width", obs.width)] {
+            if v == 0 {
+                bad(key, "must be at least 1".into());
+            }
+        }
+        check_affine(
+            &mut bad,
+            "observation.state_offset",
+            &obs.state_offset,
+            "observation.state_scale",
+            &obs.state_scale,
+            obs.state_dim,
+            "observation.state_dim",
+        );
+        let lang = &self.language;
+        if lang.tokens == 0 || lang.dim == 0 {
+            bad("language", "tokens and dim must both be at least 1".into());
+        }
+        let texts: Vec<String> = lang.instructions.iter().map(|i| i.text.clone()).collect();
+        if let Some(dup) = first_duplicate(&texts) {
+            bad("language.instructions", format!("lists the text {dup:?} twice"));
+        }
+        let act = &self.action;
+        if act.dim == 0 || act.horizon == 0 {
+            bad("action", "dim and horizon must both be at least 1".into());
+        }
+        check_affine(
+            &mut bad,
+            "action.offset",
+            &act.offset,
+            "action.scale",
+            &act.scale,
+            act.dim,
+            "action.dim",
+        );
+        let mot = &self.motion;
+        if mot.views.is_empty() {
+            bad("motion.views", "is empty; list at least one view with predicted motion".into());
+        }
+        for v in &mot.views {
+            if !obs.views.contains(v) {
+                bad(
+                    "motion.views",
+                    format!("names {v:?}, which is not in observation.views {:?}", obs.views),
+                );
+            }
+        }
+        if let Some(dup) = first_duplicate(&mot.views) {
+            bad("motion.views", format!("names view {dup:?} twice"));
+        }
+        check_affine(
+            &mut bad,
+            "motion.offset",
+            &mot.offset,
+            "motion.scale",
+            &mot.scale,
+            MOTION_COMPONENTS,
+            "the motion layout (10 components)",
+        );
+        let s = &self.sampler;
+        if s.steps == 0 {
+            bad("sampler.steps", "must be at least 1".into());
+        }
+        if !(s.shift.is_finite() && s.shift > 0.0) {
+            bad("sampler.shift", format!("is {}, must be a positive number", s.shift));
+        }
+        if !(s.time_scale.is_finite() && s.time_scale > 0.0) {
+            bad(
+                "sampler.time_scale",
+                format!("is {}, must be a positive number", s.time_scale),
+            );
+        }
+        let c = &self.control;
+        if !(c.rate_hz.is_finite() && c.rate_hz > 0.0) {
+            bad("control.rate_hz", format!("is {}, must be a positive number", c.rate_hz));
+        }
+        if c.execute == 0 || c.execute > act.horizon {
+            bad(
+                "control.execute",
+                format!(
+                    "is {}, must be between 1 and action.horizon ({})",
+                    c.execute, act.horizon
+                ),
+            );
+        }
+        out
+    }
+
+    /// Every file the manifest names, with the key that names it.
+    pub fn named_files(&self) -> Vec<(String, String)> {
+        let mut files = vec![
+            ("graphs.encoder".to_string(), self.graphs.encoder.clone()),
+            ("graphs.denoiser".to_string(), self.graphs.denoiser.clone()),
+        ];
+        if let Some(v) = &self.graphs.verifier {
+            files.push(("graphs.verifier".to_string(), v.clone()));
+        }
+        for (i, ins) in self.language.instructions.iter().enumerate() {
+            files.push((format!("language.instructions[{i}].file"), ins.file.clone()));
+        }
+        files
+    }
+}
+
+fn check_affine(
+    bad: &mut impl FnMut(&str, String),
+    offset_key: &str,
+    offset: &[f32],
+    scale_key: &str,
+    scale: &[f32],
+    expected: usize,
+    expected_from: &str,
+) {
+    for (key, values) in [(offset_key, offset), (scale_key, scale)] {
+        if values.len() != expected {
+            bad(
+                key,
+                format!(
+                    "has {} numbers, but {expected_from} needs {expected}",
+                    values.len()
+                ),
+            );
+        }
+        if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+            bad(key, format!("entry {i} is {}, not a finite number", values[i]));
+        }
+    }
+    if let Some(i) = scale.iter().position(|v| *v == 0.0) {
+        bad(scale_key, format!("entry {i} is 0; a scale must be non-zero"));
+    }
+}
+
+fn first_duplicate(items: &[String]) -> Option<&String> {
+    items
+        .iter()
+        .enumerate()
+        .find(|(i, v)| items[..*i].contains(v))
+        .map(|(_, v)| v)
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+
+    /// A valid manifest in the contract's shape, for tests to mutate.
+    pub(crate) const VALID: &str = r#"
+format = 1
+name = "t"
+[observation]
+views = ["agentview", "wrist"]
+height = 8
+width = 8
+state_dim = 2
+state_offset = [0.0, 0.0]
+state_scale = [1.0, 2.0]
+[language]
+tokens = 4
+dim = 3
+[[language.instructions]]
+text = "go"
+file = "instructions/go.npy"
+[action]
+dim = 2
+horizon = 4
+offset = [0.0, 0.0]
+scale = [1.0, 1.0]
+[motion]
+views = ["agentview"]
+offset = [0, 0, 0, 0, 0, 0, 0, 0, 0, 0]
+scale = [1, 1, 1, 1, 1, 1, 1, 1, 1, 1]
+[sampler]
+steps = 10
+shift = 5.0
+time_scale = 1000.0
+[control]
+rate_hz = 20.0
+execute = 2
+[graphs]
+encoder = "encoder.onnx"
+denoiser = "denoiser.onnx"
+[checksums]
+"#;
+
+    fn problems(edit: impl Fn(&str) -> String) -> Vec<FieldProblem> {
+        let m: Manifest = toml::from_str(&edit(VALID)).expect("still parses");
+        m.check_fields()
+    }
+
+    #[test]
+    fn the_valid_manifest_has_no_problems() {
+        assert_eq!(problems(|s| s.to_string()), vec![]);
+    }
+
+    #[test]
+    fn each_field_problem_names_its_key() {
+        let cases: &[(&str, &str, &str)] = &[
+            ("format = 1", "format = 2", "format"),
+            ("state_scale = [1.0, 2.0]", "state_scale = [1.0]", "observation.state_scale"),
+            ("scale = [1.0, 1.0]", "scale = [1.0, 0.0]", "action.scale"),
+            ("views = [\"agentview\"]", "views = [\"top\"]", "motion.views"),
+            ("offset = [0, 0, 0, 0, 0, 0, 0, 0, 0, 0]", "offset = [0, 0]", "motion.offset"),
+            ("steps = 10", "steps = 0", "sampler.steps"),
+            ("shift = 5.0", "shift = -1.0", "sampler.shift"),
+            ("rate_hz = 20.0", "rate_hz = 0.0", "control.rate_hz"),
+            ("execute = 2", "execute = 5", "control.execute"),
+            ("views = [\"agentview\", \"wrist\"]", "views = [\"wrist\", \"wrist\"]", "observation.views"),
+        ];
+        for (from, to, key) in cases {
+            let p = problems(|s| s.replacen(from, to, 1));
+            assert!(p.iter().any(|p| p.key == *key), "{from} -> {to}: expected a problem at {key}, got {p:?}");
+        }
+    }
+
+    #[test]
+    fn unknown_keys_and_wrong_types_fail_to_parse_with_the_key_named() {
+        let typo = VALID.replace("rate_hz = 20.0", "rate_Hz = 20.0");
+        let e = toml::from_str::<Manifest>(&typo).unwrap_err().to_string();
+        assert!(e.contains("rate_Hz"), "{e}");
+        let wrong = VALID.replace("height = 8", "height = \"eight\"");
+        let e = toml::from_str::<Manifest>(&wrong).unwrap_err().to_string();
+        assert!(e.contains("height"), "{e}");
+    }
+}

@@ -1,0 +1,119 @@
+//! `mowam-run infer`: one chunk from files, exactly as the bundle contract describes.
+
+use std::{fmt::Write, path::PathBuf};
+
+use crate::{
+    bundle::Bundle,
+    engine::{Engine, EngineConfig},
+    npz,
+    policy::{Noise, Policy, PolicyError},
+};
+
+/// Which language embedding to use.
+#[derive(Debug, Clone)]
+pub enum LanguageChoice {
+    /// An instruction text listed in the bundle's manifest.
+    Instruction(String),
+    /// A `.npy` `[L, D]` (or `.npz` with `lang` and `mask`) file.
+    File(PathBuf),
+}
+
+/// Everything `infer` needs.
+#[derive(Debug, Clone)]
+pub struct InferRequest {
+    /// Bundle directory.
+    pub model: PathBuf,
+    /// OBS.npz.
+    pub obs: PathBuf,
+    /// Instruction or embedding file.
+    pub language: LanguageChoice,
+    /// K; taken from the noise file when one is given.
+    pub candidates: Option<usize>,
+    /// NOISE.npz.
+    pub noise: Option<PathBuf>,
+    /// Seed for generated noise.
+    pub seed: u64,
+    /// OUT.npz.
+    pub out: PathBuf,
+}
+
+/// Runs `infer`; returns a human-readable summary. Inputs are all checked before ONNX Runtime
+/// is loaded, so a bad file never costs a session build.
+pub fn run(req: &InferRequest, engine_config: EngineConfig) -> Result<String, crate::Error> {
+    let bundle = Bundle::open(&req.model)?;
+    let obs = npz::read_observation(&req.obs)?;
+    obs.check(&bundle.dims)?;
+    let language = match &req.language {
+        LanguageChoice::Instruction(text) => bundle
+            .instruction(text)
+            .map(|i| i.language.clone())
+            .ok_or_else(|| {
+                let known: Vec<String> = bundle.instructions.iter().map(|i| format!("{:?}", i.text)).collect();
+                PolicyError::Request(format!(
+                    "instruction {text:?} is not in the bundle; it lists: {}; or pass --lang FILE with an embedding",
+                    if known.is_empty() { "none".to_string() } else { known.join(", ") }
+                ))
+            })?,
+        LanguageChoice::File(path) => npz::read_language(path, bundle.dims.tokens, bundle.dims.lang_dim)?,
+    };
+    let noise = match &req.noise {
+        Some(path) => npz::read_noise(path)?,
+        None => Noise::Seeded(req.seed),
+    };
+    let k = match (noise.candidates(), req.candidates) {
+        (Some(from_noise), Some(asked)) if from_noise != asked => {
+            return Err(PolicyError::Request(format!(
+                "--candidates {asked} disagrees with the noise file, which holds {from_noise} candidates; drop one of them"
+            ))
+            .into())
+        }
+        (Some(n), _) => n,
+        (None, asked) => asked.unwrap_or(1),
+    };
+
+    let engine = Engine::load(engine_config)?;
+    let mut policy = Policy::load(bundle, &engine)?;
+    policy.check_candidates(k)?;
+    let chunk = policy.infer(&obs, &language, k, &noise)?;
+    npz::write_chunk(&req.out, &chunk)?;
+
+    let mut s = String::new();
+    let _ = writeln!(s, "bundle     {}", policy.bundle().manifest.name);
+    for (graph, provider, fallback) in policy.providers() {
+        let note = fallback.map(|r| format!("  (FALLBACK from {}: {r})", engine.config().provider)).unwrap_or_default();
+        let _ = writeln!(s, "graph      {graph:<14} on {provider}{note}");
+    }
+    let _ = writeln!(s, "candidates {k}, chosen {}", chunk.chosen);
+    if let Some(scores) = &chunk.scores {
+        let list: Vec<String> = scores.iter().map(|v| format!("{v:.4}")).collect();
+        let _ = writeln!(s, "scores     [{}]", list.join(", "));
+    }
+    let (h, a) = chunk.action.dim();
+    let _ = writeln!(s, "action     [{h}, {a}] raw units; first step: {}", fmt_row(chunk.action.row(0).iter()));
+    let _ = writeln!(
+        s,
+        "motion     [{}, {}, 10] pixels; first step, first view: {}",
+        chunk.motion.shape()[0],
+        chunk.motion.shape()[1],
+        fmt_row(chunk.motion.slice(ndarray::s![0, 0, ..]).iter())
+    );
+    let t = &chunk.timing;
+    let steps_ms: f64 = t.steps.iter().map(|d| d.as_secs_f64() * 1e3).sum();
+    let _ = writeln!(
+        s,
+        "latency    {:.2} ms total: encoder {:.2} ms, {} denoising steps {:.2} ms, verifier {}, mowam overhead {:.3} ms",
+        t.total.as_secs_f64() * 1e3,
+        t.encoder.as_secs_f64() * 1e3,
+        t.steps.len(),
+        steps_ms,
+        t.verifier.map_or("not run".into(), |d| format!("{:.2} ms", d.as_secs_f64() * 1e3)),
+        t.overhead().as_secs_f64() * 1e3
+    );
+    let _ = writeln!(s, "wrote      {}", req.out.display());
+    Ok(s)
+}
+
+fn fmt_row<'a>(values: impl Iterator<Item = &'a f32>) -> String {
+    let v: Vec<String> = values.map(|x| format!("{x:+.3}")).collect();
+    format!("[{}]", v.join(", "))
+}

@@ -1,0 +1,5 @@
+//! The commands of `mowam-run`, as library functions returning text reports.
+
+pub mod doctor;
+pub mod infer;
+pub mod inspect;

@@ -1,0 +1,106 @@
+//! The TOML config file (`--config FILE`). Command-line flags override it.
+//!
+//! ```toml
+//! [runtime]            # how graphs run
+//! provider = "tensorrt"
+//! fallback = "cpu"     # omit to make an unavailable provider an error
+//! intra_threads = 4
+//!
+//! [model]
+//! dir = "/opt/mowam/models/pick-banana"
+//! candidates = 8
+//! instruction = "pick up the banana"
+//! ```
+
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+
+use crate::engine::EngineConfig;
+
+/// The whole config file.
+#[derive(Debug, Clone, Default, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    /// ONNX Runtime and execution provider settings.
+    #[serde(default)]
+    pub runtime: EngineConfig,
+    /// Which bundle to run and how.
+    #[serde(default)]
+    pub model: ModelConfig,
+}
+
+/// `[model]`.
+#[derive(Debug, Clone, Default, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ModelConfig {
+    /// Bundle directory; relative paths are relative to the config file.
+    pub dir: Option<PathBuf>,
+    /// Candidates per chunk.
+    pub candidates: Option<usize>,
+    /// Instruction text, as listed in the bundle.
+    pub instruction: Option<String>,
+    /// Noise seed.
+    pub seed: Option<u64>,
+}
+
+/// A config file that cannot be used.
+#[derive(Debug, thiserror::Error)]
+#[error("config file {path}: {message}")]
+pub struct ConfigError {
+    /// The file.
+    pub path: String,
+    /// The parser's message (names key and line) or the I/O error.
+    pub message: String,
+}
+
+impl Config {
+    /// Reads and parses a config file; relative paths inside it resolve against its folder.
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        let fail = |message: String| ConfigError { path: path.display().to_string(), message };
+        let text = std::fs::read_to_string(path).map_err(|e| fail(format!("cannot read: {e}")))?;
+        let mut config: Config = toml::from_str(&text).map_err(|e| fail(e.to_string().trim_end().to_string()))?;
+        let base = path.parent().unwrap_or(Path::new("."));
+        for p in [config.model.dir.as_mut(), config.runtime.ort_lib.as_mut()].into_iter().flatten() {
+            if p.is_relative() {
+                *p = base.join(&*p);
+            }
+        }
+        Ok(config)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::engine::{Fallback, Provider};
+
+    #[test]
+    fn parses_runtime_and_model_and_resolves_paths() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("mowam.toml");
+        std::fs::write(
+            &file,
+            "[runtime]\nprovider = \"tensorrt\"\nfallback = \"cpu\"\nintra_threads = 3\n[model]\ndir = \"bundle\"\ncandidates = 8\n",
+        )
+        .unwrap();
+        let c = Config::load(&file).unwrap();
+        assert_eq!(c.runtime.provider, Provider::Tensorrt);
+        assert_eq!(c.runtime.fallback, Some(Fallback::Cpu));
+        assert_eq!(c.runtime.intra_threads, Some(3));
+        assert_eq!(c.model.dir, Some(dir.path().join("bundle")));
+        assert_eq!(c.model.candidates, Some(8));
+    }
+
+    #[test]
+    fn unknown_keys_and_bad_providers_are_named() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("c.toml");
+        std::fs::write(&file, "[runtime]\nprovidr = \"cpu\"\n").unwrap();
+        let e = Config::load(&file).unwrap_err().to_string();
+        assert!(e.contains("providr"), "{e}");
+        std::fs::write(&file, "[runtime]\nprovider = \"tpu\"\n").unwrap();
+        let e = Config::load(&file).unwrap_err().to_string();
+        assert!(e.contains("tpu"), "{e}");
+    }
+}

@@ -1,0 +1,63 @@
+//! Errors from loading ONNX Runtime and building sessions.
+
+use std::path::PathBuf;
+
+use super::Provider;
+
+/// Why ONNX Runtime or an execution provider could not be used.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum EngineError {
+    /// No library was found at any place we look.
+    #[error("ONNX Runtime library not found. Looked in:\n{}\nInstall it with `scripts/setup.sh`, or pass --ort-lib PATH / set ORT_DYLIB_PATH to a libonnxruntime.so (>= 1.{min_minor})", tried.join("\n"))]
+    LibraryNotFound {
+        /// Each place looked, with why it did not qualify.
+        tried: Vec<String>,
+        /// Minimum minor version the build needs.
+        min_minor: u32,
+    },
+    /// A library was found but could not be loaded.
+    #[error("cannot load ONNX Runtime from {} ({source_of}): {reason}. {hint}", path.display())]
+    LibraryLoad {
+        /// The library file.
+        path: PathBuf,
+        /// Where that path came from (`--ort-lib`, `ORT_DYLIB_PATH`...).
+        source_of: String,
+        /// What went wrong.
+        reason: String,
+        /// What to do.
+        hint: String,
+    },
+    /// An earlier load failed in this process; ONNX Runtime cannot be retried in-process.
+    #[error("ONNX Runtime failed to load earlier in this process and cannot be retried: {0}")]
+    EarlierFailure(String),
+    /// The process already loaded a different library.
+    #[error("ONNX Runtime is already loaded from {} in this process; cannot also load {}", loaded.display(), requested.display())]
+    AlreadyLoaded {
+        /// The library in use.
+        loaded: PathBuf,
+        /// The one asked for now.
+        requested: PathBuf,
+    },
+    /// The requested execution provider cannot run.
+    #[error("execution provider {provider} is unavailable: {reason}. {}", if *can_fall_back { "Pass --fallback cpu to run on the CPU instead (logged), or fix the provider; `mowam-run doctor` shows what this machine supports" } else { "`mowam-run doctor` shows what this machine supports" })]
+    ProviderUnavailable {
+        /// The provider asked for.
+        provider: Provider,
+        /// Why it cannot run.
+        reason: String,
+        /// Whether `--fallback cpu` would help.
+        can_fall_back: bool,
+    },
+    /// ONNX Runtime refused a graph.
+    #[error("ONNX Runtime cannot create a session for {graph}: {message}")]
+    Session {
+        /// The graph file.
+        graph: String,
+        /// ONNX Runtime's message.
+        message: String,
+    },
+    /// Invalid engine settings.
+    #[error("invalid engine setting: {0}")]
+    Config(String),
+}

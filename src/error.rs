@@ -1,0 +1,37 @@
+//! The crate-wide error, and the process exit code for each kind.
+
+/// Any error from mowam's library.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum Error {
+    /// The bundle is missing, unreadable or breaks the contract.
+    #[error(transparent)]
+    Bundle(#[from] crate::bundle::BundleError),
+    /// ONNX Runtime or an execution provider cannot be used.
+    #[error(transparent)]
+    Engine(#[from] crate::engine::EngineError),
+    /// The policy could not produce a chunk.
+    #[error(transparent)]
+    Policy(#[from] crate::policy::PolicyError),
+    /// An input or output file is wrong.
+    #[error(transparent)]
+    Npz(#[from] crate::npz::NpzError),
+    /// The config file is wrong.
+    #[error(transparent)]
+    Config(#[from] crate::config::ConfigError),
+}
+
+impl Error {
+    /// Exit code: 2 bad input or request, 3 invalid bundle, 4 ONNX Runtime or provider
+    /// unavailable, 5 inference failed (a graph errored or produced NaN).
+    pub fn exit_code(&self) -> i32 {
+        use crate::policy::PolicyError as P;
+        match self {
+            Error::Npz(_) | Error::Config(_) => 2,
+            Error::Bundle(_) => 3,
+            Error::Engine(_) | Error::Policy(P::Engine(_)) => 4,
+            Error::Policy(P::Input { .. } | P::Request(_)) => 2,
+            Error::Policy(_) => 5,
+        }
+    }
+}

@@ -1,0 +1,478 @@
+//! The MoWAM sampler: encode once, denoise K candidates jointly, verify, decode.
+//!
+//! ```text
+//!  images, lang, state ──► encoder ──► K/V cache, pooled features (ONNX Runtime values, batch 1)
+//!                                         │ handed by reference, never copied
+//!  noise [K,…] ──► denoiser × N steps ◄───┤   (one call per step for all K candidates)
+//!                        │                │
+//!                        ▼                ▼
+//!                  x_action, x_motion ──► verifier ──► score [K] ──► first argmax ──► decode
+//! ```
+
+mod error;
+mod inputs;
+pub mod schedule;
+
+use std::{
+    collections::HashMap,
+    time::{Duration, Instant},
+};
+
+use ndarray::{Array1, Array2, Array3, ArrayView, Axis, Dimension};
+use ort::value::{DynValue, Tensor, TensorRef};
+
+pub use error::PolicyError;
+pub use inputs::{Noise, Observation};
+pub use schedule::Step;
+
+use crate::{
+    bundle::{Bundle, Dims, Language, Role},
+    engine::{Engine, GraphSession, Provider},
+};
+
+/// Upper bound on candidates per chunk, to turn a typo into an error instead of an OOM.
+pub const MAX_CANDIDATES: usize = 1024;
+
+/// Where one graph input comes from.
+#[derive(Debug, Clone, PartialEq, Eq)]
+enum Source {
+    Images,
+    Lang,
+    LangMask,
+    State,
+    XAction,
+    XMotion,
+    T,
+    Motion,
+    Encoder(String),
+}
+
+impl Source {
+    fn of(name: &str) -> Source {
+        match name {
+            "images" => Source::Images,
+            "lang" => Source::Lang,
+            "lang_mask" => Source::LangMask,
+            "state" => Source::State,
+            "x_action" => Source::XAction,
+            "x_motion" => Source::XMotion,
+            "t" => Source::T,
+            "motion" => Source::Motion,
+            other => Source::Encoder(other.to_string()),
+        }
+    }
+}
+
+struct Stage {
+    label: String,
+    session: GraphSession,
+    inputs: Vec<(String, Source)>,
+}
+
+/// Wall time of each stage of one chunk.
+#[derive(Debug, Clone, Default)]
+pub struct ChunkTiming {
+    /// Encoder `run`.
+    pub encoder: Duration,
+    /// Each denoiser `run`.
+    pub steps: Vec<Duration>,
+    /// Verifier `run`, if it ran.
+    pub verifier: Option<Duration>,
+    /// Everything from the call to the returned chunk.
+    pub total: Duration,
+}
+
+impl ChunkTiming {
+    /// Time spent inside ONNX Runtime's `run` calls.
+    pub fn in_runtime(&self) -> Duration {
+        self.encoder + self.steps.iter().sum::<Duration>() + self.verifier.unwrap_or_default()
+    }
+
+    /// Time spent in mowam itself: total minus time inside ONNX Runtime.
+    pub fn overhead(&self) -> Duration {
+        self.total.saturating_sub(self.in_runtime())
+    }
+}
+
+/// One decoded action chunk and what led to it.
+#[derive(Debug, Clone)]
+pub struct Chunk {
+    /// float32 `[H, A]`, raw units, the chosen candidate.
+    pub action: Array2<f32>,
+    /// float32 `[H, Vm, 10]`, pixels, the chosen candidate.
+    pub motion: Array3<f32>,
+    /// Verifier scores `[K]`; `None` when no verifier ran (K = 1).
+    pub scores: Option<Array1<f32>>,
+    /// Index of the executed candidate (first maximum of `scores`).
+    pub chosen: usize,
+    /// float32 `[K, H, A]`, raw units, every candidate.
+    pub candidates_action: Array3<f32>,
+    /// Per-stage wall time.
+    pub timing: ChunkTiming,
+}
+
+/// A loaded bundle ready to produce chunks.
+pub struct Policy {
+    bundle: Bundle,
+    dims: Dims,
+    steps: Vec<Step>,
+    encoder: Stage,
+    denoiser: Stage,
+    verifier: Option<Stage>,
+    /// Encoder outputs some later graph consumes.
+    kept_outputs: Vec<String>,
+}
+
+impl std::fmt::Debug for Policy {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Policy").field("bundle", &self.bundle.dir).finish_non_exhaustive()
+    }
+}
+
+impl Policy {
+    /// Builds sessions for every graph of `bundle` on `engine`'s provider.
+    pub fn load(bundle: Bundle, engine: &Engine) -> Result<Self, PolicyError> {
+        let stage = |role: Role| -> Result<Option<Stage>, PolicyError> {
+            let Some(graph) = bundle.graph(role) else { return Ok(None) };
+            let session = engine.session_from_file(&graph.path)?;
+            let inputs = graph
+                .signature
+                .inputs
+                .iter()
+                .map(|i| (i.name.clone(), Source::of(&i.name)))
+                .collect();
+            Ok(Some(Stage { label: graph.file.clone(), session, inputs }))
+        };
+        let encoder = stage(Role::Encoder)?.ok_or_else(|| PolicyError::Request("bundle has no encoder".into()))?;
+        let denoiser = stage(Role::Denoiser)?.ok_or_else(|| PolicyError::Request("bundle has no denoiser".into()))?;
+        let verifier = stage(Role::Verifier)?;
+        let mut kept_outputs: Vec<String> = bundle.routing.pass_through.values().flatten().cloned().collect();
+        kept_outputs.sort();
+        kept_outputs.dedup();
+        let s = &bundle.manifest.sampler;
+        Ok(Self {
+            dims: bundle.dims,
+            steps: schedule::steps(s.steps, s.shift, s.time_scale),
+            bundle,
+            encoder,
+            denoiser,
+            verifier,
+            kept_outputs,
+        })
+    }
+
+    /// The bundle this policy runs.
+    pub fn bundle(&self) -> &Bundle {
+        &self.bundle
+    }
+
+    /// The provider each graph runs on, with the fallback reason if one happened.
+    pub fn providers(&self) -> Vec<(String, Provider, Option<String>)> {
+        [Some(&self.encoder), Some(&self.denoiser), self.verifier.as_ref()]
+            .into_iter()
+            .flatten()
+            .map(|s| (s.label.clone(), s.session.provider, s.session.fallback_reason.clone()))
+            .collect()
+    }
+
+    /// Checks that `k` candidates can be served, before any work is done.
+    pub fn check_candidates(&self, k: usize) -> Result<(), PolicyError> {
+        if k == 0 || k > MAX_CANDIDATES {
+            return Err(PolicyError::Request(format!("candidates is {k}; it must be between 1 and {MAX_CANDIDATES}")));
+        }
+        if k > 1 && self.verifier.is_none() {
+            return Err(PolicyError::Request(format!(
+                "{k} candidates requested, but the bundle has no verifier graph to choose among them; use --candidates 1 or add [graphs] verifier"
+            )));
+        }
+        if let Some((role, tensor, n)) = &self.bundle.routing.fixed_candidates {
+            if *n != k as i64 {
+                return Err(PolicyError::Request(format!(
+                    "{k} candidates requested, but the {} graph fixes {tensor}'s candidate axis to {n}; re-export it with a dynamic K",
+                    role.name()
+                )));
+            }
+        }
+        Ok(())
+    }
+
+    /// Produces one chunk for `obs` and `lang` with `k` candidates.
+    pub fn infer(&mut self, obs: &Observation, lang: &Language, k: usize, noise: &Noise) -> Result<Chunk, PolicyError> {
+        let started = Instant::now();
+        let k = noise.candidates().unwrap_or(k);
+        self.check_candidates(k)?;
+        obs.check(&self.dims)?;
+        check_language(lang, &self.dims)?;
+        let (mut x_action, mut x_motion) = noise.draw(k, &self.dims)?;
+        let mut timing = ChunkTiming::default();
+
+        // Observation-level tensors: built once, batch 1, shared by every graph by reference.
+        let m = &self.bundle.manifest;
+        let state: Array1<f32> = obs
+            .state
+            .iter()
+            .zip(&m.observation.state_offset)
+            .zip(&m.observation.state_scale)
+            .map(|((v, o), s)| (v - o) / s)
+            .collect();
+        let obs_values = ObsValues {
+            images: owned_tensor(obs.images.view().insert_axis(Axis(0)))?,
+            lang: owned_tensor(lang.lang.view().insert_axis(Axis(0)))?,
+            lang_mask: owned_tensor(lang.mask.view().insert_axis(Axis(0)))?,
+            state: owned_tensor(state.view().insert_axis(Axis(0)))?,
+        };
+
+        // Encoder, once. Its outputs stay ONNX Runtime values.
+        let t0 = Instant::now();
+        let no_cache = HashMap::new();
+        let encoder_label = self.encoder.label.clone();
+        let cache: HashMap<String, DynValue> = {
+            let inputs = feed(&self.encoder, &obs_values, &no_cache, None)?;
+            let mut out = run(&mut self.encoder, inputs)?;
+            self.kept_outputs
+                .iter()
+                .map(|name| {
+                    out.remove(name.as_str()).map(|v| (name.clone(), v)).ok_or_else(|| PolicyError::Output {
+                        graph: encoder_label.clone(),
+                        output: name.clone(),
+                        got: "nothing".into(),
+                        expected: "the output its signature declares".into(),
+                    })
+                })
+                .collect::<Result<_, _>>()?
+        };
+        timing.encoder = t0.elapsed();
+
+        // N Euler steps, all K candidates in one call each.
+        let mut t_buf = Array1::<f32>::zeros(k);
+        for (i, step) in self.steps.iter().enumerate() {
+            t_buf.fill(step.t);
+            let t0 = Instant::now();
+            let label = self.denoiser.label.clone();
+            {
+                let dynamic = Dynamic {
+                    x_action: TensorRef::from_array_view(x_action.view()).map_err(|e| run_err(&label, e))?,
+                    x_motion: TensorRef::from_array_view(x_motion.view()).map_err(|e| run_err(&label, e))?,
+                    t: TensorRef::from_array_view(t_buf.view()).map_err(|e| run_err(&label, e))?,
+                };
+                let inputs = feed(&self.denoiser, &obs_values, &cache, Some(&dynamic))?;
+                let out = run(&mut self.denoiser, inputs)?;
+                let v_action = extract(&label, &out, "v_action", x_action.shape())?;
+                let v_motion = extract(&label, &out, "v_motion", x_motion.shape())?;
+                finite(&label, "v_action", Some(i), v_action.iter())?;
+                finite(&label, "v_motion", Some(i), v_motion.iter())?;
+                drop(dynamic);
+                x_action.scaled_add(step.dt, &v_action.into_dimensionality::<ndarray::Ix3>().map_err(|e| run_err(&label, e))?);
+                x_motion.scaled_add(step.dt, &v_motion.into_dimensionality::<ndarray::Ix4>().map_err(|e| run_err(&label, e))?);
+            }
+            timing.steps.push(t0.elapsed());
+        }
+
+        // Verifier picks among candidates; with one candidate there is nothing to pick.
+        let scores = match (&mut self.verifier, k > 1) {
+            (Some(verifier), true) => {
+                let t0 = Instant::now();
+                let label = verifier.label.clone();
+                let dynamic = Dynamic {
+                    x_action: TensorRef::from_array_view(x_action.view()).map_err(|e| run_err(&label, e))?,
+                    x_motion: TensorRef::from_array_view(x_motion.view()).map_err(|e| run_err(&label, e))?,
+                    t: TensorRef::from_array_view(t_buf.view()).map_err(|e| run_err(&label, e))?,
+                };
+                let inputs = feed(verifier, &obs_values, &cache, Some(&dynamic))?;
+                let out = run(verifier, inputs)?;
+                let score = extract(&label, &out, "score", &[k])?;
+                finite(&label, "score", None, score.iter())?;
+                let score: Array1<f32> = score.iter().copied().collect();
+                timing.verifier = Some(t0.elapsed());
+                Some(score)
+            }
+            _ => None,
+        };
+        let chosen = scores.as_ref().map_or(0, first_argmax);
+
+        let a = &m.action;
+        let mo = &m.motion;
+        let mut candidates_action = x_action;
+        for mut row in candidates_action.lanes_mut(Axis(2)) {
+            for ((v, s), o) in row.iter_mut().zip(&a.scale).zip(&a.offset) {
+                *v = *v * s + o;
+            }
+        }
+        let mut motion = x_motion.index_axis(Axis(0), chosen).to_owned();
+        for mut comp in motion.lanes_mut(Axis(2)) {
+            for ((v, s), o) in comp.iter_mut().zip(&mo.scale).zip(&mo.offset) {
+                *v = *v * s + o;
+            }
+        }
+        let action = candidates_action.index_axis(Axis(0), chosen).to_owned();
+        timing.total = started.elapsed();
+        Ok(Chunk { action, motion, scores, chosen, candidates_action, timing })
+    }
+}
+
+struct ObsValues {
+    images: Tensor<u8>,
+    lang: Tensor<f32>,
+    lang_mask: Tensor<bool>,
+    state: Tensor<f32>,
+}
+
+struct Dynamic<'a> {
+    x_action: TensorRef<'a, f32>,
+    x_motion: TensorRef<'a, f32>,
+    t: TensorRef<'a, f32>,
+}
+
+type Inputs<'v> = Vec<(std::borrow::Cow<'static, str>, ort::session::SessionInputValue<'v>)>;
+
+fn feed<'v>(
+    stage: &Stage,
+    obs: &'v ObsValues,
+    cache: &'v HashMap<String, DynValue>,
+    dynamic: Option<&'v Dynamic<'_>>,
+) -> Result<Inputs<'v>, PolicyError> {
+    let missing = |name: &str| PolicyError::Request(format!("{}: input {name} has no value at this stage", stage.label));
+    stage
+        .inputs
+        .iter()
+        .map(|(name, source)| {
+            let value: ort::session::SessionInputValue<'v> = match source {
+                Source::Images => (&obs.images).into(),
+                Source::Lang => (&obs.lang).into(),
+                Source::LangMask => (&obs.lang_mask).into(),
+                Source::State => (&obs.state).into(),
+                Source::XAction => dynamic.ok_or_else(|| missing(name))?.x_action.view().into(),
+                Source::XMotion | Source::Motion => dynamic.ok_or_else(|| missing(name))?.x_motion.view().into(),
+                Source::T => dynamic.ok_or_else(|| missing(name))?.t.view().into(),
+                Source::Encoder(n) => cache.get(n).ok_or_else(|| missing(name))?.into(),
+            };
+            Ok((std::borrow::Cow::Owned(name.clone()), value))
+        })
+        .collect()
+}
+
+fn run<'s>(stage: &'s mut Stage, inputs: Inputs<'_>) -> Result<ort::session::SessionOutputs<'s>, PolicyError> {
+    let label = stage.label.clone();
+    stage.session.session.run(inputs).map_err(|e| run_err(&label, e))
+}
+
+fn run_err(graph: &str, e: impl std::fmt::Display) -> PolicyError {
+    PolicyError::Run { graph: graph.to_string(), message: e.to_string() }
+}
+
+fn extract<'o>(
+    graph: &str,
+    out: &'o ort::session::SessionOutputs<'_>,
+    name: &str,
+    shape: &[usize],
+) -> Result<ndarray::ArrayViewD<'o, f32>, PolicyError> {
+    let value = out.get(name).ok_or_else(|| PolicyError::Output {
+        graph: graph.into(),
+        output: name.into(),
+        got: "nothing".into(),
+        expected: format!("float32 {shape:?}"),
+    })?;
+    let view = value.try_extract_array::<f32>().map_err(|e| PolicyError::Output {
+        graph: graph.into(),
+        output: name.into(),
+        got: e.to_string(),
+        expected: format!("float32 {shape:?}"),
+    })?;
+    if view.shape() != shape {
+        return Err(PolicyError::Output {
+            graph: graph.into(),
+            output: name.into(),
+            got: format!("shape {:?}", view.shape()),
+            expected: format!("float32 {shape:?}"),
+        });
+    }
+    Ok(view)
+}
+
+fn finite<'a>(graph: &str, output: &str, step: Option<usize>, mut values: impl Iterator<Item = &'a f32>) -> Result<(), PolicyError> {
+    match values.position(|v| !v.is_finite()) {
+        None => Ok(()),
+        Some(index) => Err(PolicyError::NonFinite { graph: graph.into(), output: output.into(), step, index }),
+    }
+}
+
+fn owned_tensor<T, D>(view: ArrayView<'_, T, D>) -> Result<Tensor<T>, PolicyError>
+where
+    T: ort::value::PrimitiveTensorElementType + Clone + std::fmt::Debug + 'static,
+    D: Dimension,
+{
+    Tensor::from_array(view.as_standard_layout().into_owned().into_dyn()).map_err(|e| PolicyError::Input {
+        what: "observation tensor".into(),
+        problem: e.to_string(),
+    })
+}
+
+fn check_language(lang: &Language, dims: &Dims) -> Result<(), PolicyError> {
+    if lang.lang.dim() != (dims.tokens, dims.lang_dim) || lang.mask.len() != dims.tokens {
+        return Err(PolicyError::Input {
+            what: "language embedding".into(),
+            problem: format!(
+                "is [{}, {}] with {} mask entries, the bundle needs [{}, {}]",
+                lang.lang.nrows(),
+                lang.lang.ncols(),
+                lang.mask.len(),
+                dims.tokens,
+                dims.lang_dim
+            ),
+        });
+    }
+    Ok(())
+}
+
+/// Index of the first maximum; scores were checked finite.
+pub fn first_argmax(scores: &Array1<f32>) -> usize {
+    let mut best = 0;
+    for (i, &s) in scores.iter().enumerate() {
+        if s > scores[best] {
+            best = i;
+        }
+    }
+    best
+}
+
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ndarray::Array4;
+
+    #[test]
+    fn argmax_takes_the_first_of_equal_maxima() {
+        assert_eq!(first_argmax(&Array1::from(vec![0.1, 0.7, 0.3, 0.7])), 1);
+        assert_eq!(first_argmax(&Array1::from(vec![-1.0])), 0);
+        assert_eq!(first_argmax(&Array1::from(vec![2.0, 2.0])), 0);
+    }
+
+    #[test]
+    fn seeded_noise_is_reproducible_and_action_comes_first() {
+        let dims = Dims { views: 1, height: 1, width: 1, state_dim: 1, tokens: 1, lang_dim: 1, action_dim: 2, horizon: 3, motion_views: 1 };
+        let (a1, m1) = Noise::Seeded(5).draw(2, &dims).unwrap();
+        let (a2, m2) = Noise::Seeded(5).draw(2, &dims).unwrap();
+        assert_eq!((a1.clone(), m1.clone()), (a2, m2));
+        let (a3, _) = Noise::Seeded(6).draw(2, &dims).unwrap();
+        assert_ne!(a1, a3);
+        // One candidate is a prefix of the stream: its action values equal the first H*A draws.
+        let (a_one, _) = Noise::Seeded(5).draw(1, &dims).unwrap();
+        assert_eq!(a_one.as_slice().unwrap(), &a1.as_slice().unwrap()[..6]);
+        assert_eq!(m1.shape(), &[2, 3, 1, 10]);
+        let mean: f32 = m1.iter().sum::<f32>() / m1.len() as f32;
+        assert!(mean.abs() < 0.5, "standard normal, mean {mean}");
+    }
+
+    #[test]
+    fn given_noise_of_the_wrong_shape_is_refused() {
+        let dims = Dims { views: 1, height: 1, width: 1, state_dim: 1, tokens: 1, lang_dim: 1, action_dim: 2, horizon: 3, motion_views: 1 };
+        let noise = Noise::Given { action: Array3::zeros((2, 3, 5)), motion: Array4::zeros((2, 3, 1, 10)) };
+        let e = noise.draw(2, &dims).unwrap_err().to_string();
+        assert!(e.contains("noise action") && e.contains("[2, 3, 5]"), "{e}");
+        let mut bad = Array4::zeros((2, 3, 1, 10));
+        bad[[1, 2, 0, 9]] = f32::NAN;
+        let noise = Noise::Given { action: Array3::zeros((2, 3, 2)), motion: bad };
+        assert!(noise.draw(2, &dims).unwrap_err().to_string().contains("non-finite"));
+    }
+}

@@ -1,0 +1,85 @@
+//! Parity: `mowam-run infer` against the Python reference sampler (onnxruntime + numpy, written
+//! from the contract) on the committed bundle with the same noise. Same `chosen`, and every
+//! array within 1e-5.
+
+mod common;
+
+use common::*;
+use ndarray::ArrayD;
+use ndarray_npy::NpzReader;
+use std::{fs::File, path::Path};
+
+fn arrays(path: &Path) -> Vec<(String, ArrayD<f64>)> {
+    let mut npz = NpzReader::new(File::open(path).unwrap()).unwrap();
+    let mut names = npz.names().unwrap();
+    names.sort();
+    names
+        .into_iter()
+        .map(|n| {
+            let key = n.trim_end_matches(".npy").to_string();
+            let v: ArrayD<f64> = if key == "chosen" {
+                npz.by_name::<ndarray::OwnedRepr<i64>, _>(&n).unwrap().mapv(|x| x as f64)
+            } else {
+                npz.by_name::<ndarray::OwnedRepr<f32>, _>(&n).unwrap().mapv(|x| x as f64)
+            };
+            (key, v)
+        })
+        .collect()
+}
+
+fn parity(k: usize, instruction: &str) {
+    let tmp = tempfile::tempdir().unwrap();
+    let ours = tmp.path().join("ours.npz");
+    let theirs = tmp.path().join("ref.npz");
+    let noise = sample(&format!("mowam-tiny-noise-k{k}.npz"));
+    let (code, _, err) = run(mowam_run()
+        .args(["infer", "--model"])
+        .arg(tiny())
+        .arg("--obs")
+        .arg(sample("mowam-tiny-obs.npz"))
+        .args(["--instruction", instruction, "--noise"])
+        .arg(&noise)
+        .arg("--out")
+        .arg(&ours));
+    assert_eq!(code, 0, "{err}");
+    let status = std::process::Command::new(python())
+        .current_dir(repo().join("models"))
+        .args(["-m", "mowam_ref.reference_sampler", "--model"])
+        .arg(tiny())
+        .arg("--obs")
+        .arg(sample("mowam-tiny-obs.npz"))
+        .args(["--instruction", instruction, "--noise"])
+        .arg(&noise)
+        .arg("--out")
+        .arg(&theirs)
+        .output()
+        .unwrap();
+    assert!(status.status.success(), "reference sampler failed:\n{}", String::from_utf8_lossy(&status.stderr));
+
+    let (a, b) = (arrays(&ours), arrays(&theirs));
+    let names = |v: &[(String, ArrayD<f64>)]| v.iter().map(|(n, _)| n.clone()).collect::<Vec<_>>();
+    assert_eq!(names(&a), names(&b), "same set of arrays");
+    if k == 1 {
+        assert!(!names(&a).contains(&"scores".to_string()));
+    }
+    for ((name, x), (_, y)) in a.iter().zip(&b) {
+        assert_eq!(x.shape(), y.shape(), "{name}");
+        let diff = x.iter().zip(y.iter()).map(|(p, q)| (p - q).abs()).fold(0.0, f64::max);
+        if name == "chosen" {
+            assert_eq!(x, y, "chosen differs");
+        } else {
+            assert!(diff <= 1e-5, "{name}: max abs diff {diff}");
+        }
+        eprintln!("K={k} {name}: max abs diff {diff:e}");
+    }
+}
+
+#[test]
+fn parity_k1() {
+    parity(1, "pick up the red cube");
+}
+
+#[test]
+fn parity_k4() {
+    parity(4, "push the blue block to the left");
+}
