@@ -30,10 +30,7 @@ fn repo() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
 }
 
-fn list_env<T: std::str::FromStr>(name: &str, default: &[T]) -> Vec<T>
-where
-    T: Clone,
-{
+fn list_env<T: std::str::FromStr + Clone>(name: &str, default: &[T]) -> Vec<T> {
     std::env::var(name)
         .ok()
         .map(|v| v.split(',').filter_map(|s| s.trim().parse().ok()).collect())
@@ -51,10 +48,21 @@ fn medium_bundle() -> Option<PathBuf> {
         eprintln!("medium bundle skipped: it is exported at bench time with torch; run scripts/setup.sh --export first");
         return None;
     }
-    eprintln!("exporting the medium bundle (hidden 512, 8+8 layers) into {} ...", dir.display());
+    eprintln!(
+        "exporting the medium bundle (hidden 512, 8+8 layers) into {} ...",
+        dir.display()
+    );
     let status = Command::new(py)
         .current_dir(repo().join("models"))
-        .args(["-m", "mowam_ref.export", "--preset", "medium", "--threads", "2", "--out"])
+        .args([
+            "-m",
+            "mowam_ref.export",
+            "--preset",
+            "medium",
+            "--threads",
+            "2",
+            "--out",
+        ])
         .arg(&dir)
         .status()
         .expect("run exporter");
@@ -82,13 +90,21 @@ fn python_p50(dir: &Path, k: usize, iters: usize, obs: &Path) -> Option<f64> {
         .arg(dir)
         .arg("--obs")
         .arg(obs)
-        .args(["--instruction", "pick up the red cube", "--candidates", &k.to_string()])
+        .args([
+            "--instruction",
+            "pick up the red cube",
+            "--candidates",
+            &k.to_string(),
+        ])
         .args(["--time", &iters.to_string(), "--warmup", "2", "--json"])
         .arg(&json)
         .output()
         .ok()?;
     if !out.status.success() {
-        eprintln!("python reference failed: {}", String::from_utf8_lossy(&out.stderr));
+        eprintln!(
+            "python reference failed: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
         return None;
     }
     let text = std::fs::read_to_string(&json).ok()?;
@@ -108,7 +124,11 @@ fn tempfile_path(name: &str) -> PathBuf {
 fn machine() -> String {
     let cpu = std::fs::read_to_string("/proc/cpuinfo")
         .ok()
-        .and_then(|s| s.lines().find(|l| l.starts_with("model name")).map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string()))
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("model name"))
+                .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
+        })
         .unwrap_or_else(|| "unknown CPU".into());
     let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
     format!("{cpu}, {cores} cores, {}", std::env::consts::ARCH)
@@ -122,14 +142,23 @@ fn main() {
         .measurement_time(Duration::from_secs(5))
         .configure_from_args();
     let ks: Vec<usize> = list_env("MOWAM_BENCH_K", &[1, 4, 8, 16, 32]);
-    let which: Vec<String> = list_env("MOWAM_BENCH_BUNDLES", &["tiny".to_string(), "medium".to_string()]);
+    let which: Vec<String> = list_env(
+        "MOWAM_BENCH_BUNDLES",
+        &["tiny".to_string(), "medium".to_string()],
+    );
     let mut cases = vec![];
     if which.iter().any(|w| w == "tiny") {
-        cases.push(Case { name: "tiny", dir: repo().join("models/mowam-tiny") });
+        cases.push(Case {
+            name: "tiny",
+            dir: repo().join("models/mowam-tiny"),
+        });
     }
     if full && which.iter().any(|w| w == "medium") {
         if let Some(dir) = medium_bundle() {
-            cases.push(Case { name: "medium", dir });
+            cases.push(Case {
+                name: "medium",
+                dir,
+            });
         }
     }
 
@@ -139,7 +168,11 @@ fn main() {
     let mut table = vec![];
     for case in &cases {
         let bundle = Bundle::open(&case.dir).unwrap();
-        let lang = bundle.instruction("pick up the red cube").unwrap().language.clone();
+        let lang = bundle
+            .instruction("pick up the red cube")
+            .unwrap()
+            .language
+            .clone();
         let mut policy = Policy::load(bundle, &engine).unwrap();
         let mut group = criterion.benchmark_group(format!("chunk/{}", case.name));
         for &k in &ks {
@@ -158,7 +191,9 @@ fn main() {
             let mut total = vec![];
             let mut overhead = vec![];
             for i in 0..iters {
-                let chunk = policy.infer(&obs, &lang, k, &Noise::Seeded(i as u64)).unwrap();
+                let chunk = policy
+                    .infer(&obs, &lang, k, &Noise::Seeded(i as u64))
+                    .unwrap();
                 total.push(chunk.timing.total.as_secs_f64() * 1e3);
                 overhead.push(chunk.timing.overhead().as_secs_f64() * 1e3);
             }
@@ -173,13 +208,20 @@ fn main() {
     criterion.final_summary();
     if full {
         println!("\nper-chunk latency, p50 (machine: {})", machine());
-        println!("{:<8} {:>3} {:>12} {:>12} {:>14} {:>16}", "bundle", "K", "mowam ms", "python ms", "mowam/python", "overhead ms (%)");
+        println!(
+            "{:<8} {:>3} {:>12} {:>12} {:>14} {:>16}",
+            "bundle", "K", "mowam ms", "python ms", "mowam/python", "overhead ms (%)"
+        );
         for (name, k, ours, ovh, theirs) in table {
             let (py, ratio) = match theirs {
                 Some(t) => (format!("{t:.2}"), format!("{:.3}", ours / t)),
                 None => ("-".into(), "-".into()),
             };
-            println!("{name:<8} {k:>3} {ours:>12.2} {py:>12} {ratio:>14} {:>9.3} ({:.2}%)", ovh, 100.0 * ovh / ours);
+            println!(
+                "{name:<8} {k:>3} {ours:>12.2} {py:>12} {ratio:>14} {:>9.3} ({:.2}%)",
+                ovh,
+                100.0 * ovh / ours
+            );
         }
     }
 }

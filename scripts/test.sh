@@ -6,4 +6,4 @@ cd "$(dirname "$0")/.."
 scripts/setup.sh
 cargo test --workspace --all-targets
 cargo test --workspace --doc
-(cd models && ../.venv/bin/python -m unittest discover -s tests -t . -v)
+(cd models && ../.venv/bin/python -m unittest discover -s tests)

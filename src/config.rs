@@ -57,11 +57,18 @@ pub struct ConfigError {
 impl Config {
     /// Reads and parses a config file; relative paths inside it resolve against its folder.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
-        let fail = |message: String| ConfigError { path: path.display().to_string(), message };
+        let fail = |message: String| ConfigError {
+            path: path.display().to_string(),
+            message,
+        };
         let text = std::fs::read_to_string(path).map_err(|e| fail(format!("cannot read: {e}")))?;
-        let mut config: Config = toml::from_str(&text).map_err(|e| fail(e.to_string().trim_end().to_string()))?;
+        let mut config: Config =
+            toml::from_str(&text).map_err(|e| fail(e.to_string().trim_end().to_string()))?;
         let base = path.parent().unwrap_or(Path::new("."));
-        for p in [config.model.dir.as_mut(), config.runtime.ort_lib.as_mut()].into_iter().flatten() {
+        for p in [config.model.dir.as_mut(), config.runtime.ort_lib.as_mut()]
+            .into_iter()
+            .flatten()
+        {
             if p.is_relative() {
                 *p = base.join(&*p);
             }

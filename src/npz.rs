@@ -21,7 +21,10 @@ pub struct NpzError {
 }
 
 fn err(path: &Path, problem: impl Into<String>) -> NpzError {
-    NpzError { path: path.display().to_string(), problem: problem.into() }
+    NpzError {
+        path: path.display().to_string(),
+        problem: problem.into(),
+    }
 }
 
 fn open(path: &Path) -> Result<NpzReader<File>, NpzError> {
@@ -29,12 +32,27 @@ fn open(path: &Path) -> Result<NpzReader<File>, NpzError> {
     NpzReader::new(file).map_err(|e| err(path, format!("not a readable .npz archive: {e}")))
 }
 
-fn array<T: ReadableElement>(npz: &mut NpzReader<File>, path: &Path, name: &str, what: &str) -> Result<ArrayD<T>, NpzError> {
+fn array<T: ReadableElement>(
+    npz: &mut NpzReader<File>,
+    path: &Path,
+    name: &str,
+    what: &str,
+) -> Result<ArrayD<T>, NpzError> {
     let names = npz.names().unwrap_or_default();
-    if !names.iter().any(|n| n == name || n == &format!("{name}.npy")) {
-        return Err(err(path, format!("has no array `{name}` (it has: {}); expected {what}", names.join(", "))));
+    if !names
+        .iter()
+        .any(|n| n == name || n == &format!("{name}.npy"))
+    {
+        return Err(err(
+            path,
+            format!(
+                "has no array `{name}` (it has: {}); expected {what}",
+                names.join(", ")
+            ),
+        ));
     }
-    npz.by_name(name).map_err(|e| err(path, format!("array `{name}` is not {what}: {e}")))
+    npz.by_name(name)
+        .map_err(|e| err(path, format!("array `{name}` is not {what}: {e}")))
 }
 
 /// Reads `images` uint8 `[V, H, W, 3]` and `state` float32 `[state_dim]`.
@@ -42,14 +60,20 @@ pub fn read_observation(path: &Path) -> Result<Observation, NpzError> {
     let mut npz = open(path)?;
     let images = array::<u8>(&mut npz, path, "images", "uint8 [V, height, width, 3]")?;
     let shape = images.shape().to_vec();
-    let images = images
-        .into_dimensionality::<Ix4>()
-        .map_err(|_| err(path, format!("`images` has shape {shape:?}; expected uint8 [V, height, width, 3]")))?;
+    let images = images.into_dimensionality::<Ix4>().map_err(|_| {
+        err(
+            path,
+            format!("`images` has shape {shape:?}; expected uint8 [V, height, width, 3]"),
+        )
+    })?;
     let state = array::<f32>(&mut npz, path, "state", "float32 [state_dim]")?;
     let shape = state.shape().to_vec();
-    let state = state
-        .into_dimensionality::<Ix1>()
-        .map_err(|_| err(path, format!("`state` has shape {shape:?}; expected float32 [state_dim]")))?;
+    let state = state.into_dimensionality::<Ix1>().map_err(|_| {
+        err(
+            path,
+            format!("`state` has shape {shape:?}; expected float32 [state_dim]"),
+        )
+    })?;
     Ok(Observation { images, state })
 }
 
@@ -63,18 +87,28 @@ pub fn read_noise(path: &Path) -> Result<Noise, NpzError> {
     let mut npz = open(path)?;
     let action = array::<f32>(&mut npz, path, "action", "float32 [K, H, A]")?;
     let shape = action.shape().to_vec();
-    let action: Array3<f32> = action
-        .into_dimensionality::<Ix3>()
-        .map_err(|_| err(path, format!("`action` has shape {shape:?}; expected float32 [K, H, A]")))?;
+    let action: Array3<f32> = action.into_dimensionality::<Ix3>().map_err(|_| {
+        err(
+            path,
+            format!("`action` has shape {shape:?}; expected float32 [K, H, A]"),
+        )
+    })?;
     let motion = array::<f32>(&mut npz, path, "motion", "float32 [K, H, Vm, 10]")?;
     let shape = motion.shape().to_vec();
-    let motion: Array4<f32> = motion
-        .into_dimensionality::<Ix4>()
-        .map_err(|_| err(path, format!("`motion` has shape {shape:?}; expected float32 [K, H, Vm, 10]")))?;
+    let motion: Array4<f32> = motion.into_dimensionality::<Ix4>().map_err(|_| {
+        err(
+            path,
+            format!("`motion` has shape {shape:?}; expected float32 [K, H, Vm, 10]"),
+        )
+    })?;
     if action.shape()[0] != motion.shape()[0] {
         return Err(err(
             path,
-            format!("`action` has {} candidates but `motion` has {}", action.shape()[0], motion.shape()[0]),
+            format!(
+                "`action` has {} candidates but `motion` has {}",
+                action.shape()[0],
+                motion.shape()[0]
+            ),
         ));
     }
     Ok(Noise::Given { action, motion })
@@ -99,8 +133,10 @@ pub fn write_chunk(path: &Path, chunk: &Chunk) -> Result<(), NpzError> {
     if let Some(scores) = &chunk.scores {
         npz.add_array("scores", scores).map_err(|e| io(&e))?;
     }
-    npz.add_array("chosen", &arr0(chunk.chosen as i64)).map_err(|e| io(&e))?;
-    npz.add_array("candidates_action", &chunk.candidates_action).map_err(|e| io(&e))?;
+    npz.add_array("chosen", &arr0(chunk.chosen as i64))
+        .map_err(|e| io(&e))?;
+    npz.add_array("candidates_action", &chunk.candidates_action)
+        .map_err(|e| io(&e))?;
     npz.finish().map_err(|e| io(&e))?;
     Ok(())
 }

@@ -9,7 +9,10 @@ use std::path::Path;
 /// `inspect` must fail with exit 3 and print every `needle`.
 fn inspect_fails(bundle: &Path, needles: &[&str]) -> String {
     let (code, _out, err) = run(mowam_run().arg("inspect").arg("--model").arg(bundle));
-    assert_eq!(code, 3, "expected exit 3 (invalid bundle), got {code}:\n{err}");
+    assert_eq!(
+        code, 3,
+        "expected exit 3 (invalid bundle), got {code}:\n{err}"
+    );
     for n in needles {
         assert!(err.contains(n), "expected {n:?} in:\n{err}");
     }
@@ -21,13 +24,19 @@ fn the_committed_bundle_is_valid() {
     let (code, out, err) = run(mowam_run().arg("inspect").arg("--model").arg(tiny()));
     assert_eq!(code, 0, "{err}");
     assert!(out.contains("checksums: 6 files verified"), "{out}");
-    assert!(out.contains("obs_pooled") && out.contains("-> verifier"), "{out}");
+    assert!(
+        out.contains("obs_pooled") && out.contains("-> verifier"),
+        "{out}"
+    );
 }
 
 #[test]
 fn not_a_bundle() {
     let tmp = tempfile::tempdir().unwrap();
-    let (code, _, err) = run(mowam_run().arg("inspect").arg("--model").arg(tmp.path().join("nope")));
+    let (code, _, err) = run(mowam_run()
+        .arg("inspect")
+        .arg("--model")
+        .arg(tmp.path().join("nope")));
     assert_eq!(code, 3);
     assert!(err.contains("no such directory"), "{err}");
     let (code, _, err) = run(mowam_run().arg("inspect").arg("--model").arg(tmp.path()));
@@ -39,14 +48,20 @@ fn not_a_bundle() {
 fn missing_file() {
     let (_t, b) = copy_tiny();
     std::fs::remove_file(b.join("verifier.onnx")).unwrap();
-    inspect_fails(&b, &["graphs.verifier = \"verifier.onnx\": names a file that is not in the bundle"]);
+    inspect_fails(
+        &b,
+        &["graphs.verifier = \"verifier.onnx\": names a file that is not in the bundle"],
+    );
 }
 
 #[test]
 fn extra_file() {
     let (_t, b) = copy_tiny();
     std::fs::write(b.join("stray.bin"), b"x").unwrap();
-    inspect_fails(&b, &["stray.bin: is in the bundle but the manifest does not name it"]);
+    inspect_fails(
+        &b,
+        &["stray.bin: is in the bundle but the manifest does not name it"],
+    );
     // A model card at the top level is allowed.
     std::fs::remove_file(b.join("stray.bin")).unwrap();
     std::fs::write(b.join("README.md"), b"# card").unwrap();
@@ -59,11 +74,22 @@ fn checksum_mismatch_and_missing_checksum() {
     let (_t, b) = mutated("bad-checksum");
     inspect_fails(&b, &["checksums.\"denoiser.onnx\": does not match"]);
     let (_t, b) = copy_tiny();
-    edit_manifest(&b, |t| t.lines().filter(|l| !l.starts_with("\"encoder.onnx\"")).collect::<Vec<_>>().join("\n"));
-    inspect_fails(&b, &["checksums.\"encoder.onnx\": is missing; add the sha256"]);
+    edit_manifest(&b, |t| {
+        t.lines()
+            .filter(|l| !l.starts_with("\"encoder.onnx\""))
+            .collect::<Vec<_>>()
+            .join("\n")
+    });
+    inspect_fails(
+        &b,
+        &["checksums.\"encoder.onnx\": is missing; add the sha256"],
+    );
     let (_t, b) = copy_tiny();
     edit_manifest(&b, |t| format!("{t}\n\"ghost.onnx\" = \"00\"\n"));
-    inspect_fails(&b, &["checksums.\"ghost.onnx\": is a checksum for a file the manifest does not name"]);
+    inspect_fails(
+        &b,
+        &["checksums.\"ghost.onnx\": is a checksum for a file the manifest does not name"],
+    );
 }
 
 #[test]
@@ -74,7 +100,10 @@ fn corrupted_graph_bytes_fail_the_checksum() {
     let mid = bytes.len() / 2;
     bytes[mid] ^= 0x40;
     std::fs::write(&path, bytes).unwrap();
-    inspect_fails(&b, &["checksums.\"encoder.onnx\": does not match", "corrupt"]);
+    inspect_fails(
+        &b,
+        &["checksums.\"encoder.onnx\": does not match", "corrupt"],
+    );
 }
 
 #[test]
@@ -91,19 +120,28 @@ fn manifest_type_errors_and_unknown_keys() {
     edit_manifest(&b, |t| t.replacen("height = 64", "height = \"64\"", 1));
     inspect_fails(&b, &["mowam.toml", "height"]);
     let (_t, b) = copy_tiny();
-    edit_manifest(&b, |t| t.replacen("rate_hz = 20.0", "rate_hz = 20.0\nrate_Hz = 20.0", 1));
+    edit_manifest(&b, |t| {
+        t.replacen("rate_hz = 20.0", "rate_hz = 20.0\nrate_Hz = 20.0", 1)
+    });
     inspect_fails(&b, &["rate_Hz"]);
     let (_t, b) = copy_tiny();
     edit_manifest(&b, |t| t.replacen("format = 1", "format = 2", 1));
-    inspect_fails(&b, &["mowam.toml: format: is 2, but this runtime reads format 1 only"]);
+    inspect_fails(
+        &b,
+        &["mowam.toml: format: is 2, but this runtime reads format 1 only"],
+    );
 }
 
 #[test]
 fn manifest_fields_that_disagree() {
     let (_t, b) = copy_tiny();
     edit_manifest(&b, |t| {
-        t.replacen("scale = [0.05, 0.05, 0.05, 0.12, 0.12, 0.12, 1.0]", "scale = [0.05, 0.05, 0.0, 0.12, 0.12, 0.12]", 1)
-            .replacen("views = [\"agentview\"]", "views = [\"overhead\"]", 1)
+        t.replacen(
+            "scale = [0.05, 0.05, 0.05, 0.12, 0.12, 0.12, 1.0]",
+            "scale = [0.05, 0.05, 0.0, 0.12, 0.12, 0.12]",
+            1,
+        )
+        .replacen("views = [\"agentview\"]", "views = [\"overhead\"]", 1)
     });
     inspect_fails(
         &b,
@@ -118,25 +156,37 @@ fn manifest_fields_that_disagree() {
 #[test]
 fn graph_input_with_a_wrong_dim() {
     let (_t, b) = mutated("wrong-dim");
-    inspect_fails(&b, &["denoiser.onnx: input x_action: axis 2 is 8, but action.dim is 7"]);
+    inspect_fails(
+        &b,
+        &["denoiser.onnx: input x_action: axis 2 is 8, but action.dim is 7"],
+    );
 }
 
 #[test]
 fn graph_input_with_a_wrong_dtype() {
     let (_t, b) = mutated("wrong-dtype");
-    inspect_fails(&b, &["denoiser.onnx: input t: is float16 [K], the contract says float32"]);
+    inspect_fails(
+        &b,
+        &["denoiser.onnx: input t: is float16 [K], the contract says float32"],
+    );
 }
 
 #[test]
 fn graph_input_nothing_provides() {
     let (_t, b) = mutated("unknown-input");
-    inspect_fails(&b, &["denoiser.onnx: input mystery: is provided by nothing"]);
+    inspect_fails(
+        &b,
+        &["denoiser.onnx: input mystery: is provided by nothing"],
+    );
 }
 
 #[test]
 fn graph_output_missing() {
     let (_t, b) = mutated("missing-output");
-    inspect_fails(&b, &["denoiser.onnx: output v_motion: is missing", "v_motion2"]);
+    inspect_fails(
+        &b,
+        &["denoiser.onnx: output v_motion: is missing", "v_motion2"],
+    );
 }
 
 #[test]
@@ -148,7 +198,13 @@ fn encoder_output_with_batch_other_than_one() {
 #[test]
 fn unsupported_ir_version_and_opset() {
     let (_t, b) = mutated("ir-version");
-    inspect_fails(&b, &["encoder.onnx: has ONNX IR version 14", "reads IR versions 3 to 13"]);
+    inspect_fails(
+        &b,
+        &[
+            "encoder.onnx: has ONNX IR version 14",
+            "reads IR versions 3 to 13",
+        ],
+    );
     let (_t, b) = mutated("opset");
     inspect_fails(&b, &["denoiser.onnx: uses opset 27", "opsets up to 26"]);
 }
@@ -156,7 +212,10 @@ fn unsupported_ir_version_and_opset() {
 #[test]
 fn external_data_outside_the_bundle() {
     let (_t, b) = mutated("external-outside");
-    inspect_fails(&b, &["verifier.onnx: external data \"../outside.bin\": points outside the bundle"]);
+    inspect_fails(
+        &b,
+        &["verifier.onnx: external data \"../outside.bin\": points outside the bundle"],
+    );
 }
 
 #[test]

@@ -10,7 +10,13 @@ use std::{fs::File, path::Path, process::Command};
 
 fn infer(bundle: &Path, extra: &[&str], out: &Path) -> Command {
     let mut c = mowam_run();
-    c.args(["infer", "--model"]).arg(bundle).arg("--obs").arg(sample("mowam-tiny-obs.npz")).arg("--out").arg(out).args(extra);
+    c.args(["infer", "--model"])
+        .arg(bundle)
+        .arg("--obs")
+        .arg(sample("mowam-tiny-obs.npz"))
+        .arg("--out")
+        .arg(out)
+        .args(extra);
     c
 }
 
@@ -26,13 +32,27 @@ fn f32s(npz: &mut NpzReader<File>, name: &str) -> ArrayD<f32> {
 fn k4_output_follows_the_contract() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("out.npz");
-    let (code, stdout, err) = run(&mut infer(&tiny(), &["--instruction", "pick up the red cube", "--candidates", "4", "--seed", "3"], &out));
+    let (code, stdout, err) = run(&mut infer(
+        &tiny(),
+        &[
+            "--instruction",
+            "pick up the red cube",
+            "--candidates",
+            "4",
+            "--seed",
+            "3",
+        ],
+        &out,
+    ));
     assert_eq!(code, 0, "{err}");
     assert!(stdout.contains("candidates 4"), "{stdout}");
     let mut npz = load(&out);
     let mut names = npz.names().unwrap();
     names.sort();
-    assert_eq!(names, ["action", "candidates_action", "chosen", "motion", "scores"]);
+    assert_eq!(
+        names,
+        ["action", "candidates_action", "chosen", "motion", "scores"]
+    );
     let action = f32s(&mut npz, "action");
     let motion = f32s(&mut npz, "motion");
     let scores = f32s(&mut npz, "scores");
@@ -51,7 +71,10 @@ fn k4_output_follows_the_contract() {
     // Decoding is applied: the gripper column is raw = model * 1.0 + 0, positions are scaled by 0.05.
     assert!(action.iter().all(|v| v.is_finite()));
     // The candidates differ (different noise each).
-    assert_ne!(cands.index_axis(ndarray::Axis(0), 0), cands.index_axis(ndarray::Axis(0), 1));
+    assert_ne!(
+        cands.index_axis(ndarray::Axis(0), 0),
+        cands.index_axis(ndarray::Axis(0), 1)
+    );
 }
 
 #[test]
@@ -61,14 +84,22 @@ fn k1_has_no_scores_and_seed_controls_noise() {
     let b = tmp.path().join("b.npz");
     let c = tmp.path().join("c.npz");
     for (out, seed) in [(&a, "1"), (&b, "1"), (&c, "2")] {
-        let (code, stdout, err) = run(&mut infer(&tiny(), &["--instruction", "reach the green ball", "--seed", seed], out));
+        let (code, stdout, err) = run(&mut infer(
+            &tiny(),
+            &["--instruction", "reach the green ball", "--seed", seed],
+            out,
+        ));
         assert_eq!(code, 0, "{err}");
         assert!(stdout.contains("candidates 1, chosen 0"), "{stdout}");
         assert!(stdout.contains("verifier not run"), "{stdout}");
     }
     let mut na = load(&a);
     assert!(!na.names().unwrap().iter().any(|n| n.starts_with("scores")));
-    let (xa, xb, xc) = (f32s(&mut na, "action"), f32s(&mut load(&b), "action"), f32s(&mut load(&c), "action"));
+    let (xa, xb, xc) = (
+        f32s(&mut na, "action"),
+        f32s(&mut load(&b), "action"),
+        f32s(&mut load(&c), "action"),
+    );
     assert_eq!(xa, xb, "same seed, same chunk");
     assert_ne!(xa, xc, "different seed, different chunk");
 }
@@ -78,19 +109,38 @@ fn lang_file_gives_the_same_chunk_as_the_instruction() {
     let tmp = tempfile::tempdir().unwrap();
     let (x, y) = (tmp.path().join("x.npz"), tmp.path().join("y.npz"));
     let lang = tiny().join("instructions/pick_up_the_red_cube.npy");
-    let (code, _, err) = run(&mut infer(&tiny(), &["--instruction", "pick up the red cube", "-k", "2"], &x));
+    let (code, _, err) = run(&mut infer(
+        &tiny(),
+        &["--instruction", "pick up the red cube", "-k", "2"],
+        &x,
+    ));
     assert_eq!(code, 0, "{err}");
-    let (code, _, err) = run(&mut infer(&tiny(), &["--lang", lang.to_str().unwrap(), "-k", "2"], &y));
+    let (code, _, err) = run(&mut infer(
+        &tiny(),
+        &["--lang", lang.to_str().unwrap(), "-k", "2"],
+        &y,
+    ));
     assert_eq!(code, 0, "{err}");
-    assert_eq!(f32s(&mut load(&x), "candidates_action"), f32s(&mut load(&y), "candidates_action"));
+    assert_eq!(
+        f32s(&mut load(&x), "candidates_action"),
+        f32s(&mut load(&y), "candidates_action")
+    );
 }
 
 #[test]
 fn unknown_instruction_lists_the_known_ones() {
     let tmp = tempfile::tempdir().unwrap();
-    let (code, _, err) = run(&mut infer(&tiny(), &["--instruction", "dance"], &tmp.path().join("o.npz")));
+    let (code, _, err) = run(&mut infer(
+        &tiny(),
+        &["--instruction", "dance"],
+        &tmp.path().join("o.npz"),
+    ));
     assert_eq!(code, 2, "{err}");
-    assert!(err.contains("instruction \"dance\" is not in the bundle") && err.contains("\"pick up the red cube\""), "{err}");
+    assert!(
+        err.contains("instruction \"dance\" is not in the bundle")
+            && err.contains("\"pick up the red cube\""),
+        "{err}"
+    );
 }
 
 fn write_obs(path: &Path, images: ndarray::ArrayD<u8>, state: ndarray::ArrayD<f32>) {
@@ -107,10 +157,20 @@ fn bad_observations_are_refused_with_the_reason() {
     let obs = tmp.path().join("obs.npz");
     let run_obs = |obs: &Path| {
         let mut c = mowam_run();
-        c.args(["infer", "--model"]).arg(tiny()).arg("--obs").arg(obs).arg("--out").arg(&out).args(["--instruction", "pick up the red cube"]);
+        c.args(["infer", "--model"])
+            .arg(tiny())
+            .arg("--obs")
+            .arg(obs)
+            .arg("--out")
+            .arg(&out)
+            .args(["--instruction", "pick up the red cube"]);
         run(&mut c)
     };
-    write_obs(&obs, ArrayD::zeros(IxDyn(&[2, 32, 32, 3])), ArrayD::zeros(IxDyn(&[8])));
+    write_obs(
+        &obs,
+        ArrayD::zeros(IxDyn(&[2, 32, 32, 3])),
+        ArrayD::zeros(IxDyn(&[8])),
+    );
     let (code, _, err) = run_obs(&obs);
     assert_eq!(code, 2);
     assert!(err.contains("observation images: shape is [2, 32, 32, 3], the bundle needs [views=2, height=64, width=64, 3]"), "{err}");
@@ -120,18 +180,27 @@ fn bad_observations_are_refused_with_the_reason() {
     let (code, _, err) = run_obs(&obs);
     assert_eq!(code, 2);
     assert!(err.contains("observation state: entry 3 is NaN"), "{err}");
-    write_obs(&obs, ArrayD::zeros(IxDyn(&[2, 64, 64, 3])), ArrayD::zeros(IxDyn(&[7])));
+    write_obs(
+        &obs,
+        ArrayD::zeros(IxDyn(&[2, 64, 64, 3])),
+        ArrayD::zeros(IxDyn(&[7])),
+    );
     let (code, _, err) = run_obs(&obs);
     assert_eq!(code, 2);
-    assert!(err.contains("has 7 numbers, the bundle's state_dim is 8"), "{err}");
+    assert!(
+        err.contains("has 7 numbers, the bundle's state_dim is 8"),
+        "{err}"
+    );
     std::fs::write(&obs, b"not a zip").unwrap();
     let (code, _, err) = run_obs(&obs);
     assert_eq!(code, 2);
     assert!(err.contains("not a readable .npz"), "{err}");
     // float images instead of uint8.
     let mut w = ndarray_npy::NpzWriter::new(File::create(&obs).unwrap());
-    w.add_array("images", &ArrayD::<f32>::zeros(IxDyn(&[2, 64, 64, 3]))).unwrap();
-    w.add_array("state", &ArrayD::<f32>::zeros(IxDyn(&[8]))).unwrap();
+    w.add_array("images", &ArrayD::<f32>::zeros(IxDyn(&[2, 64, 64, 3])))
+        .unwrap();
+    w.add_array("state", &ArrayD::<f32>::zeros(IxDyn(&[8])))
+        .unwrap();
     w.finish().unwrap();
     let (code, _, err) = run_obs(&obs);
     assert_eq!(code, 2);
@@ -144,10 +213,28 @@ fn candidate_requests_that_cannot_be_served() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("o.npz");
     let noise = sample("mowam-tiny-noise-k4.npz");
-    let (code, _, err) = run(&mut infer(&tiny(), &["--instruction", "pick up the red cube", "-k", "2", "--noise", noise.to_str().unwrap()], &out));
+    let (code, _, err) = run(&mut infer(
+        &tiny(),
+        &[
+            "--instruction",
+            "pick up the red cube",
+            "-k",
+            "2",
+            "--noise",
+            noise.to_str().unwrap(),
+        ],
+        &out,
+    ));
     assert_eq!(code, 2);
-    assert!(err.contains("--candidates 2 disagrees with the noise file, which holds 4"), "{err}");
-    let (code, _, err) = run(&mut infer(&tiny(), &["--instruction", "pick up the red cube", "-k", "0"], &out));
+    assert!(
+        err.contains("--candidates 2 disagrees with the noise file, which holds 4"),
+        "{err}"
+    );
+    let (code, _, err) = run(&mut infer(
+        &tiny(),
+        &["--instruction", "pick up the red cube", "-k", "0"],
+        &out,
+    ));
     assert_eq!(code, 2);
     assert!(err.contains("candidates is 0"), "{err}");
 
@@ -155,12 +242,26 @@ fn candidate_requests_that_cannot_be_served() {
     let (_t, b) = copy_tiny();
     std::fs::remove_file(b.join("verifier.onnx")).unwrap();
     edit_manifest(&b, |t| {
-        t.lines().filter(|l| !l.starts_with("verifier =") && !l.starts_with("\"verifier.onnx\"")).collect::<Vec<_>>().join("\n")
+        t.lines()
+            .filter(|l| !l.starts_with("verifier =") && !l.starts_with("\"verifier.onnx\""))
+            .collect::<Vec<_>>()
+            .join("\n")
     });
-    let (code, _, err) = run(&mut infer(&b, &["--instruction", "pick up the red cube", "-k", "4"], &out));
+    let (code, _, err) = run(&mut infer(
+        &b,
+        &["--instruction", "pick up the red cube", "-k", "4"],
+        &out,
+    ));
     assert_eq!(code, 2, "{err}");
-    assert!(err.contains("4 candidates requested, but the bundle has no verifier graph"), "{err}");
-    let (code, _, err) = run(&mut infer(&b, &["--instruction", "pick up the red cube"], &out));
+    assert!(
+        err.contains("4 candidates requested, but the bundle has no verifier graph"),
+        "{err}"
+    );
+    let (code, _, err) = run(&mut infer(
+        &b,
+        &["--instruction", "pick up the red cube"],
+        &out,
+    ));
     assert_eq!(code, 0, "{err}");
 }
 
@@ -169,9 +270,16 @@ fn nan_from_a_graph_discards_the_chunk() {
     let (_t, b) = mutated("nan-denoiser");
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("o.npz");
-    let (code, _, err) = run(&mut infer(&b, &["--instruction", "pick up the red cube", "-k", "2"], &out));
+    let (code, _, err) = run(&mut infer(
+        &b,
+        &["--instruction", "pick up the red cube", "-k", "2"],
+        &out,
+    ));
     assert_eq!(code, 5, "{err}");
-    assert!(err.contains("denoiser.onnx produced a non-finite value in v_action at denoising step 0"), "{err}");
+    assert!(
+        err.contains("denoiser.onnx produced a non-finite value in v_action at denoising step 0"),
+        "{err}"
+    );
     assert!(!out.exists(), "no chunk may be written");
 }
 
@@ -189,7 +297,13 @@ fn config_file_supplies_model_and_runtime() {
     .unwrap();
     let out = tmp.path().join("o.npz");
     let mut c = mowam_run();
-    c.arg("--config").arg(&cfg).arg("infer").arg("--obs").arg(sample("mowam-tiny-obs.npz")).arg("--out").arg(&out);
+    c.arg("--config")
+        .arg(&cfg)
+        .arg("infer")
+        .arg("--obs")
+        .arg(sample("mowam-tiny-obs.npz"))
+        .arg("--out")
+        .arg(&out);
     let (code, stdout, err) = run(&mut c);
     assert_eq!(code, 0, "{err}");
     assert!(stdout.contains("candidates 2"), "{stdout}");

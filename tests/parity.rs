@@ -18,9 +18,13 @@ fn arrays(path: &Path) -> Vec<(String, ArrayD<f64>)> {
         .map(|n| {
             let key = n.trim_end_matches(".npy").to_string();
             let v: ArrayD<f64> = if key == "chosen" {
-                npz.by_name::<ndarray::OwnedRepr<i64>, _>(&n).unwrap().mapv(|x| x as f64)
+                npz.by_name::<ndarray::OwnedRepr<i64>, _>(&n)
+                    .unwrap()
+                    .mapv(|x| x as f64)
             } else {
-                npz.by_name::<ndarray::OwnedRepr<f32>, _>(&n).unwrap().mapv(|x| x as f64)
+                npz.by_name::<ndarray::OwnedRepr<f32>, _>(&n)
+                    .unwrap()
+                    .mapv(|x| x as f64)
             };
             (key, v)
         })
@@ -54,7 +58,11 @@ fn parity(k: usize, instruction: &str) {
         .arg(&theirs)
         .output()
         .unwrap();
-    assert!(status.status.success(), "reference sampler failed:\n{}", String::from_utf8_lossy(&status.stderr));
+    assert!(
+        status.status.success(),
+        "reference sampler failed:\n{}",
+        String::from_utf8_lossy(&status.stderr)
+    );
 
     let (a, b) = (arrays(&ours), arrays(&theirs));
     let names = |v: &[(String, ArrayD<f64>)]| v.iter().map(|(n, _)| n.clone()).collect::<Vec<_>>();
@@ -64,7 +72,11 @@ fn parity(k: usize, instruction: &str) {
     }
     for ((name, x), (_, y)) in a.iter().zip(&b) {
         assert_eq!(x.shape(), y.shape(), "{name}");
-        let diff = x.iter().zip(y.iter()).map(|(p, q)| (p - q).abs()).fold(0.0, f64::max);
+        let diff = x
+            .iter()
+            .zip(y.iter())
+            .map(|(p, q)| (p - q).abs())
+            .fold(0.0, f64::max);
         if name == "chosen" {
             assert_eq!(x, y, "chosen differs");
         } else {

@@ -11,11 +11,20 @@ fn doctor_reports_the_library_and_what_runs_here() {
     assert!(out.contains("version    1.31.1"), "{out}");
     assert!(out.contains("API level  31"), "{out}");
     assert!(out.contains("CPUExecutionProvider"), "{out}");
-    let cpu = out.lines().find(|l| l.starts_with("cpu ")).expect("cpu row");
+    let cpu = out
+        .lines()
+        .find(|l| l.starts_with("cpu "))
+        .expect("cpu row");
     assert!(cpu.ends_with("yes"), "{cpu}");
     // The CPU wheel has no CUDA: doctor must say so rather than claim it works.
-    let cuda = out.lines().find(|l| l.starts_with("cuda ")).expect("cuda row");
-    assert!(cuda.contains("no: ") && cuda.contains("built without CUDAExecutionProvider"), "{cuda}");
+    let cuda = out
+        .lines()
+        .find(|l| l.starts_with("cuda "))
+        .expect("cuda row");
+    assert!(
+        cuda.contains("no: ") && cuda.contains("built without CUDAExecutionProvider"),
+        "{cuda}"
+    );
 }
 
 fn infer_with(args: &[&str]) -> (i32, String, String) {
@@ -36,8 +45,14 @@ fn a_provider_that_cannot_run_is_an_error() {
     for p in ["cuda", "tensorrt"] {
         let (code, _, err) = infer_with(&["--provider", p]);
         assert_eq!(code, 4, "{err}");
-        assert!(err.contains(&format!("execution provider {p} is unavailable")), "{err}");
-        assert!(err.contains("--fallback cpu"), "the error says how to proceed: {err}");
+        assert!(
+            err.contains(&format!("execution provider {p} is unavailable")),
+            "{err}"
+        );
+        assert!(
+            err.contains("--fallback cpu"),
+            "the error says how to proceed: {err}"
+        );
     }
 }
 
@@ -45,22 +60,38 @@ fn a_provider_that_cannot_run_is_an_error() {
 fn fallback_cpu_runs_and_says_so_loudly() {
     let (code, out, err) = infer_with(&["--provider", "tensorrt", "--fallback", "cpu"]);
     assert_eq!(code, 0, "{err}");
-    assert!(err.contains("PROVIDER FALLBACK: tensorrt cannot run"), "a warning on stderr: {err}");
-    assert!(out.contains("on cpu  (FALLBACK from tensorrt"), "and in the report: {out}");
+    assert!(
+        err.contains("PROVIDER FALLBACK: tensorrt cannot run"),
+        "a warning on stderr: {err}"
+    );
+    assert!(
+        out.contains("on cpu  (FALLBACK from tensorrt"),
+        "and in the report: {out}"
+    );
 }
 
 #[test]
 fn library_search_errors_name_the_place() {
-    let (code, _, err) = run(mowam_run().args(["--ort-lib", "/nonexistent/libonnxruntime.so", "doctor"]));
+    let (code, _, err) =
+        run(mowam_run().args(["--ort-lib", "/nonexistent/libonnxruntime.so", "doctor"]));
     assert_eq!(code, 4);
-    assert!(err.contains("/nonexistent/libonnxruntime.so (--ort-lib): no such file"), "{err}");
-    let (code, _, err) = run(mowam_run().env("ORT_DYLIB_PATH", "/nonexistent/x.so").arg("doctor"));
+    assert!(
+        err.contains("/nonexistent/libonnxruntime.so (--ort-lib): no such file"),
+        "{err}"
+    );
+    let (code, _, err) = run(mowam_run()
+        .env("ORT_DYLIB_PATH", "/nonexistent/x.so")
+        .arg("doctor"));
     assert_eq!(code, 4);
     assert!(err.contains("(ORT_DYLIB_PATH): no such file"), "{err}");
     // A real shared library that is not ONNX Runtime.
-    let libm = ["/lib/x86_64-linux-gnu/libm.so.6", "/usr/lib/x86_64-linux-gnu/libm.so.6", "/lib/aarch64-linux-gnu/libm.so.6"]
-        .into_iter()
-        .find(|p| std::path::Path::new(p).exists());
+    let libm = [
+        "/lib/x86_64-linux-gnu/libm.so.6",
+        "/usr/lib/x86_64-linux-gnu/libm.so.6",
+        "/lib/aarch64-linux-gnu/libm.so.6",
+    ]
+    .into_iter()
+    .find(|p| std::path::Path::new(p).exists());
     if let Some(libm) = libm {
         let (code, _, err) = run(mowam_run().args(["--ort-lib", libm, "doctor"]));
         assert_eq!(code, 4);

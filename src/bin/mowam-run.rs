@@ -16,7 +16,11 @@ use mowam::{
 };
 
 #[derive(Parser)]
-#[command(name = "mowam-run", version, about = "On-robot runtime for MoWAM World Action Models")]
+#[command(
+    name = "mowam-run",
+    version,
+    about = "On-robot runtime for MoWAM World Action Models"
+)]
 struct Cli {
     #[command(flatten)]
     runtime: RuntimeArgs,
@@ -98,7 +102,9 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let filter = std::env::var("RUST_LOG").unwrap_or_else(|_| cli.log.clone());
     tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_new(&filter).unwrap_or_else(|_| "warn".into()))
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_new(&filter).unwrap_or_else(|_| "warn".into()),
+        )
         .with_writer(std::io::stderr)
         .init();
     match run(cli) {
@@ -108,7 +114,9 @@ fn main() -> ExitCode {
         }
         Err(err) => {
             eprintln!("error: {err:#}");
-            let code = err.downcast_ref::<mowam::Error>().map_or(1, mowam::Error::exit_code);
+            let code = err
+                .downcast_ref::<mowam::Error>()
+                .map_or(1, mowam::Error::exit_code);
             ExitCode::from(code as u8)
         }
     }
@@ -135,7 +143,9 @@ fn run(cli: Cli) -> anyhow::Result<String> {
                 (Some(text), _, _) => LanguageChoice::Instruction(text),
                 (None, Some(path), _) => LanguageChoice::File(path),
                 (None, None, Some(text)) => LanguageChoice::Instruction(text),
-                (None, None, None) => anyhow::bail!("no language given: pass --instruction TEXT or --lang LANG.npy"),
+                (None, None, None) => {
+                    anyhow::bail!("no language given: pass --instruction TEXT or --lang LANG.npy")
+                }
             };
             let req = InferRequest {
                 model: model(a.model)?,

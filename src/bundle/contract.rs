@@ -108,12 +108,37 @@ fn observation_inputs(d: &Dims, images_required: bool, lang_required: bool) -> V
         t(
             "images",
             ElemType::U8,
-            vec![One, Size(d.views, "views"), Size(d.height, "height"), Size(d.width, "width"), Size(3, "RGB")],
+            vec![
+                One,
+                Size(d.views, "views"),
+                Size(d.height, "height"),
+                Size(d.width, "width"),
+                Size(3, "RGB"),
+            ],
             images_required,
         ),
-        t("lang", ElemType::F32, vec![One, Size(d.tokens, "language.tokens"), Size(d.lang_dim, "language.dim")], lang_required),
-        t("lang_mask", ElemType::Bool, vec![One, Size(d.tokens, "language.tokens")], false),
-        t("state", ElemType::F32, vec![One, Size(d.state_dim, "observation.state_dim")], false),
+        t(
+            "lang",
+            ElemType::F32,
+            vec![
+                One,
+                Size(d.tokens, "language.tokens"),
+                Size(d.lang_dim, "language.dim"),
+            ],
+            lang_required,
+        ),
+        t(
+            "lang_mask",
+            ElemType::Bool,
+            vec![One, Size(d.tokens, "language.tokens")],
+            false,
+        ),
+        t(
+            "state",
+            ElemType::F32,
+            vec![One, Size(d.state_dim, "observation.state_dim")],
+            false,
+        ),
     ]
 }
 
@@ -133,7 +158,16 @@ fn role_inputs(role: Role, d: &Dims) -> Vec<RoleTensor> {
         Role::Encoder => observation_inputs(d, true, true),
         Role::Denoiser => {
             let mut v = vec![
-                t("x_action", ElemType::F32, vec![K, Size(d.horizon, "action.horizon"), Size(d.action_dim, "action.dim")], true),
+                t(
+                    "x_action",
+                    ElemType::F32,
+                    vec![
+                        K,
+                        Size(d.horizon, "action.horizon"),
+                        Size(d.action_dim, "action.dim"),
+                    ],
+                    true,
+                ),
                 t("x_motion", ElemType::F32, motion_dims(d), true),
                 t("t", ElemType::F32, vec![K], true),
             ];
@@ -157,7 +191,16 @@ fn role_outputs(role: Role, d: &Dims) -> Vec<RoleTensor> {
     match role {
         Role::Encoder => vec![],
         Role::Denoiser => vec![
-            t("v_action", ElemType::F32, vec![K, Size(d.horizon, "action.horizon"), Size(d.action_dim, "action.dim")], true),
+            t(
+                "v_action",
+                ElemType::F32,
+                vec![
+                    K,
+                    Size(d.horizon, "action.horizon"),
+                    Size(d.action_dim, "action.dim"),
+                ],
+                true,
+            ),
             t("v_motion", ElemType::F32, motion_dims(d), true),
         ],
         Role::Verifier => vec![t("score", ElemType::F32, vec![K], true)],
@@ -199,7 +242,10 @@ pub(crate) fn check(
         if runtime_names.contains(&out.name.as_str()) {
             problems.push(Problem::new(
                 &at,
-                format!("has the name of a runtime input ({}); rename the encoder output", out.name),
+                format!(
+                    "has the name of a runtime input ({}); rename the encoder output",
+                    out.name
+                ),
             ));
         }
         if let Some(Dim::Fixed(b)) = out.shape.as_ref().and_then(|s| s.first()) {
@@ -211,13 +257,31 @@ pub(crate) fn check(
             }
         }
     }
-    check_declared(Role::Encoder, enc_file, encoder, &role_inputs(Role::Encoder, dims), &[], &mut routing, &mut problems);
+    check_declared(
+        Role::Encoder,
+        enc_file,
+        encoder,
+        &role_inputs(Role::Encoder, dims),
+        &[],
+        &mut routing,
+        &mut problems,
+    );
 
     let mut consumed = Vec::new();
     for role in [Role::Denoiser, Role::Verifier] {
-        let Some((file, sig)) = graphs.get(&role) else { continue };
+        let Some((file, sig)) = graphs.get(&role) else {
+            continue;
+        };
         let expected = role_inputs(role, dims);
-        check_declared(role, file, sig, &expected, &encoder.outputs, &mut routing, &mut problems);
+        check_declared(
+            role,
+            file,
+            sig,
+            &expected,
+            &encoder.outputs,
+            &mut routing,
+            &mut problems,
+        );
         for want in role_outputs(role, dims) {
             let at = format!("{file}: output {}", want.name);
             match sig.output(want.name) {
@@ -257,7 +321,11 @@ fn check_declared(
         if sig.input(want.name).is_none() {
             problems.push(Problem::new(
                 format!("{file}: input {}", want.name),
-                format!("is missing; the {} graph must take `{}`", role.name(), want.name),
+                format!(
+                    "is missing; the {} graph must take `{}`",
+                    role.name(),
+                    want.name
+                ),
             ));
         }
     }
@@ -265,10 +333,18 @@ fn check_declared(
         let at = format!("{file}: input {}", input.name);
         if let Some(want) = expected.iter().find(|w| w.name == input.name) {
             check_tensor(role, &at, input, want, routing, problems);
-            routing.runtime_inputs.entry(role).or_default().push(input.name.clone());
+            routing
+                .runtime_inputs
+                .entry(role)
+                .or_default()
+                .push(input.name.clone());
         } else if let Some(src) = encoder_outputs.iter().find(|o| o.name == input.name) {
             check_pass_through(&at, input, src, problems);
-            routing.pass_through.entry(role).or_default().push(input.name.clone());
+            routing
+                .pass_through
+                .entry(role)
+                .or_default()
+                .push(input.name.clone());
         } else {
             let roles: Vec<&str> = expected.iter().map(|w| w.name).collect();
             problems.push(Problem::new(
@@ -303,7 +379,12 @@ fn check_tensor(
     if shape.len() != want.dims.len() {
         problems.push(Problem::new(
             at,
-            format!("has rank {} ({}), the contract says rank {}", shape.len(), got.describe(), want.dims.len()),
+            format!(
+                "has rank {} ({}), the contract says rank {}",
+                shape.len(),
+                got.describe(),
+                want.dims.len()
+            ),
         ));
         return;
     }
@@ -314,11 +395,17 @@ fn check_tensor(
                 at,
                 format!("axis {axis} is {n}; observation-level tensors have batch 1 (the graph broadcasts to K itself)"),
             )),
-            Want::K => {
-                if routing.fixed_candidates.is_none() {
-                    routing.fixed_candidates = Some((role, got.name.clone(), *n));
-                }
-            }
+            Want::K => match &routing.fixed_candidates {
+                None => routing.fixed_candidates = Some((role, got.name.clone(), *n)),
+                Some((other, tensor, m)) if m != n => problems.push(Problem::new(
+                    at,
+                    format!(
+                        "fixes the candidate axis to {n}, but {}:{tensor} fixes it to {m}; no K can run",
+                        other.name()
+                    ),
+                )),
+                Some(_) => {}
+            },
             Want::Size(size, from) if *n != *size as i64 => problems.push(Problem::new(
                 at,
                 format!("axis {axis} is {n}, but {from} is {size} ({})", got.describe()),
@@ -332,24 +419,37 @@ fn check_pass_through(at: &str, input: &TensorSig, src: &TensorSig, problems: &m
     if input.dtype != src.dtype {
         problems.push(Problem::new(
             at,
-            format!("is {}, but the encoder output of that name is {}", input.describe(), src.describe()),
+            format!(
+                "is {}, but the encoder output of that name is {}",
+                input.describe(),
+                src.describe()
+            ),
         ));
         return;
     }
     if let (Some(a), Some(b)) = (&input.shape, &src.shape) {
         let clash = a.len() != b.len()
-            || a.iter().zip(b).any(|(x, y)| matches!((x, y), (Dim::Fixed(p), Dim::Fixed(q)) if p != q));
+            || a.iter()
+                .zip(b)
+                .any(|(x, y)| matches!((x, y), (Dim::Fixed(p), Dim::Fixed(q)) if p != q));
         if clash {
             problems.push(Problem::new(
                 at,
-                format!("is {}, but the encoder output of that name is {}", input.describe(), src.describe()),
+                format!(
+                    "is {}, but the encoder output of that name is {}",
+                    input.describe(),
+                    src.describe()
+                ),
             ));
         }
     }
 }
 
 fn names(sigs: &[TensorSig]) -> String {
-    sigs.iter().map(|s| s.name.as_str()).collect::<Vec<_>>().join(", ")
+    sigs.iter()
+        .map(|s| s.name.as_str())
+        .collect::<Vec<_>>()
+        .join(", ")
 }
 
 #[cfg(test)]
@@ -357,7 +457,11 @@ mod tests {
     use super::*;
 
     fn sig(name: &str, dtype: ElemType, dims: &[Dim]) -> TensorSig {
-        TensorSig { name: name.into(), dtype: Some(dtype), shape: Some(dims.to_vec()) }
+        TensorSig {
+            name: name.into(),
+            dtype: Some(dtype),
+            shape: Some(dims.to_vec()),
+        }
     }
     fn k() -> Dim {
         Dim::Symbolic("K".into())
@@ -377,7 +481,14 @@ mod tests {
     };
 
     fn graph(inputs: Vec<TensorSig>, outputs: Vec<TensorSig>) -> GraphSignature {
-        GraphSignature { ir_version: 10, default_opset: Some(18), producer: String::new(), inputs, outputs, external_locations: vec![] }
+        GraphSignature {
+            ir_version: 10,
+            default_opset: Some(18),
+            producer: String::new(),
+            inputs,
+            outputs,
+            external_locations: vec![],
+        }
     }
 
     fn valid() -> BTreeMap<Role, (String, GraphSignature)> {
@@ -387,7 +498,11 @@ mod tests {
                 sig("lang", ElemType::F32, &[F(1), F(4), F(3)]),
                 sig("lang_mask", ElemType::Bool, &[F(1), F(4)]),
             ],
-            vec![sig("kv", ElemType::F32, &[F(1), F(16), F(32)]), sig("pooled", ElemType::F32, &[F(1), F(32)]), sig("spare", ElemType::F32, &[F(1)])],
+            vec![
+                sig("kv", ElemType::F32, &[F(1), F(16), F(32)]),
+                sig("pooled", ElemType::F32, &[F(1), F(32)]),
+                sig("spare", ElemType::F32, &[F(1)]),
+            ],
         );
         let den = graph(
             vec![
@@ -397,10 +512,16 @@ mod tests {
                 sig("state", ElemType::F32, &[F(1), F(2)]),
                 sig("kv", ElemType::F32, &[F(1), F(16), F(32)]),
             ],
-            vec![sig("v_action", ElemType::F32, &[k(), F(4), F(2)]), sig("v_motion", ElemType::F32, &[k(), F(4), F(1), F(10)])],
+            vec![
+                sig("v_action", ElemType::F32, &[k(), F(4), F(2)]),
+                sig("v_motion", ElemType::F32, &[k(), F(4), F(1), F(10)]),
+            ],
         );
         let ver = graph(
-            vec![sig("motion", ElemType::F32, &[k(), F(4), F(1), F(10)]), sig("pooled", ElemType::F32, &[F(1), F(32)])],
+            vec![
+                sig("motion", ElemType::F32, &[k(), F(4), F(1), F(10)]),
+                sig("pooled", ElemType::F32, &[F(1), F(32)]),
+            ],
             vec![sig("score", ElemType::F32, &[k()])],
         );
         BTreeMap::from([
@@ -410,7 +531,9 @@ mod tests {
         ])
     }
 
-    fn problems_after(edit: impl FnOnce(&mut BTreeMap<Role, (String, GraphSignature)>)) -> Vec<String> {
+    fn problems_after(
+        edit: impl FnOnce(&mut BTreeMap<Role, (String, GraphSignature)>),
+    ) -> Vec<String> {
         let mut g = valid();
         edit(&mut g);
         check(&D, &g).1.iter().map(|p| p.to_string()).collect()
@@ -428,25 +551,66 @@ mod tests {
 
     #[test]
     fn an_input_nothing_provides_is_named() {
-        let p = problems_after(|g| g.get_mut(&Role::Denoiser).unwrap().1.inputs.push(sig("mystery", ElemType::F32, &[F(1)])));
+        let p = problems_after(|g| {
+            g.get_mut(&Role::Denoiser).unwrap().1.inputs.push(sig(
+                "mystery",
+                ElemType::F32,
+                &[F(1)],
+            ))
+        });
         assert_eq!(p.len(), 1, "{p:?}");
-        assert!(p[0].starts_with("denoiser.onnx: input mystery: is provided by nothing"), "{p:?}");
+        assert!(
+            p[0].starts_with("denoiser.onnx: input mystery: is provided by nothing"),
+            "{p:?}"
+        );
     }
 
     #[test]
     fn wrong_sizes_dtypes_and_ranks_are_named() {
-        let p = problems_after(|g| g.get_mut(&Role::Denoiser).unwrap().1.inputs[0] = sig("x_action", ElemType::F32, &[k(), F(4), F(3)]));
-        assert!(p.iter().any(|m| m.contains("input x_action") && m.contains("axis 2 is 3, but action.dim is 2")), "{p:?}");
-        let p = problems_after(|g| g.get_mut(&Role::Denoiser).unwrap().1.inputs[2] = sig("t", ElemType::F16, &[k()]));
-        assert!(p.iter().any(|m| m.contains("input t") && m.contains("float16") && m.contains("float32")), "{p:?}");
-        let p = problems_after(|g| g.get_mut(&Role::Verifier).unwrap().1.outputs[0] = sig("score", ElemType::F32, &[k(), F(1)]));
-        assert!(p.iter().any(|m| m.contains("output score") && m.contains("rank 2")), "{p:?}");
+        let p = problems_after(|g| {
+            g.get_mut(&Role::Denoiser).unwrap().1.inputs[0] =
+                sig("x_action", ElemType::F32, &[k(), F(4), F(3)])
+        });
+        assert!(
+            p.iter()
+                .any(|m| m.contains("input x_action")
+                    && m.contains("axis 2 is 3, but action.dim is 2")),
+            "{p:?}"
+        );
+        let p = problems_after(|g| {
+            g.get_mut(&Role::Denoiser).unwrap().1.inputs[2] = sig("t", ElemType::F16, &[k()])
+        });
+        assert!(
+            p.iter()
+                .any(|m| m.contains("input t") && m.contains("float16") && m.contains("float32")),
+            "{p:?}"
+        );
+        let p = problems_after(|g| {
+            g.get_mut(&Role::Verifier).unwrap().1.outputs[0] =
+                sig("score", ElemType::F32, &[k(), F(1)])
+        });
+        assert!(
+            p.iter()
+                .any(|m| m.contains("output score") && m.contains("rank 2")),
+            "{p:?}"
+        );
     }
 
     #[test]
     fn missing_role_outputs_and_inputs_are_named() {
-        let p = problems_after(|g| g.get_mut(&Role::Denoiser).unwrap().1.outputs.pop().map(|_| ()).unwrap());
-        assert!(p.iter().any(|m| m.contains("output v_motion: is missing")), "{p:?}");
+        let p = problems_after(|g| {
+            g.get_mut(&Role::Denoiser)
+                .unwrap()
+                .1
+                .outputs
+                .pop()
+                .map(|_| ())
+                .unwrap()
+        });
+        assert!(
+            p.iter().any(|m| m.contains("output v_motion: is missing")),
+            "{p:?}"
+        );
         let p = problems_after(|g| {
             g.get_mut(&Role::Denoiser).unwrap().1.inputs.remove(2);
         });
@@ -455,12 +619,33 @@ mod tests {
 
     #[test]
     fn observation_batch_must_be_one_and_pass_through_must_match() {
-        let p = problems_after(|g| g.get_mut(&Role::Encoder).unwrap().1.outputs[1] = sig("pooled", ElemType::F32, &[F(2), F(32)]));
-        assert!(p.iter().any(|m| m.contains("encoder.onnx: output pooled") && m.contains("batch 2")), "{p:?}");
-        let p = problems_after(|g| g.get_mut(&Role::Denoiser).unwrap().1.inputs[4] = sig("kv", ElemType::F32, &[F(1), F(16), F(64)]));
-        assert!(p.iter().any(|m| m.contains("denoiser.onnx: input kv") && m.contains("encoder output")), "{p:?}");
-        let p = problems_after(|g| g.get_mut(&Role::Denoiser).unwrap().1.inputs[3] = sig("state", ElemType::F32, &[F(4), F(2)]));
-        assert!(p.iter().any(|m| m.contains("input state") && m.contains("batch 1")), "{p:?}");
+        let p = problems_after(|g| {
+            g.get_mut(&Role::Encoder).unwrap().1.outputs[1] =
+                sig("pooled", ElemType::F32, &[F(2), F(32)])
+        });
+        assert!(
+            p.iter()
+                .any(|m| m.contains("encoder.onnx: output pooled") && m.contains("batch 2")),
+            "{p:?}"
+        );
+        let p = problems_after(|g| {
+            g.get_mut(&Role::Denoiser).unwrap().1.inputs[4] =
+                sig("kv", ElemType::F32, &[F(1), F(16), F(64)])
+        });
+        assert!(
+            p.iter()
+                .any(|m| m.contains("denoiser.onnx: input kv") && m.contains("encoder output")),
+            "{p:?}"
+        );
+        let p = problems_after(|g| {
+            g.get_mut(&Role::Denoiser).unwrap().1.inputs[3] =
+                sig("state", ElemType::F32, &[F(4), F(2)])
+        });
+        assert!(
+            p.iter()
+                .any(|m| m.contains("input state") && m.contains("batch 1")),
+            "{p:?}"
+        );
     }
 
     #[test]
@@ -469,6 +654,9 @@ mod tests {
         g.get_mut(&Role::Denoiser).unwrap().1.inputs[2] = sig("t", ElemType::F32, &[F(4)]);
         let (routing, problems) = check(&D, &g);
         assert!(problems.is_empty());
-        assert_eq!(routing.fixed_candidates, Some((Role::Denoiser, "t".into(), 4)));
+        assert_eq!(
+            routing.fixed_candidates,
+            Some((Role::Denoiser, "t".into(), 4))
+        );
     }
 }

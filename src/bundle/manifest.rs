@@ -170,12 +170,18 @@ impl Manifest {
         }
         let obs = &self.observation;
         if obs.views.is_empty() {
-            bad("observation.views", "is empty; list at least one camera".into());
+            bad(
+                "observation.views",
+                "is empty; list at least one camera".into(),
+            );
         }
         if let Some(dup) = first_duplicate(&obs.views) {
             bad("observation.views", format!("names view {dup:?} twice"));
         }
-        for (key, v) in [("observation.height", obs.height), ("observation.width", obs.width)] {
+        for (key, v) in [
+            ("observation.height", obs.height),
+            ("observation.width", obs.width),
+        ] {
             if v == 0 {
                 bad(key, "must be at least 1".into());
             }
@@ -195,7 +201,10 @@ impl Manifest {
         }
         let texts: Vec<String> = lang.instructions.iter().map(|i| i.text.clone()).collect();
         if let Some(dup) = first_duplicate(&texts) {
-            bad("language.instructions", format!("lists the text {dup:?} twice"));
+            bad(
+                "language.instructions",
+                format!("lists the text {dup:?} twice"),
+            );
         }
         let act = &self.action;
         if act.dim == 0 || act.horizon == 0 {
@@ -212,13 +221,19 @@ impl Manifest {
         );
         let mot = &self.motion;
         if mot.views.is_empty() {
-            bad("motion.views", "is empty; list at least one view with predicted motion".into());
+            bad(
+                "motion.views",
+                "is empty; list at least one view with predicted motion".into(),
+            );
         }
         for v in &mot.views {
             if !obs.views.contains(v) {
                 bad(
                     "motion.views",
-                    format!("names {v:?}, which is not in observation.views {:?}", obs.views),
+                    format!(
+                        "names {v:?}, which is not in observation.views {:?}",
+                        obs.views
+                    ),
                 );
             }
         }
@@ -239,7 +254,10 @@ impl Manifest {
             bad("sampler.steps", "must be at least 1".into());
         }
         if !(s.shift.is_finite() && s.shift > 0.0) {
-            bad("sampler.shift", format!("is {}, must be a positive number", s.shift));
+            bad(
+                "sampler.shift",
+                format!("is {}, must be a positive number", s.shift),
+            );
         }
         if !(s.time_scale.is_finite() && s.time_scale > 0.0) {
             bad(
@@ -249,7 +267,10 @@ impl Manifest {
         }
         let c = &self.control;
         if !(c.rate_hz.is_finite() && c.rate_hz > 0.0) {
-            bad("control.rate_hz", format!("is {}, must be a positive number", c.rate_hz));
+            bad(
+                "control.rate_hz",
+                format!("is {}, must be a positive number", c.rate_hz),
+            );
         }
         if c.execute == 0 || c.execute > act.horizon {
             bad(
@@ -299,11 +320,17 @@ fn check_affine(
             );
         }
         if let Some(i) = values.iter().position(|v| !v.is_finite()) {
-            bad(key, format!("entry {i} is {}, not a finite number", values[i]));
+            bad(
+                key,
+                format!("entry {i} is {}, not a finite number", values[i]),
+            );
         }
     }
     if let Some(i) = scale.iter().position(|v| *v == 0.0) {
-        bad(scale_key, format!("entry {i} is 0; a scale must be non-zero"));
+        bad(
+            scale_key,
+            format!("entry {i} is 0; a scale must be non-zero"),
+        );
     }
 }
 
@@ -372,19 +399,38 @@ denoiser = "denoiser.onnx"
     fn each_field_problem_names_its_key() {
         let cases: &[(&str, &str, &str)] = &[
             ("format = 1", "format = 2", "format"),
-            ("state_scale = [1.0, 2.0]", "state_scale = [1.0]", "observation.state_scale"),
+            (
+                "state_scale = [1.0, 2.0]",
+                "state_scale = [1.0]",
+                "observation.state_scale",
+            ),
             ("scale = [1.0, 1.0]", "scale = [1.0, 0.0]", "action.scale"),
-            ("views = [\"agentview\"]", "views = [\"top\"]", "motion.views"),
-            ("offset = [0, 0, 0, 0, 0, 0, 0, 0, 0, 0]", "offset = [0, 0]", "motion.offset"),
+            (
+                "views = [\"agentview\"]",
+                "views = [\"top\"]",
+                "motion.views",
+            ),
+            (
+                "offset = [0, 0, 0, 0, 0, 0, 0, 0, 0, 0]",
+                "offset = [0, 0]",
+                "motion.offset",
+            ),
             ("steps = 10", "steps = 0", "sampler.steps"),
             ("shift = 5.0", "shift = -1.0", "sampler.shift"),
             ("rate_hz = 20.0", "rate_hz = 0.0", "control.rate_hz"),
             ("execute = 2", "execute = 5", "control.execute"),
-            ("views = [\"agentview\", \"wrist\"]", "views = [\"wrist\", \"wrist\"]", "observation.views"),
+            (
+                "views = [\"agentview\", \"wrist\"]",
+                "views = [\"wrist\", \"wrist\"]",
+                "observation.views",
+            ),
         ];
         for (from, to, key) in cases {
             let p = problems(|s| s.replacen(from, to, 1));
-            assert!(p.iter().any(|p| p.key == *key), "{from} -> {to}: expected a problem at {key}, got {p:?}");
+            assert!(
+                p.iter().any(|p| p.key == *key),
+                "{from} -> {to}: expected a problem at {key}, got {p:?}"
+            );
         }
     }
 

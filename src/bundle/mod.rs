@@ -88,16 +88,28 @@ impl Bundle {
         if !dir.is_dir() {
             return Err(BundleError::NotFound {
                 path: dir.to_path_buf(),
-                why: if dir.exists() { "not a directory".into() } else { "no such directory".into() },
+                why: if dir.exists() {
+                    "not a directory".into()
+                } else {
+                    "no such directory".into()
+                },
             });
         }
-        let dir = dir.canonicalize().map_err(|source| BundleError::Io { path: dir.to_path_buf(), source })?;
+        let dir = dir.canonicalize().map_err(|source| BundleError::Io {
+            path: dir.to_path_buf(),
+            source,
+        })?;
         let manifest_path = dir.join(MANIFEST_FILE);
         if !manifest_path.is_file() {
-            return Err(BundleError::NotFound { path: dir, why: format!("{MANIFEST_FILE} is missing") });
+            return Err(BundleError::NotFound {
+                path: dir,
+                why: format!("{MANIFEST_FILE} is missing"),
+            });
         }
-        let text = fs::read_to_string(&manifest_path)
-            .map_err(|source| BundleError::Io { path: manifest_path.clone(), source })?;
+        let text = fs::read_to_string(&manifest_path).map_err(|source| BundleError::Io {
+            path: manifest_path.clone(),
+            source,
+        })?;
         let manifest: Manifest = toml::from_str(&text).map_err(|e| BundleError::Manifest {
             path: manifest_path.clone(),
             message: e.to_string().trim_end().to_string(),
@@ -116,7 +128,10 @@ impl Bundle {
         for (key, file) in manifest.named_files() {
             let at = format!("{MANIFEST_FILE}: {key} = {file:?}");
             let Some(path) = inside(&dir, file.as_str()) else {
-                problems.push(Problem::new(at, "must be a relative path inside the bundle"));
+                problems.push(Problem::new(
+                    at,
+                    "must be a relative path inside the bundle",
+                ));
                 continue;
             };
             if !path.is_file() {
@@ -141,11 +156,17 @@ impl Bundle {
                 continue;
             }
             let path = dir.join(file);
-            let bytes = fs::read(&path).map_err(|source| BundleError::Io { path: path.clone(), source })?;
+            let bytes = fs::read(&path).map_err(|source| BundleError::Io {
+                path: path.clone(),
+                source,
+            })?;
             let signature = match GraphSignature::from_bytes(&bytes) {
                 Ok(s) => s,
                 Err(e) => {
-                    problems.push(Problem::new(file.as_str(), format!("{e}; re-export the {} graph", role.name())));
+                    problems.push(Problem::new(
+                        file.as_str(),
+                        format!("{e}; re-export the {} graph", role.name()),
+                    ));
                     continue;
                 }
             };
@@ -169,11 +190,21 @@ impl Bundle {
                     }
                 }
             }
-            graphs.insert(role, Graph { role, file: file.clone(), path, signature });
+            graphs.insert(
+                role,
+                Graph {
+                    role,
+                    file: file.clone(),
+                    path,
+                    signature,
+                },
+            );
         }
 
-        let sigs: BTreeMap<Role, (String, GraphSignature)> =
-            graphs.iter().map(|(r, g)| (*r, (g.file.clone(), g.signature.clone()))).collect();
+        let sigs: BTreeMap<Role, (String, GraphSignature)> = graphs
+            .iter()
+            .map(|(r, g)| (*r, (g.file.clone(), g.signature.clone())))
+            .collect();
         let (routing, contract_problems) = contract::check(&dims, &sigs);
         problems.extend(contract_problems);
 
@@ -191,7 +222,10 @@ impl Bundle {
         let mut known: Vec<String> = present.clone();
         known.extend(external.iter().cloned());
         known.push(MANIFEST_FILE.into());
-        for file in walk(&dir).map_err(|source| BundleError::Io { path: dir.clone(), source })? {
+        for file in walk(&dir).map_err(|source| BundleError::Io {
+            path: dir.clone(),
+            source,
+        })? {
             let is_doc = file.ends_with(".md") && !file.contains('/');
             if !known.contains(&file) && !is_doc {
                 problems.push(Problem::new(
@@ -219,7 +253,15 @@ impl Bundle {
         if !problems.is_empty() {
             return Err(BundleError::Invalid { dir, problems });
         }
-        Ok(Self { dir, manifest, dims, graphs, routing, instructions, verified })
+        Ok(Self {
+            dir,
+            manifest,
+            dims,
+            graphs,
+            routing,
+            instructions,
+            verified,
+        })
     }
 
     /// The graph with `role`, if the bundle has one.
@@ -266,7 +308,10 @@ fn check_digest(
     let at = format!("{MANIFEST_FILE}: checksums.{file:?}");
     let Some(expected) = manifest.checksums.get(file) else {
         if required {
-            problems.push(Problem::new(at, "is missing; add the sha256 of the file (sha256sum prints it)"));
+            problems.push(Problem::new(
+                at,
+                "is missing; add the sha256 of the file (sha256sum prints it)",
+            ));
         }
         return;
     };
@@ -292,7 +337,11 @@ pub fn sha256_file(path: &Path) -> std::io::Result<String> {
         }
         hasher.update(&buf[..n]);
     }
-    Ok(hasher.finalize().iter().map(|b| format!("{b:02x}")).collect())
+    Ok(hasher
+        .finalize()
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect())
 }
 
 /// Resolves a bundle-relative path, refusing anything that could leave the bundle.

@@ -239,7 +239,9 @@ pub struct TensorSig {
 impl TensorSig {
     /// `float32 [K, 32, 7]`-style rendering for messages and `inspect`.
     pub fn describe(&self) -> String {
-        let dtype = self.dtype.map_or("non-tensor".to_string(), |d| d.to_string());
+        let dtype = self
+            .dtype
+            .map_or("non-tensor".to_string(), |d| d.to_string());
         match &self.shape {
             Some(dims) => {
                 let dims: Vec<String> = dims.iter().map(Dim::to_string).collect();

@@ -13,9 +13,18 @@ pub fn run(config: EngineConfig) -> Result<String, EngineError> {
     }
     let engine = Engine::load(config)?;
     let lib = engine.library();
-    let _ = writeln!(s, "\nlibrary    {} (found via {})", lib.path.display(), lib.source);
+    let _ = writeln!(
+        s,
+        "\nlibrary    {} (found via {})",
+        lib.path.display(),
+        lib.source
+    );
     let _ = writeln!(s, "version    {}", lib.version);
-    let _ = writeln!(s, "API level  {} (this build needs ONNX Runtime >= 1.{})", lib.api_level, lib.api_level);
+    let _ = writeln!(
+        s,
+        "API level  {} (this build needs ONNX Runtime >= 1.{})",
+        lib.api_level, lib.api_level
+    );
     let _ = writeln!(s, "build      {}", lib.build_info);
     let _ = writeln!(s, "compiled-in providers: {}", lib.providers.join(", "));
     let _ = writeln!(s, "\nprovider   compiled in   runs here");
@@ -24,7 +33,12 @@ pub fn run(config: EngineConfig) -> Result<String, EngineError> {
             Ok(()) => "yes".to_string(),
             Err(e) => format!("no: {}", e.lines().next().unwrap_or_default()),
         };
-        let _ = writeln!(s, "{:<10} {:<13} {works}", probe.provider.to_string(), if probe.compiled_in { "yes" } else { "no" });
+        let _ = writeln!(
+            s,
+            "{:<10} {:<13} {works}",
+            probe.provider.to_string(),
+            if probe.compiled_in { "yes" } else { "no" }
+        );
     }
     Ok(s)
 }

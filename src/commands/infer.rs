@@ -80,7 +80,9 @@ pub fn run(req: &InferRequest, engine_config: EngineConfig) -> Result<String, cr
     let mut s = String::new();
     let _ = writeln!(s, "bundle     {}", policy.bundle().manifest.name);
     for (graph, provider, fallback) in policy.providers() {
-        let note = fallback.map(|r| format!("  (FALLBACK from {}: {r})", engine.config().provider)).unwrap_or_default();
+        let note = fallback
+            .map(|r| format!("  (FALLBACK from {}: {r})", engine.config().provider))
+            .unwrap_or_default();
         let _ = writeln!(s, "graph      {graph:<14} on {provider}{note}");
     }
     let _ = writeln!(s, "candidates {k}, chosen {}", chunk.chosen);
@@ -89,7 +91,11 @@ pub fn run(req: &InferRequest, engine_config: EngineConfig) -> Result<String, cr
         let _ = writeln!(s, "scores     [{}]", list.join(", "));
     }
     let (h, a) = chunk.action.dim();
-    let _ = writeln!(s, "action     [{h}, {a}] raw units; first step: {}", fmt_row(chunk.action.row(0).iter()));
+    let _ = writeln!(
+        s,
+        "action     [{h}, {a}] raw units; first step: {}",
+        fmt_row(chunk.action.row(0).iter())
+    );
     let _ = writeln!(
         s,
         "motion     [{}, {}, 10] pixels; first step, first view: {}",

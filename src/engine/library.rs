@@ -68,7 +68,9 @@ pub struct LoadedLibrary {
 
 /// The project-local install directory baked in at build time.
 pub fn project_local_dir() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join(".ort").join("lib")
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join(".ort")
+        .join("lib")
 }
 
 /// Lists the candidates in search order; `explicit` is `--ort-lib`.
@@ -80,7 +82,10 @@ pub fn candidates(explicit: Option<&Path>) -> Vec<(LibrarySource, PathBuf)> {
     if let Some(p) = std::env::var_os("ORT_DYLIB_PATH").filter(|p| !p.is_empty()) {
         out.push((LibrarySource::Environment, PathBuf::from(p)));
     }
-    if let Some(dir) = std::env::current_exe().ok().and_then(|e| e.parent().map(Path::to_path_buf)) {
+    if let Some(dir) = std::env::current_exe()
+        .ok()
+        .and_then(|e| e.parent().map(Path::to_path_buf))
+    {
         out.push((LibrarySource::BesideExecutable, dir.join("lib")));
     }
     out.push((LibrarySource::ProjectLocal, project_local_dir()));
@@ -187,12 +192,16 @@ fn load_from(source: LibrarySource, path: &Path) -> Result<Loaded, EngineError> 
             "Use ONNX Runtime 1.31 (scripts/setup.sh installs it), or build mowam for the older library with its API-level feature (e.g. --no-default-features --features api-24)",
         ));
     }
-    let builder = ort::init_from(path).map_err(|e| fail(e.to_string(), "The library could not be initialised"))?;
-    let env = builder
-        .with_name("mowam")
-        .build()
-        .map_err(|e| fail(e.to_string(), "ONNX Runtime loaded but could not create its environment"))?;
-    let providers = available_providers().map_err(|e| fail(e, "ONNX Runtime loaded but does not answer queries"))?;
+    let builder = ort::init_from(path)
+        .map_err(|e| fail(e.to_string(), "The library could not be initialised"))?;
+    let env = builder.with_name("mowam").build().map_err(|e| {
+        fail(
+            e.to_string(),
+            "ONNX Runtime loaded but could not create its environment",
+        )
+    })?;
+    let providers = available_providers()
+        .map_err(|e| fail(e, "ONNX Runtime loaded but does not answer queries"))?;
     let info = LoadedLibrary {
         path: path.to_path_buf(),
         source,
@@ -231,8 +240,9 @@ fn probe_version(path: &Path) -> Result<String, String> {
     })?;
     // SAFETY: `OrtGetApiBase` has this signature in every ONNX Runtime release.
     let get_base: libloading::Symbol<unsafe extern "C" fn() -> *const ort::sys::OrtApiBase> =
-        unsafe { lib.get(b"OrtGetApiBase") }
-            .map_err(|_| "it does not export OrtGetApiBase, so it is not ONNX Runtime".to_string())?;
+        unsafe { lib.get(b"OrtGetApiBase") }.map_err(|_| {
+            "it does not export OrtGetApiBase, so it is not ONNX Runtime".to_string()
+        })?;
     // SAFETY: the base is a static table inside the library; `GetVersionString` returns a
     // static NUL-terminated string. Both stay valid while `lib` is loaded, and we copy it out.
     let version = unsafe {
@@ -261,7 +271,9 @@ fn available_providers() -> Result<Vec<String>, String> {
     if !status.0.is_null() {
         // SAFETY: a non-null status is an owned OrtStatus; we read its message, then free it.
         let msg = unsafe {
-            let m = std::ffi::CStr::from_ptr((api.GetErrorMessage)(status.0)).to_string_lossy().into_owned();
+            let m = std::ffi::CStr::from_ptr((api.GetErrorMessage)(status.0))
+                .to_string_lossy()
+                .into_owned();
             (api.ReleaseStatus)(status.0);
             m
         };
@@ -298,7 +310,12 @@ mod tests {
 
     #[test]
     fn explicit_paths_that_do_not_exist_are_errors_not_skipped() {
-        let e = locate(Some(Path::new("/definitely/not/here.so"))).unwrap_err().to_string();
-        assert!(e.contains("/definitely/not/here.so (--ort-lib): no such file"), "{e}");
+        let e = locate(Some(Path::new("/definitely/not/here.so")))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("/definitely/not/here.so (--ort-lib): no such file"),
+            "{e}"
+        );
     }
 }

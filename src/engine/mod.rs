@@ -14,7 +14,9 @@ use ort::session::{builder::GraphOptimizationLevel, Session};
 use serde::Deserialize;
 
 pub use error::EngineError;
-pub use library::{candidates, locate, project_local_dir, LibrarySource, LoadedLibrary, LIB_NAME, MIN_ORT_MINOR};
+pub use library::{
+    candidates, locate, project_local_dir, LibrarySource, LoadedLibrary, LIB_NAME, MIN_ORT_MINOR,
+};
 pub use provider::{Fallback, Provider};
 
 /// How sessions are built. Also the `[runtime]` table of the config file.
@@ -68,14 +70,20 @@ pub struct Engine {
 
 impl std::fmt::Debug for Engine {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Engine").field("library", &self.library).field("config", &self.config).finish()
+        f.debug_struct("Engine")
+            .field("library", &self.library)
+            .field("config", &self.config)
+            .finish()
     }
 }
 
 impl Engine {
     /// Loads ONNX Runtime (once per process) for `config`.
     pub fn load(config: EngineConfig) -> Result<Self, EngineError> {
-        for (name, v) in [("intra_threads", config.intra_threads), ("inter_threads", config.inter_threads)] {
+        for (name, v) in [
+            ("intra_threads", config.intra_threads),
+            ("inter_threads", config.inter_threads),
+        ] {
             if v == Some(0) {
                 return Err(EngineError::Config(format!(
                     "{name} = 0; leave it unset for ONNX Runtime's default or give at least 1"
@@ -83,7 +91,11 @@ impl Engine {
             }
         }
         let (env, library) = library::load(config.ort_lib.as_deref())?;
-        Ok(Self { env, library, config })
+        Ok(Self {
+            env,
+            library,
+            config,
+        })
     }
 
     /// The library in use.
@@ -98,8 +110,13 @@ impl Engine {
 
     /// Builds a session for the graph at `path` on the configured provider.
     pub fn session_from_file(&self, path: &Path) -> Result<GraphSession, EngineError> {
-        let label = path.file_name().map_or_else(|| path.display().to_string(), |n| n.to_string_lossy().into_owned());
-        self.session_with(&label, self.config.provider, self.config.fallback, |b| b.commit_from_file(path))
+        let label = path.file_name().map_or_else(
+            || path.display().to_string(),
+            |n| n.to_string_lossy().into_owned(),
+        );
+        self.session_with(&label, self.config.provider, self.config.fallback, |b| {
+            b.commit_from_file(path)
+        })
     }
 
     /// Builds a session for an in-memory graph on `provider`, never falling back.
@@ -120,15 +137,25 @@ impl Engine {
         commit: impl Fn(&mut ort::session::builder::SessionBuilder) -> ort::Result<Session>,
     ) -> Result<GraphSession, EngineError> {
         match self.try_session(label, provider, &commit) {
-            Ok(session) => Ok(GraphSession { session, provider, fallback_reason: None }),
+            Ok(session) => Ok(GraphSession {
+                session,
+                provider,
+                fallback_reason: None,
+            }),
             Err(Failure::Provider(reason)) => match fallback {
                 Some(Fallback::Cpu) if provider != Provider::Cpu => {
                     tracing::warn!(
                         graph = label,
                         "PROVIDER FALLBACK: {provider} cannot run ({reason}); running {label} on the CPU because --fallback cpu was given"
                     );
-                    let session = self.try_session(label, Provider::Cpu, &commit).map_err(|f| f.into_error(label, Provider::Cpu))?;
-                    Ok(GraphSession { session, provider: Provider::Cpu, fallback_reason: Some(reason) })
+                    let session = self
+                        .try_session(label, Provider::Cpu, &commit)
+                        .map_err(|f| f.into_error(label, Provider::Cpu))?;
+                    Ok(GraphSession {
+                        session,
+                        provider: Provider::Cpu,
+                        fallback_reason: Some(reason),
+                    })
                 }
                 _ => Err(Failure::Provider(reason).into_error(label, provider)),
             },
@@ -159,12 +186,17 @@ impl Engine {
             .with_optimization_level(GraphOptimizationLevel::Level3)
             .map_err(|e| Failure::Other(e.to_string()))?;
         if let Some(n) = self.config.intra_threads {
-            builder = builder.with_intra_threads(n).map_err(|e| Failure::Other(e.to_string()))?;
+            builder = builder
+                .with_intra_threads(n)
+                .map_err(|e| Failure::Other(e.to_string()))?;
         }
         if let Some(n) = self.config.inter_threads {
-            builder = builder.with_inter_threads(n).map_err(|e| Failure::Other(e.to_string()))?;
+            builder = builder
+                .with_inter_threads(n)
+                .map_err(|e| Failure::Other(e.to_string()))?;
         }
-        let mut builder = provider::register(builder, provider, self.config.device_id).map_err(Failure::Provider)?;
+        let mut builder = provider::register(builder, provider, self.config.device_id)
+            .map_err(Failure::Provider)?;
         commit(&mut builder).map_err(|e| {
             let msg = e.to_string();
             // With CPU fallback disabled, ONNX Runtime reports a provider that cannot take the
@@ -191,7 +223,10 @@ impl Failure {
                 reason,
                 can_fall_back: provider != Provider::Cpu,
             },
-            Failure::Other(message) => EngineError::Session { graph: label.to_string(), message },
+            Failure::Other(message) => EngineError::Session {
+                graph: label.to_string(),
+                message,
+            },
         }
     }
 }
@@ -227,15 +262,24 @@ impl Engine {
                     .and_then(|mut s| {
                         let x = ort::value::Tensor::from_array(([3usize], vec![1.0f32, 2.0, 3.0]))
                             .map_err(|e| e.to_string())?;
-                        let out = s.session.run(ort::inputs!["x" => x]).map_err(|e| e.to_string())?;
-                        let (_, y) = out["y"].try_extract_tensor::<f32>().map_err(|e| e.to_string())?;
+                        let out = s
+                            .session
+                            .run(ort::inputs!["x" => x])
+                            .map_err(|e| e.to_string())?;
+                        let (_, y) = out["y"]
+                            .try_extract_tensor::<f32>()
+                            .map_err(|e| e.to_string())?;
                         if y == [1.0, 2.0, 3.0] {
                             Ok(())
                         } else {
                             Err(format!("ran but returned {y:?} for an identity graph"))
                         }
                     });
-                ProviderProbe { provider, compiled_in, works }
+                ProviderProbe {
+                    provider,
+                    compiled_in,
+                    works,
+                }
             })
             .collect()
     }

@@ -67,12 +67,25 @@ pub(crate) fn register(
 ) -> Result<SessionBuilder, String> {
     let eps = match provider {
         Provider::Cpu => return Ok(builder),
-        Provider::Cuda => vec![ep::CUDA::default().with_device_id(device_id).build().error_on_failure()],
+        Provider::Cuda => vec![ep::CUDA::default()
+            .with_device_id(device_id)
+            .build()
+            .error_on_failure()],
         Provider::Tensorrt => vec![
-            ep::TensorRT::default().with_device_id(device_id).build().error_on_failure(),
-            ep::CUDA::default().with_device_id(device_id).build().error_on_failure(),
+            ep::TensorRT::default()
+                .with_device_id(device_id)
+                .build()
+                .error_on_failure(),
+            ep::CUDA::default()
+                .with_device_id(device_id)
+                .build()
+                .error_on_failure(),
         ],
     };
-    let builder = builder.with_execution_providers(eps).map_err(|e| e.to_string())?;
-    builder.with_disable_cpu_fallback().map_err(|e| e.to_string())
+    let builder = builder
+        .with_execution_providers(eps)
+        .map_err(|e| e.to_string())?;
+    builder
+        .with_disable_cpu_fallback()
+        .map_err(|e| e.to_string())
 }

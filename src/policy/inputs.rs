@@ -36,7 +36,11 @@ impl Observation {
         if self.state.len() != dims.state_dim {
             return Err(PolicyError::Input {
                 what: "observation state".into(),
-                problem: format!("has {} numbers, the bundle's state_dim is {}", self.state.len(), dims.state_dim),
+                problem: format!(
+                    "has {} numbers, the bundle's state_dim is {}",
+                    self.state.len(),
+                    dims.state_dim
+                ),
             });
         }
         if let Some(i) = self.state.iter().position(|v| !v.is_finite()) {
@@ -74,7 +78,11 @@ impl Noise {
     }
 
     /// Produces the starting point `(x_action, x_motion)` for `k` candidates.
-    pub(crate) fn draw(&self, k: usize, dims: &Dims) -> Result<(Array3<f32>, Array4<f32>), PolicyError> {
+    pub(crate) fn draw(
+        &self,
+        k: usize,
+        dims: &Dims,
+    ) -> Result<(Array3<f32>, Array4<f32>), PolicyError> {
         let a_shape = (k, dims.horizon, dims.action_dim);
         let m_shape = (k, dims.horizon, dims.motion_views, MOTION_COMPONENTS);
         match self {
@@ -91,16 +99,26 @@ impl Noise {
                     problem: format!("shape is {got:?}, expected {want}"),
                 };
                 if action.dim() != a_shape {
-                    return Err(bad("action", action.shape(), format!("[{}, {}, {}] (K, H, A)", k, dims.horizon, dims.action_dim)));
+                    return Err(bad(
+                        "action",
+                        action.shape(),
+                        format!("[{}, {}, {}] (K, H, A)", k, dims.horizon, dims.action_dim),
+                    ));
                 }
                 if motion.dim() != m_shape {
                     return Err(bad(
                         "motion",
                         motion.shape(),
-                        format!("[{}, {}, {}, {MOTION_COMPONENTS}] (K, H, Vm, 10)", k, dims.horizon, dims.motion_views),
+                        format!(
+                            "[{}, {}, {}, {MOTION_COMPONENTS}] (K, H, Vm, 10)",
+                            k, dims.horizon, dims.motion_views
+                        ),
                     ));
                 }
-                for (what, slice) in [("action", action.as_slice_memory_order()), ("motion", motion.as_slice_memory_order())] {
+                for (what, slice) in [
+                    ("action", action.as_slice_memory_order()),
+                    ("motion", motion.as_slice_memory_order()),
+                ] {
                     if let Some(i) = slice.and_then(|s| s.iter().position(|v| !v.is_finite())) {
                         return Err(PolicyError::Input {
                             what: format!("noise {what}"),
@@ -108,7 +126,10 @@ impl Noise {
                         });
                     }
                 }
-                Ok((action.as_standard_layout().into_owned(), motion.as_standard_layout().into_owned()))
+                Ok((
+                    action.as_standard_layout().into_owned(),
+                    motion.as_standard_layout().into_owned(),
+                ))
             }
         }
     }

@@ -125,7 +125,9 @@ pub struct Policy {
 
 impl std::fmt::Debug for Policy {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Policy").field("bundle", &self.bundle.dir).finish_non_exhaustive()
+        f.debug_struct("Policy")
+            .field("bundle", &self.bundle.dir)
+            .finish_non_exhaustive()
     }
 }
 
@@ -133,7 +135,9 @@ impl Policy {
     /// Builds sessions for every graph of `bundle` on `engine`'s provider.
     pub fn load(bundle: Bundle, engine: &Engine) -> Result<Self, PolicyError> {
         let stage = |role: Role| -> Result<Option<Stage>, PolicyError> {
-            let Some(graph) = bundle.graph(role) else { return Ok(None) };
+            let Some(graph) = bundle.graph(role) else {
+                return Ok(None);
+            };
             let session = engine.session_from_file(&graph.path)?;
             let inputs = graph
                 .signature
@@ -141,12 +145,24 @@ impl Policy {
                 .iter()
                 .map(|i| (i.name.clone(), Source::of(&i.name)))
                 .collect();
-            Ok(Some(Stage { label: graph.file.clone(), session, inputs }))
+            Ok(Some(Stage {
+                label: graph.file.clone(),
+                session,
+                inputs,
+            }))
         };
-        let encoder = stage(Role::Encoder)?.ok_or_else(|| PolicyError::Request("bundle has no encoder".into()))?;
-        let denoiser = stage(Role::Denoiser)?.ok_or_else(|| PolicyError::Request("bundle has no denoiser".into()))?;
+        let encoder = stage(Role::Encoder)?
+            .ok_or_else(|| PolicyError::Request("bundle has no encoder".into()))?;
+        let denoiser = stage(Role::Denoiser)?
+            .ok_or_else(|| PolicyError::Request("bundle has no denoiser".into()))?;
         let verifier = stage(Role::Verifier)?;
-        let mut kept_outputs: Vec<String> = bundle.routing.pass_through.values().flatten().cloned().collect();
+        let mut kept_outputs: Vec<String> = bundle
+            .routing
+            .pass_through
+            .values()
+            .flatten()
+            .cloned()
+            .collect();
         kept_outputs.sort();
         kept_outputs.dedup();
         let s = &bundle.manifest.sampler;
@@ -168,17 +184,29 @@ impl Policy {
 
     /// The provider each graph runs on, with the fallback reason if one happened.
     pub fn providers(&self) -> Vec<(String, Provider, Option<String>)> {
-        [Some(&self.encoder), Some(&self.denoiser), self.verifier.as_ref()]
-            .into_iter()
-            .flatten()
-            .map(|s| (s.label.clone(), s.session.provider, s.session.fallback_reason.clone()))
-            .collect()
+        [
+            Some(&self.encoder),
+            Some(&self.denoiser),
+            self.verifier.as_ref(),
+        ]
+        .into_iter()
+        .flatten()
+        .map(|s| {
+            (
+                s.label.clone(),
+                s.session.provider,
+                s.session.fallback_reason.clone(),
+            )
+        })
+        .collect()
     }
 
     /// Checks that `k` candidates can be served, before any work is done.
     pub fn check_candidates(&self, k: usize) -> Result<(), PolicyError> {
         if k == 0 || k > MAX_CANDIDATES {
-            return Err(PolicyError::Request(format!("candidates is {k}; it must be between 1 and {MAX_CANDIDATES}")));
+            return Err(PolicyError::Request(format!(
+                "candidates is {k}; it must be between 1 and {MAX_CANDIDATES}"
+            )));
         }
         if k > 1 && self.verifier.is_none() {
             return Err(PolicyError::Request(format!(
@@ -197,7 +225,13 @@ impl Policy {
     }
 
     /// Produces one chunk for `obs` and `lang` with `k` candidates.
-    pub fn infer(&mut self, obs: &Observation, lang: &Language, k: usize, noise: &Noise) -> Result<Chunk, PolicyError> {
+    pub fn infer(
+        &mut self,
+        obs: &Observation,
+        lang: &Language,
+        k: usize,
+        noise: &Noise,
+    ) -> Result<Chunk, PolicyError> {
         let started = Instant::now();
         let k = noise.candidates().unwrap_or(k);
         self.check_candidates(k)?;
@@ -232,12 +266,14 @@ impl Policy {
             self.kept_outputs
                 .iter()
                 .map(|name| {
-                    out.remove(name.as_str()).map(|v| (name.clone(), v)).ok_or_else(|| PolicyError::Output {
-                        graph: encoder_label.clone(),
-                        output: name.clone(),
-                        got: "nothing".into(),
-                        expected: "the output its signature declares".into(),
-                    })
+                    out.remove(name.as_str())
+                        .map(|v| (name.clone(), v))
+                        .ok_or_else(|| PolicyError::Output {
+                            graph: encoder_label.clone(),
+                            output: name.clone(),
+                            got: "nothing".into(),
+                            expected: "the output its signature declares".into(),
+                        })
                 })
                 .collect::<Result<_, _>>()?
         };
@@ -251,8 +287,10 @@ impl Policy {
             let label = self.denoiser.label.clone();
             {
                 let dynamic = Dynamic {
-                    x_action: TensorRef::from_array_view(x_action.view()).map_err(|e| run_err(&label, e))?,
-                    x_motion: TensorRef::from_array_view(x_motion.view()).map_err(|e| run_err(&label, e))?,
+                    x_action: TensorRef::from_array_view(x_action.view())
+                        .map_err(|e| run_err(&label, e))?,
+                    x_motion: TensorRef::from_array_view(x_motion.view())
+                        .map_err(|e| run_err(&label, e))?,
                     t: TensorRef::from_array_view(t_buf.view()).map_err(|e| run_err(&label, e))?,
                 };
                 let inputs = feed(&self.denoiser, &obs_values, &cache, Some(&dynamic))?;
@@ -262,8 +300,18 @@ impl Policy {
                 finite(&label, "v_action", Some(i), v_action.iter())?;
                 finite(&label, "v_motion", Some(i), v_motion.iter())?;
                 drop(dynamic);
-                x_action.scaled_add(step.dt, &v_action.into_dimensionality::<ndarray::Ix3>().map_err(|e| run_err(&label, e))?);
-                x_motion.scaled_add(step.dt, &v_motion.into_dimensionality::<ndarray::Ix4>().map_err(|e| run_err(&label, e))?);
+                x_action.scaled_add(
+                    step.dt,
+                    &v_action
+                        .into_dimensionality::<ndarray::Ix3>()
+                        .map_err(|e| run_err(&label, e))?,
+                );
+                x_motion.scaled_add(
+                    step.dt,
+                    &v_motion
+                        .into_dimensionality::<ndarray::Ix4>()
+                        .map_err(|e| run_err(&label, e))?,
+                );
             }
             timing.steps.push(t0.elapsed());
         }
@@ -274,8 +322,10 @@ impl Policy {
                 let t0 = Instant::now();
                 let label = verifier.label.clone();
                 let dynamic = Dynamic {
-                    x_action: TensorRef::from_array_view(x_action.view()).map_err(|e| run_err(&label, e))?,
-                    x_motion: TensorRef::from_array_view(x_motion.view()).map_err(|e| run_err(&label, e))?,
+                    x_action: TensorRef::from_array_view(x_action.view())
+                        .map_err(|e| run_err(&label, e))?,
+                    x_motion: TensorRef::from_array_view(x_motion.view())
+                        .map_err(|e| run_err(&label, e))?,
                     t: TensorRef::from_array_view(t_buf.view()).map_err(|e| run_err(&label, e))?,
                 };
                 let inputs = feed(verifier, &obs_values, &cache, Some(&dynamic))?;
@@ -306,7 +356,14 @@ impl Policy {
         }
         let action = candidates_action.index_axis(Axis(0), chosen).to_owned();
         timing.total = started.elapsed();
-        Ok(Chunk { action, motion, scores, chosen, candidates_action, timing })
+        Ok(Chunk {
+            action,
+            motion,
+            scores,
+            chosen,
+            candidates_action,
+            timing,
+        })
     }
 }
 
@@ -323,7 +380,10 @@ struct Dynamic<'a> {
     t: TensorRef<'a, f32>,
 }
 
-type Inputs<'v> = Vec<(std::borrow::Cow<'static, str>, ort::session::SessionInputValue<'v>)>;
+type Inputs<'v> = Vec<(
+    std::borrow::Cow<'static, str>,
+    ort::session::SessionInputValue<'v>,
+)>;
 
 fn feed<'v>(
     stage: &Stage,
@@ -331,7 +391,12 @@ fn feed<'v>(
     cache: &'v HashMap<String, DynValue>,
     dynamic: Option<&'v Dynamic<'_>>,
 ) -> Result<Inputs<'v>, PolicyError> {
-    let missing = |name: &str| PolicyError::Request(format!("{}: input {name} has no value at this stage", stage.label));
+    let missing = |name: &str| {
+        PolicyError::Request(format!(
+            "{}: input {name} has no value at this stage",
+            stage.label
+        ))
+    };
     stage
         .inputs
         .iter()
@@ -342,7 +407,9 @@ fn feed<'v>(
                 Source::LangMask => (&obs.lang_mask).into(),
                 Source::State => (&obs.state).into(),
                 Source::XAction => dynamic.ok_or_else(|| missing(name))?.x_action.view().into(),
-                Source::XMotion | Source::Motion => dynamic.ok_or_else(|| missing(name))?.x_motion.view().into(),
+                Source::XMotion | Source::Motion => {
+                    dynamic.ok_or_else(|| missing(name))?.x_motion.view().into()
+                }
                 Source::T => dynamic.ok_or_else(|| missing(name))?.t.view().into(),
                 Source::Encoder(n) => cache.get(n).ok_or_else(|| missing(name))?.into(),
             };
@@ -351,13 +418,23 @@ fn feed<'v>(
         .collect()
 }
 
-fn run<'s>(stage: &'s mut Stage, inputs: Inputs<'_>) -> Result<ort::session::SessionOutputs<'s>, PolicyError> {
+fn run<'s>(
+    stage: &'s mut Stage,
+    inputs: Inputs<'_>,
+) -> Result<ort::session::SessionOutputs<'s>, PolicyError> {
     let label = stage.label.clone();
-    stage.session.session.run(inputs).map_err(|e| run_err(&label, e))
+    stage
+        .session
+        .session
+        .run(inputs)
+        .map_err(|e| run_err(&label, e))
 }
 
 fn run_err(graph: &str, e: impl std::fmt::Display) -> PolicyError {
-    PolicyError::Run { graph: graph.to_string(), message: e.to_string() }
+    PolicyError::Run {
+        graph: graph.to_string(),
+        message: e.to_string(),
+    }
 }
 
 fn extract<'o>(
@@ -372,12 +449,14 @@ fn extract<'o>(
         got: "nothing".into(),
         expected: format!("float32 {shape:?}"),
     })?;
-    let view = value.try_extract_array::<f32>().map_err(|e| PolicyError::Output {
-        graph: graph.into(),
-        output: name.into(),
-        got: e.to_string(),
-        expected: format!("float32 {shape:?}"),
-    })?;
+    let view = value
+        .try_extract_array::<f32>()
+        .map_err(|e| PolicyError::Output {
+            graph: graph.into(),
+            output: name.into(),
+            got: e.to_string(),
+            expected: format!("float32 {shape:?}"),
+        })?;
     if view.shape() != shape {
         return Err(PolicyError::Output {
             graph: graph.into(),
@@ -389,10 +468,20 @@ fn extract<'o>(
     Ok(view)
 }
 
-fn finite<'a>(graph: &str, output: &str, step: Option<usize>, mut values: impl Iterator<Item = &'a f32>) -> Result<(), PolicyError> {
+fn finite<'a>(
+    graph: &str,
+    output: &str,
+    step: Option<usize>,
+    mut values: impl Iterator<Item = &'a f32>,
+) -> Result<(), PolicyError> {
     match values.position(|v| !v.is_finite()) {
         None => Ok(()),
-        Some(index) => Err(PolicyError::NonFinite { graph: graph.into(), output: output.into(), step, index }),
+        Some(index) => Err(PolicyError::NonFinite {
+            graph: graph.into(),
+            output: output.into(),
+            step,
+            index,
+        }),
     }
 }
 
@@ -401,9 +490,11 @@ where
     T: ort::value::PrimitiveTensorElementType + Clone + std::fmt::Debug + 'static,
     D: Dimension,
 {
-    Tensor::from_array(view.as_standard_layout().into_owned().into_dyn()).map_err(|e| PolicyError::Input {
-        what: "observation tensor".into(),
-        problem: e.to_string(),
+    Tensor::from_array(view.as_standard_layout().into_owned().into_dyn()).map_err(|e| {
+        PolicyError::Input {
+            what: "observation tensor".into(),
+            problem: e.to_string(),
+        }
     })
 }
 
@@ -435,7 +526,6 @@ pub fn first_argmax(scores: &Array1<f32>) -> usize {
     best
 }
 
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -450,7 +540,17 @@ mod tests {
 
     #[test]
     fn seeded_noise_is_reproducible_and_action_comes_first() {
-        let dims = Dims { views: 1, height: 1, width: 1, state_dim: 1, tokens: 1, lang_dim: 1, action_dim: 2, horizon: 3, motion_views: 1 };
+        let dims = Dims {
+            views: 1,
+            height: 1,
+            width: 1,
+            state_dim: 1,
+            tokens: 1,
+            lang_dim: 1,
+            action_dim: 2,
+            horizon: 3,
+            motion_views: 1,
+        };
         let (a1, m1) = Noise::Seeded(5).draw(2, &dims).unwrap();
         let (a2, m2) = Noise::Seeded(5).draw(2, &dims).unwrap();
         assert_eq!((a1.clone(), m1.clone()), (a2, m2));
@@ -466,13 +566,33 @@ mod tests {
 
     #[test]
     fn given_noise_of_the_wrong_shape_is_refused() {
-        let dims = Dims { views: 1, height: 1, width: 1, state_dim: 1, tokens: 1, lang_dim: 1, action_dim: 2, horizon: 3, motion_views: 1 };
-        let noise = Noise::Given { action: Array3::zeros((2, 3, 5)), motion: Array4::zeros((2, 3, 1, 10)) };
+        let dims = Dims {
+            views: 1,
+            height: 1,
+            width: 1,
+            state_dim: 1,
+            tokens: 1,
+            lang_dim: 1,
+            action_dim: 2,
+            horizon: 3,
+            motion_views: 1,
+        };
+        let noise = Noise::Given {
+            action: Array3::zeros((2, 3, 5)),
+            motion: Array4::zeros((2, 3, 1, 10)),
+        };
         let e = noise.draw(2, &dims).unwrap_err().to_string();
         assert!(e.contains("noise action") && e.contains("[2, 3, 5]"), "{e}");
         let mut bad = Array4::zeros((2, 3, 1, 10));
         bad[[1, 2, 0, 9]] = f32::NAN;
-        let noise = Noise::Given { action: Array3::zeros((2, 3, 2)), motion: bad };
-        assert!(noise.draw(2, &dims).unwrap_err().to_string().contains("non-finite"));
+        let noise = Noise::Given {
+            action: Array3::zeros((2, 3, 2)),
+            motion: bad,
+        };
+        assert!(noise
+            .draw(2, &dims)
+            .unwrap_err()
+            .to_string()
+            .contains("non-finite"));
     }
 }

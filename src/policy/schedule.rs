@@ -43,7 +43,10 @@ mod tests {
         assert_eq!(s.len(), 11);
         assert_eq!(s[0], 1.0);
         assert_eq!(s[10], 0.0);
-        assert!(s.windows(2).all(|w| w[1] < w[0]), "strictly decreasing: {s:?}");
+        assert!(
+            s.windows(2).all(|w| w[1] < w[0]),
+            "strictly decreasing: {s:?}"
+        );
     }
 
     #[test]

@@ -21,7 +21,11 @@ pub fn sample(name: &str) -> PathBuf {
 
 pub fn python() -> PathBuf {
     let p = repo().join(".venv/bin/python");
-    assert!(p.exists(), "{} is missing: run scripts/setup.sh (the README's test command does)", p.display());
+    assert!(
+        p.exists(),
+        "{} is missing: run scripts/setup.sh (the README's test command does)",
+        p.display()
+    );
     p
 }
 
@@ -80,7 +84,11 @@ pub fn mutated(case: &str) -> (tempfile::TempDir, PathBuf) {
         .args(["--case", case])
         .output()
         .unwrap();
-    assert!(out.status.success(), "mutate_bundle {case} failed:\n{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "mutate_bundle {case} failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     (tmp, dst)
 }
 
@@ -96,7 +104,13 @@ pub fn refresh_checksum(bundle: &Path, file: &str) {
     let digest = mowam::bundle::sha256_file(&bundle.join(file)).unwrap();
     edit_manifest(bundle, |text| {
         text.lines()
-            .map(|l| if l.starts_with(&format!("\"{file}\"")) { format!("\"{file}\" = \"{digest}\"") } else { l.to_string() })
+            .map(|l| {
+                if l.starts_with(&format!("\"{file}\"")) {
+                    format!("\"{file}\" = \"{digest}\"")
+                } else {
+                    l.to_string()
+                }
+            })
             .collect::<Vec<_>>()
             .join("\n")
     });

@@ -1,0 +1,370 @@
+"""Export the reference MoWAM to a format-1 bundle (see models/README.md).
+
+    python -m mowam_ref.export --preset tiny|medium --out DIR [--seed N] [--name NAME]
+
+Writes encoder.onnx, denoiser.onnx, verifier.onnx (dynamo exporter, opset 18, IR <= 10,
+batch dim of the candidate tensors symbolic `K`), the stand-in instruction embeddings, and
+mowam.toml with checksums; then checks every graph against torch with onnxruntime.
+"""
+
+from __future__ import annotations
+
+import argparse
+import inspect
+import logging
+import re
+import shutil
+import sys
+import time
+import tomllib
+import warnings
+from pathlib import Path
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import torch
+from torch import nn
+
+from . import config as C
+from .config import PRESETS, ModelConfig
+from .language import HashingEmbedder, slug
+from .manifest import MANIFEST, checksums_table, named_files, toml_value
+from .model import MoWAM, param_count
+from .npz import write_npz
+
+OPSET = 18
+MAX_IR_VERSION = 10
+TOLERANCE = 1e-4
+TWO_GB = 2**31
+
+
+class EncoderGraph(nn.Module):
+    """Observation pass: per-layer video K/V and pooled features."""
+
+    def __init__(self, model: MoWAM):
+        super().__init__()
+        self.model = model
+
+    def forward(self, images, lang, lang_mask, state):
+        kv, pooled = self.model.observe(images, lang, lang_mask, state)
+        return (*[x for pair in kv for x in pair], pooled)
+
+
+class DenoiserGraph(nn.Module):
+    """One flow step of the action-motion branch. `obs` is [k_0, v_0, k_1, v_1, ...] (a list,
+    not *args, so torch.export can match it against `dynamic_shapes`)."""
+
+    def __init__(self, model: MoWAM):
+        super().__init__()
+        self.model = model
+
+    def forward(self, x_action, x_motion, t, state, lang, lang_mask, obs):
+        kv = [(obs[2 * i], obs[2 * i + 1]) for i in range(len(obs) // 2)]
+        return self.model.denoise(x_action, x_motion, t, state, lang, lang_mask, kv)
+
+
+class VerifierGraph(nn.Module):
+    def __init__(self, model: MoWAM):
+        super().__init__()
+        self.model = model
+
+    def forward(self, motion, lang, lang_mask, obs_pooled):
+        return self.model.score(motion, lang, lang_mask, obs_pooled)
+
+
+def kv_names(cfg: ModelConfig) -> list[str]:
+    return [f"obs_{kind}_{i}" for i in range(cfg.layers) for kind in ("k", "v")]
+
+
+def graph_io(cfg: ModelConfig) -> dict[str, tuple[list[str], list[str]]]:
+    """(input names, output names) per graph, in positional order."""
+    obs = kv_names(cfg)
+    return {
+        "encoder": (["images", "lang", "lang_mask", "state"], obs + ["obs_pooled"]),
+        "denoiser": (["x_action", "x_motion", "t", "state", "lang", "lang_mask"] + obs, ["v_action", "v_motion"]),
+        "verifier": (["motion", "lang", "lang_mask", "obs_pooled"], ["score"]),
+    }
+
+
+def random_inputs(cfg: ModelConfig, k: int, gen: torch.Generator) -> dict[str, torch.Tensor]:
+    """Observation-level tensors (batch 1) and candidate tensors (batch k); the language
+    mask has padding so masking is exercised."""
+    valid = int(torch.randint(1, cfg.lang_tokens, (1,), generator=gen))
+    mask = torch.zeros(1, cfg.lang_tokens, dtype=torch.bool)
+    mask[:, :valid] = True
+    return {
+        "images": torch.randint(0, 256, (1, cfg.views, cfg.height, cfg.width, 3), generator=gen, dtype=torch.uint8),
+        "lang": torch.randn(1, cfg.lang_tokens, cfg.lang_dim, generator=gen),
+        "lang_mask": mask,
+        "state": torch.randn(1, cfg.state_dim, generator=gen),
+        "x_action": torch.randn(k, cfg.horizon, cfg.action_dim, generator=gen),
+        "x_motion": torch.randn(k, cfg.horizon, cfg.motion_views, cfg.motion_dim, generator=gen),
+        "t": torch.rand(k, generator=gen) * 1000.0,
+        "motion": torch.randn(k, cfg.horizon, cfg.motion_views, cfg.motion_dim, generator=gen),
+    }
+
+
+def graph_args(graph: str, model: MoWAM, x: dict[str, torch.Tensor]) -> tuple:
+    """Positional arguments of a graph wrapper; pass-through inputs come from the encoder."""
+    if graph == "encoder":
+        return (x["images"], x["lang"], x["lang_mask"], x["state"])
+    with torch.no_grad():
+        kv, pooled = model.observe(x["images"], x["lang"], x["lang_mask"], x["state"])
+    if graph == "denoiser":
+        obs = [t for pair in kv for t in pair]
+        return (x["x_action"], x["x_motion"], x["t"], x["state"], x["lang"], x["lang_mask"], obs)
+    return (x["motion"], x["lang"], x["lang_mask"], pooled)
+
+
+def flatten(args: tuple) -> list[torch.Tensor]:
+    out = []
+    for a in args:
+        out.extend(a if isinstance(a, list) else [a])
+    return out
+
+
+def name_dynamic_dim(proto: onnx.ModelProto, first_input: str, name: str) -> None:
+    """Rename the exporter's symbol for dim 0 of `first_input` (e.g. `s13`) to `name`
+    everywhere, so the graph I/O reads [K, ...]."""
+    dims = {i.name: i.type.tensor_type.shape.dim for i in proto.graph.input}
+    symbol = dims[first_input][0].dim_param
+    if not symbol:
+        raise RuntimeError(f"{first_input} dim 0 was specialised to {dims[first_input][0].dim_value}; K must stay dynamic")
+    pattern = re.compile(rf"\b{re.escape(symbol)}\b")
+    g = proto.graph
+    for value in [*g.input, *g.output, *g.value_info]:
+        for d in value.type.tensor_type.shape.dim:
+            if d.dim_param:
+                d.dim_param = pattern.sub(name, d.dim_param)
+
+
+def strip_debug_metadata(proto: onnx.ModelProto) -> None:
+    """Drop the exporter's per-node stack traces and FX dumps: they hold absolute source
+    paths and line numbers, which would make the bytes (and checksums) depend on the
+    checkout rather than on the model."""
+    g = proto.graph
+    for item in [*g.node, *g.input, *g.output, *g.value_info, *g.initializer]:
+        del item.metadata_props[:]
+
+
+def export_graph(graph: str, module: nn.Module, args: tuple, cfg: ModelConfig) -> onnx.ModelProto:
+    inputs, outputs = graph_io(cfg)[graph]
+    dynamic = None
+    if graph != "encoder":
+        k = torch.export.Dim("K", min=1, max=4096)
+        # Everything but the candidate tensors has batch 1 and stays static.
+        dynamic = {n: None for n in ("state", "lang", "lang_mask", "obs_pooled")}
+        dynamic.update({n: {0: k} for n in ("x_action", "x_motion", "t", "motion")})
+        if graph == "denoiser":
+            dynamic["obs"] = [None] * (2 * cfg.layers)
+        # torch.export matches the keys against forward()'s parameter names.
+        dynamic = {p: dynamic[p] for p in inspect.signature(module.forward).parameters}
+    with warnings.catch_warnings():
+        # The exporter cannot rename axes for list inputs; name_dynamic_dim does it below.
+        warnings.filterwarnings("ignore", message=".*dynamic axes will not be renamed.*")
+        program = torch.onnx.export(
+            module,
+            args,
+            dynamo=True,
+            opset_version=OPSET,
+            input_names=inputs,
+            output_names=outputs,
+            dynamic_shapes=dynamic,
+            optimize=True,
+            verbose=False,
+        )
+    proto = program.model_proto
+    strip_debug_metadata(proto)
+    if dynamic is not None:
+        name_dynamic_dim(proto, inputs[0], "K")
+    if proto.ir_version > MAX_IR_VERSION:
+        raise RuntimeError(f"{graph}: exporter wrote IR {proto.ir_version}, want <= {MAX_IR_VERSION}")
+    opsets = {o.domain: o.version for o in proto.opset_import}
+    if opsets.get("", opsets.get("ai.onnx")) != OPSET:
+        raise RuntimeError(f"{graph}: default-domain opset is {opsets}, want {OPSET}")
+    got = [i.name for i in proto.graph.input], [o.name for o in proto.graph.output]
+    if got != (inputs, outputs):
+        raise RuntimeError(f"{graph}: exported I/O {got} differs from {inputs, outputs}")
+    proto.producer_name = "mowam_ref.export"
+    proto.doc_string = f"MoWAM {graph} (reference model, untrained)"
+    return proto
+
+
+def check_graph(path: Path, graph: str, model: MoWAM, cfg: ModelConfig, seed: int) -> float:
+    """Max |torch - onnxruntime| over fresh inputs at several K (1 included: K must not be
+    specialised to the export example)."""
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = 1
+    sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    inputs, outputs = graph_io(cfg)[graph]
+    module = {"encoder": EncoderGraph, "denoiser": DenoiserGraph, "verifier": VerifierGraph}[graph](model)
+    gen = torch.Generator().manual_seed(seed + 1000)
+    worst = 0.0
+    for k in (1, 2, 5):
+        args = graph_args(graph, model, random_inputs(cfg, k, gen))
+        with torch.no_grad():
+            expected = module(*args)
+        expected = expected if isinstance(expected, tuple) else (expected,)
+        feeds = {n: t.numpy() for n, t in zip(inputs, flatten(args))}
+        got = sess.run(outputs, feeds)
+        for name, e, g in zip(outputs, expected, got):
+            if tuple(e.shape) != g.shape:
+                raise RuntimeError(f"{graph}.{name} at K={k}: onnxruntime shape {g.shape}, torch {tuple(e.shape)}")
+            worst = max(worst, float(np.max(np.abs(e.numpy() - g))))
+    if not worst <= TOLERANCE:
+        raise RuntimeError(f"{graph}: onnxruntime differs from torch by {worst:.3e} (> {TOLERANCE})")
+    return worst
+
+
+def write_instructions(out: Path, cfg: ModelConfig) -> list[dict]:
+    embedder = HashingEmbedder(cfg.lang_tokens, cfg.lang_dim)
+    (out / "instructions").mkdir()
+    entries = []
+    for text in C.INSTRUCTIONS:
+        full = text in C.FULL_LENGTH_INSTRUCTIONS
+        lang, mask = embedder.embed(text, fill=full)
+        rel = f"instructions/{slug(text)}.{'npy' if full else 'npz'}"
+        if full:
+            np.save(out / rel, lang)
+        else:
+            write_npz(out / rel, lang=lang, mask=mask)
+        entries.append({"text": text, "file": rel})
+    return entries
+
+
+def manifest_text(name: str, preset: str, seed: int, cfg: ModelConfig, instructions: list[dict], model: MoWAM) -> str:
+    v = toml_value
+    lines = [
+        f"# MoWAM model bundle, format 1. Written by `python -m mowam_ref.export --preset {preset} --seed {seed}`",
+        "# (models/ in the mowam repository).",
+        "#",
+        f"# Weights: the small reference MoWAM (models/mowam_ref/model.py), preset {preset!r}: hidden",
+        f"# {cfg.hidden_video}/{cfg.hidden_am} (video/action-motion), {cfg.layers} layers per branch, {cfg.heads} heads x {cfg.head_dim};",
+        f"# {param_count(model.video)} + {param_count(model.action_motion)} + {param_count(model.verifier)} parameters (video, action-motion, verifier).",
+        f"# RANDOMLY INITIALISED (seed {seed}), not trained: outputs are well-formed but carry no skill.",
+        "#",
+        "# Language: there is no text encoder here. instructions/ holds stand-in embeddings from a",
+        "# word-level hashing tokenizer (FNV-1a) and a fixed seeded random table plus a position code",
+        "# (models/mowam_ref/language.py). .npy files cycle the words so every token is valid; .npz",
+        "# files pad with zeros and mask false.",
+        "#",
+        "# Normalisers are plausible hand-set values, not fitted to any dataset.",
+        "",
+        "format = 1",
+        f"name = {v(name)}",
+        "",
+        "[observation]",
+        f"views = {v(C.OBSERVATION_VIEWS)}",
+        f"height = {cfg.height}",
+        f"width = {cfg.width}",
+        f"state_dim = {cfg.state_dim}",
+        "# eef xyz (m), eef axis-angle (rad), finger positions (m); model state = (raw - offset) / scale",
+        f"state_offset = {v(C.STATE_OFFSET)}",
+        f"state_scale = {v(C.STATE_SCALE)}",
+        "",
+        "[language]",
+        f"tokens = {cfg.lang_tokens}",
+        f"dim = {cfg.lang_dim}",
+    ]
+    for entry in instructions:
+        lines += ["", "[[language.instructions]]", f"text = {v(entry['text'])}", f"file = {v(entry['file'])}"]
+    lines += [
+        "",
+        "[action]",
+        f"dim = {cfg.action_dim}",
+        f"horizon = {cfg.horizon}",
+        "# delta eef xyz (m), delta axis-angle (rad), gripper (-1 open, 1 close); raw = model * scale + offset",
+        f"offset = {v(C.ACTION_OFFSET)}",
+        f"scale = {v(C.ACTION_SCALE)}",
+        "",
+        "[motion]",
+        f"views = {v(C.MOTION_VIEWS)}",
+        "# pixels of the 64x64 view: [dc, ds, dr (per-step deltas), s, r]; pixels = model * scale + offset",
+        f"offset = {v(C.MOTION_OFFSET)}",
+        f"scale = {v(C.MOTION_SCALE)}",
+        "",
+        "[sampler]",
+        f"steps = {C.SAMPLER['steps']}",
+        f"shift = {v(C.SAMPLER['shift'])}",
+        f"time_scale = {v(C.SAMPLER['time_scale'])}",
+        "",
+        "[control]",
+        f"rate_hz = {v(C.CONTROL['rate_hz'])}",
+        f"execute = {C.CONTROL['execute']}",
+        "",
+        "[graphs]",
+        'encoder = "encoder.onnx"',
+        'denoiser = "denoiser.onnx"',
+        'verifier = "verifier.onnx"',
+        "",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def prepare_out(out: Path) -> None:
+    """Start from an empty directory. An existing bundle is replaced, but only when it holds
+    nothing but bundle files, so a mistyped --out cannot delete unrelated work."""
+    if out.exists():
+        entries = list(out.iterdir())
+        bundle_like = (out / MANIFEST).is_file() and all(
+            e.name in (MANIFEST, "instructions") or e.suffix in (".onnx", ".data") for e in entries
+        )
+        if entries and not bundle_like:
+            raise SystemExit(f"{out} is not empty and is not a bundle written by this exporter; choose another --out")
+        for e in entries:
+            shutil.rmtree(e) if e.is_dir() else e.unlink()
+    out.mkdir(parents=True, exist_ok=True)
+
+
+def export_bundle(preset: str, out: Path, seed: int = 0, name: str | None = None, log=print) -> dict:
+    """Build, export, check and write a bundle. Returns per-graph timings, diffs and sizes."""
+    cfg = PRESETS[preset]
+    name = name or f"mowam-{preset}"
+    torch.manual_seed(seed)
+    model = MoWAM(cfg).eval()
+    prepare_out(out)
+    report = {}
+    gen = torch.Generator().manual_seed(seed)
+    example = random_inputs(cfg, 2, gen)  # K = 2 so the exporter cannot specialise K to 1
+    wrappers = {"encoder": EncoderGraph, "denoiser": DenoiserGraph, "verifier": VerifierGraph}
+    for graph, wrapper in wrappers.items():
+        start = time.perf_counter()
+        proto = export_graph(graph, wrapper(model).eval(), graph_args(graph, model, example), cfg)
+        if proto.ByteSize() >= TWO_GB:
+            raise RuntimeError(f"{graph} is over 2 GB; single-file protobuf cannot hold it")
+        path = out / f"{graph}.onnx"
+        onnx.save_model(proto, path)
+        onnx.checker.check_model(str(path), full_check=True)
+        exported = time.perf_counter() - start
+        diff = check_graph(path, graph, model, cfg, seed)
+        report[graph] = {"export_s": exported, "max_abs_diff": diff, "bytes": path.stat().st_size}
+        log(f"{graph}: exported in {exported:.1f} s, {path.stat().st_size / 1e6:.2f} MB, torch vs onnxruntime max |diff| = {diff:.3e}")
+    instructions = write_instructions(out, cfg)
+    text = manifest_text(name, preset, seed, cfg, instructions, model)
+    (out / MANIFEST).write_text(text)
+    manifest = tomllib.loads(text)
+    (out / MANIFEST).write_text(text + checksums_table(out, named_files(manifest)))
+    return report
+
+
+def main(argv: list[str] | None = None) -> int:
+    # The exporter warns once per torchvision op it cannot register; none are used here.
+    logging.getLogger("torch.onnx._internal.exporter._registration").setLevel(logging.ERROR)
+    parser = argparse.ArgumentParser(prog="python -m mowam_ref.export", description=__doc__.splitlines()[0])
+    parser.add_argument("--preset", choices=sorted(PRESETS), required=True)
+    parser.add_argument("--out", type=Path, required=True, help="bundle directory to (re)create")
+    parser.add_argument("--seed", type=int, default=0, help="weight init and example-input seed")
+    parser.add_argument("--name", help="manifest name (default mowam-PRESET)")
+    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    start = time.perf_counter()
+    export_bundle(args.preset, args.out, args.seed, args.name)
+    print(f"wrote {args.out} in {time.perf_counter() - start:.1f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,90 @@
+"""Reading the bundle manifest and writing its TOML (stdlib only).
+
+tomllib reads; there is no TOML writer in the stdlib and the project adds no dependency, so
+the few value kinds a manifest uses (strings, numbers, booleans, flat arrays) are written
+here, and `[checksums]` is rewritten textually so comments elsewhere survive.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import re
+import tomllib
+from pathlib import Path
+
+MANIFEST = "mowam.toml"
+
+
+def sha256_file(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def read_manifest(bundle: Path) -> dict:
+    with open(Path(bundle) / MANIFEST, "rb") as f:
+        return tomllib.load(f)
+
+
+def named_files(manifest: dict) -> list[str]:
+    """Every file the manifest names (graphs, then instruction files), bundle-relative."""
+    files = [f for f in manifest.get("graphs", {}).values() if isinstance(f, str)]
+    files += [i["file"] for i in manifest.get("language", {}).get("instructions", [])]
+    return files
+
+
+def toml_value(value) -> str:
+    """One TOML value: str, bool, int, float or a flat list of those."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        # JSON string escapes are a subset of TOML basic-string escapes.
+        return json.dumps(value, ensure_ascii=False)
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        if not math.isfinite(value):
+            raise ValueError(f"manifest values must be finite, got {value}")
+        return repr(value)  # shortest round-trip form; always has '.' or 'e'
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(toml_value(v) for v in value) + "]"
+    raise TypeError(f"cannot write {type(value).__name__} to TOML")
+
+
+def toml_key(key: str) -> str:
+    return key if re.fullmatch(r"[A-Za-z0-9_-]+", key) else json.dumps(key)
+
+
+def checksums_table(bundle: Path, files: list[str]) -> str:
+    """The `[checksums]` table for `files`, hashed from disk."""
+    lines = ["[checksums]"]
+    lines += [f"{toml_key(f)} = {toml_value(sha256_file(Path(bundle) / f))}" for f in files]
+    return "\n".join(lines) + "\n"
+
+
+_CHECKSUMS_HEADER = re.compile(r"^\[checksums\][ \t]*(#.*)?$", re.MULTILINE)
+_TABLE_HEADER = re.compile(r"^[ \t]*\[", re.MULTILINE)
+
+
+def replace_checksums(text: str, table: str) -> str:
+    """Swap the `[checksums]` table in manifest text (appending it when absent)."""
+    start = _CHECKSUMS_HEADER.search(text)
+    if start is None:
+        return text.rstrip("\n") + "\n\n" + table
+    end = _TABLE_HEADER.search(text, start.end())
+    tail = text[end.start() :] if end else ""
+    return text[: start.start()] + table + ("\n" + tail if tail else "")
+
+
+def rewrite_checksums(bundle: Path, extra: list[str] = ()) -> None:
+    """Re-hash every file already in `[checksums]` plus `extra`, in place."""
+    bundle = Path(bundle)
+    manifest = read_manifest(bundle)
+    files = list(manifest.get("checksums", {}).keys())
+    files += [f for f in extra if f not in files]
+    path = bundle / MANIFEST
+    path.write_text(replace_checksums(path.read_text(), checksums_table(bundle, files)))

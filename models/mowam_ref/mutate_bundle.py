@@ -1,0 +1,242 @@
+"""Build a malformed (or unusually stored) copy of a bundle, for the runtime's tests.
+
+    python -m mowam_ref.mutate_bundle --bundle SRC --out DST --case CASE
+
+Copies SRC to DST, applies exactly one defect, then rewrites the checksums in
+DST/mowam.toml so that the defect is the only thing wrong (except `bad-checksum`, whose
+defect is the checksum). Graphs stay loadable by onnxruntime where the case allows: the
+dimension and dtype cases insert a Slice/Cast, so only the declared signature is wrong and
+a runtime must catch it by checking signatures, not by onnxruntime failing.
+
+Cases (graphs are found through the manifest's [graphs]):
+  ir-version        encoder ir_version = 14 (onnxruntime 1.31 reads <= 13)
+  opset             denoiser default-domain opset = 27 (onnxruntime 1.31 reads <= 26)
+  wrong-dim         denoiser input x_action declared [K, H, A+1]
+  wrong-dtype       denoiser input t declared float16
+  unknown-input     denoiser gains an unused input `mystery` float32 [1, 4]
+  missing-output    denoiser output v_motion renamed v_motion2
+  external-outside  one verifier initializer moved to external data at ../outside.bin
+                    (the file is written at DST/../outside.bin)
+  external-inside   VALID: the verifier's weights (initializers >= 1 KiB) stored in
+                    verifier.data inside the bundle, which gets a checksum entry too;
+                    the runtime must accept and run it
+  bad-checksum      one hex digit of denoiser.onnx's checksum changed
+  encoder-batch     encoder output obs_pooled declares batch 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+import onnx
+from onnx import TensorProto, helper, numpy_helper
+
+from .manifest import MANIFEST, read_manifest, rewrite_checksums
+
+
+class Mutation:
+    def __init__(self, dst: Path):
+        self.dst = dst
+        self.manifest = read_manifest(dst)
+        self.extra_checksums: list[str] = []
+
+    def path(self, role: str) -> Path:
+        return self.dst / self.manifest["graphs"][role]
+
+    def load(self, role: str) -> onnx.ModelProto:
+        return onnx.load(self.path(role))
+
+    def save(self, role: str, model: onnx.ModelProto, full_check: bool = True) -> None:
+        if full_check:
+            # Full check runs strict shape inference: the graph must still be well-formed.
+            onnx.checker.check_model(model, full_check=True)
+        onnx.save_model(model, self.path(role))
+
+
+def _input(model: onnx.ModelProto, name: str) -> onnx.ValueInfoProto:
+    for value in model.graph.input:
+        if value.name == name:
+            return value
+    raise SystemExit(f"graph has no input {name!r}")
+
+
+def _reroute_input(model: onnx.ModelProto, name: str, node: onnx.NodeProto) -> None:
+    """Make every consumer of input `name` read node's output instead, and put node first."""
+    new = node.output[0]
+    for n in model.graph.node:
+        for i, x in enumerate(n.input):
+            if x == name:
+                n.input[i] = new
+    model.graph.node.insert(0, node)
+
+
+def ir_version(m: Mutation) -> None:
+    model = m.load("encoder")
+    model.ir_version = 14
+    m.save("encoder", model, full_check=False)
+
+
+def opset(m: Mutation) -> None:
+    model = m.load("denoiser")
+    for o in model.opset_import:
+        if o.domain in ("", "ai.onnx"):
+            o.version = 27
+    m.save("denoiser", model, full_check=False)  # onnx 1.23 itself knows opsets <= 25
+
+
+def wrong_dim(m: Mutation) -> None:
+    model = m.load("denoiser")
+    value = _input(model, "x_action")
+    last = value.type.tensor_type.shape.dim[-1]
+    a = last.dim_value
+    last.dim_value = a + 1
+    # Slice back to A so the graph still runs: only the declared shape is wrong.
+    consts = {"x_action__starts": [0], "x_action__ends": [a], "x_action__axes": [-1]}
+    for name, vals in consts.items():
+        model.graph.initializer.append(numpy_helper.from_array(np.array(vals, dtype=np.int64), name))
+    node = helper.make_node("Slice", ["x_action", *consts], ["x_action__first_a"], name="mutate_wrong_dim")
+    _reroute_input(model, "x_action", node)
+    m.save("denoiser", model)
+
+
+def wrong_dtype(m: Mutation) -> None:
+    model = m.load("denoiser")
+    _input(model, "t").type.tensor_type.elem_type = TensorProto.FLOAT16
+    node = helper.make_node("Cast", ["t"], ["t__float"], to=TensorProto.FLOAT, name="mutate_wrong_dtype")
+    _reroute_input(model, "t", node)
+    m.save("denoiser", model)
+
+
+def unknown_input(m: Mutation) -> None:
+    model = m.load("denoiser")
+    model.graph.input.append(helper.make_tensor_value_info("mystery", TensorProto.FLOAT, [1, 4]))
+    m.save("denoiser", model)
+
+
+def missing_output(m: Mutation) -> None:
+    model = m.load("denoiser")
+    old, new = "v_motion", "v_motion2"
+    for value in model.graph.output:
+        if value.name == old:
+            value.name = new
+    for node in model.graph.node:
+        node.output[:] = [new if x == old else x for x in node.output]
+        node.input[:] = [new if x == old else x for x in node.input]
+    m.save("denoiser", model)
+
+
+def external_outside(m: Mutation) -> None:
+    model = m.load("verifier")
+    tensor = max(model.graph.initializer, key=lambda t: len(t.raw_data))
+    data = tensor.raw_data
+    outside = m.dst.parent / "outside.bin"
+    outside.write_bytes(data)
+    tensor.ClearField("raw_data")
+    tensor.data_location = TensorProto.EXTERNAL
+    for key, val in (("location", "../outside.bin"), ("offset", "0"), ("length", str(len(data)))):
+        entry = tensor.external_data.add()
+        entry.key, entry.value = key, val
+    m.save("verifier", model, full_check=False)  # the checker would refuse the '..' path
+
+
+def external_inside(m: Mutation) -> None:
+    model = m.load("verifier")
+    location = Path(m.manifest["graphs"]["verifier"]).with_suffix(".data").name
+    # Weights go out; small shape constants stay inline, as onnx does by default.
+    onnx.save_model(
+        model, m.path("verifier"), save_as_external_data=True, all_tensors_to_one_file=True, location=location, size_threshold=1024
+    )
+    onnx.checker.check_model(str(m.path("verifier")), full_check=True)
+    data = Path(m.manifest["graphs"]["verifier"]).parent / location
+    m.extra_checksums.append(data.as_posix())
+
+
+def encoder_batch(m: Mutation) -> None:
+    model = m.load("encoder")
+    for value in model.graph.output:
+        if value.name == "obs_pooled":
+            dim = value.type.tensor_type.shape.dim[0]
+            dim.ClearField("dim_param")
+            dim.dim_value = 2
+    m.save("encoder", model, full_check=False)  # strict inference would flag the batch, as intended
+
+
+def nan_denoiser(m: Mutation) -> None:
+    """A valid graph whose velocity is NaN: the runtime must discard the chunk, not move."""
+    model = m.load("denoiser")
+    finite = "v_action__finite"
+    for node in model.graph.node:
+        node.output[:] = [finite if x == "v_action" else x for x in node.output]
+        node.input[:] = [finite if x == "v_action" else x for x in node.input]
+    model.graph.initializer.append(numpy_helper.from_array(np.array(np.nan, dtype=np.float32), "mutate_nan"))
+    model.graph.node.append(helper.make_node("Mul", [finite, "mutate_nan"], ["v_action"], name="mutate_nan_denoiser"))
+    m.save("denoiser", model)
+
+
+def bad_checksum(m: Mutation) -> None:
+    """Applied after the checksums are rewritten: change one hex digit of the denoiser's."""
+    manifest_path = m.dst / MANIFEST
+    text = manifest_path.read_text()
+    key = re.escape(m.manifest["graphs"]["denoiser"])
+    match = re.search(rf'^"{key}"\s*=\s*"([0-9a-fA-F])', text, re.MULTILINE)
+    if match is None:
+        raise SystemExit("no checksum line for the denoiser")
+    digit = match.group(1)
+    flipped = "0" if digit != "0" else "1"
+    manifest_path.write_text(text[: match.start(1)] + flipped + text[match.end(1) :])
+
+
+CASES = {
+    "ir-version": ir_version,
+    "opset": opset,
+    "wrong-dim": wrong_dim,
+    "wrong-dtype": wrong_dtype,
+    "unknown-input": unknown_input,
+    "missing-output": missing_output,
+    "external-outside": external_outside,
+    "external-inside": external_inside,
+    "bad-checksum": None,
+    "encoder-batch": encoder_batch,
+    "nan-denoiser": nan_denoiser,
+}
+
+
+def mutate(src: Path, dst: Path, case: str) -> None:
+    if case not in CASES:
+        raise SystemExit(f"unknown case {case!r}; one of {', '.join(CASES)}")
+    src, dst = Path(src), Path(dst)
+    if not (src / MANIFEST).is_file():
+        raise SystemExit(f"{src} has no {MANIFEST}")
+    if dst.exists() and any(dst.iterdir()):
+        raise SystemExit(f"{dst} exists and is not empty")
+    shutil.copytree(src, dst, dirs_exist_ok=True, ignore=shutil.ignore_patterns("__pycache__"))
+    m = Mutation(dst)
+    if CASES[case] is not None:
+        CASES[case](m)
+    rewrite_checksums(dst, m.extra_checksums)
+    if case == "bad-checksum":
+        bad_checksum(m)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m mowam_ref.mutate_bundle",
+        description="Copy a bundle and apply one defect.",
+        epilog="cases: " + ", ".join(CASES),
+    )
+    parser.add_argument("--bundle", type=Path, required=True, help="source bundle")
+    parser.add_argument("--out", type=Path, required=True, help="destination (absent or empty)")
+    parser.add_argument("--case", required=True, choices=list(CASES))
+    args = parser.parse_args(argv)
+    mutate(args.bundle, args.out, args.case)
+    print(f"wrote {args.out} ({args.case})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
