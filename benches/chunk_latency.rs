@@ -80,8 +80,8 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
     sorted[i]
 }
 
-/// Python reference: per-chunk p50 in ms over `iters` chunks.
-fn python_p50(dir: &Path, k: usize, iters: usize, obs: &Path) -> Option<f64> {
+/// Python reference: per-chunk (p50, min) in ms over `iters` chunks.
+fn python_times(dir: &Path, k: usize, iters: usize, obs: &Path) -> Option<(f64, f64)> {
     let py = repo().join(".venv/bin/python");
     let json = tempfile_path(&format!("ref-{k}.json"));
     let out = Command::new(py)
@@ -108,8 +108,12 @@ fn python_p50(dir: &Path, k: usize, iters: usize, obs: &Path) -> Option<f64> {
         return None;
     }
     let text = std::fs::read_to_string(&json).ok()?;
-    let key = "\"p50_ms\":";
-    let start = text.find(key)? + key.len();
+    Some((json_number(&text, "p50_ms")?, json_number(&text, "min_ms")?))
+}
+
+fn json_number(text: &str, key: &str) -> Option<f64> {
+    let key = format!("\"{key}\":");
+    let start = text.find(&key)? + key.len();
     let rest = text[start..].trim_start();
     let end = rest.find([',', '}']).unwrap_or(rest.len());
     rest[..end].trim().parse().ok()
@@ -199,29 +203,40 @@ fn main() {
             }
             total.sort_by(f64::total_cmp);
             overhead.sort_by(f64::total_cmp);
-            let ours = percentile(&total, 0.5);
+            let ours = (percentile(&total, 0.5), total[0]);
             let ovh = percentile(&overhead, 0.5);
-            let theirs = python_p50(&case.dir, k, iters, &obs_path);
+            let theirs = python_times(&case.dir, k, iters, &obs_path);
             table.push((case.name, k, ours, ovh, theirs));
         }
     }
     criterion.final_summary();
     if full {
-        println!("\nper-chunk latency, p50 (machine: {})", machine());
         println!(
-            "{:<8} {:>3} {:>12} {:>12} {:>14} {:>16}",
-            "bundle", "K", "mowam ms", "python ms", "mowam/python", "overhead ms (%)"
+            "\nper-chunk latency in ms, p50 and min over the same iterations (machine: {})",
+            machine()
         );
-        for (name, k, ours, ovh, theirs) in table {
-            let (py, ratio) = match theirs {
-                Some(t) => (format!("{t:.2}"), format!("{:.3}", ours / t)),
-                None => ("-".into(), "-".into()),
-            };
+        println!(
+            "{:<7} {:>3} {:>10} {:>10} {:>10} {:>10} {:>9} {:>9} {:>16}",
+            "bundle",
+            "K",
+            "mowam p50",
+            "python p50",
+            "mowam min",
+            "python min",
+            "p50 ratio",
+            "min ratio",
+            "overhead ms (%)"
+        );
+        for (name, k, (p50, min), ovh, theirs) in table {
+            let (pp50, pmin) = theirs.unwrap_or((f64::NAN, f64::NAN));
             println!(
-                "{name:<8} {k:>3} {ours:>12.2} {py:>12} {ratio:>14} {:>9.3} ({:.2}%)",
+                "{name:<7} {k:>3} {p50:>10.2} {pp50:>10.2} {min:>10.2} {pmin:>10.2} {:>9.3} {:>9.3} {:>9.3} ({:.2}%)",
+                p50 / pp50,
+                min / pmin,
                 ovh,
-                100.0 * ovh / ours
+                100.0 * ovh / p50
             );
         }
+        println!("ratio = mowam / python reference (below 1: mowam is faster); overhead = chunk time outside ONNX Runtime's run calls");
     }
 }

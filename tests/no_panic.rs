@@ -30,7 +30,10 @@ fn garbage_inputs_never_panic() {
         std::fs::write(&junk, bytes).unwrap();
         for role in ["--obs", "--noise", "--lang"] {
             let mut c = mowam_run();
-            c.args(["infer", "--model"]).arg(tiny()).arg("--out").arg(&out);
+            c.args(["infer", "--model"])
+                .arg(tiny())
+                .arg("--out")
+                .arg(&out);
             if role != "--obs" {
                 c.arg("--obs").arg(sample("mowam-tiny-obs.npz"));
             }
@@ -40,10 +43,18 @@ fn garbage_inputs_never_panic() {
             c.arg(role).arg(&junk);
             let (code, _, err) = run(&mut c);
             assert_eq!(code, 2, "payload {i} as {role}: exit {code}\n{err}");
-            assert!(err.starts_with("error: ") && err.contains("junk"), "payload {i} as {role}: the message names the file:\n{err}");
+            assert!(
+                err.starts_with("error: ") && err.contains("junk"),
+                "payload {i} as {role}: the message names the file:\n{err}"
+            );
         }
         // As a manifest, and as each graph.
-        for target in ["mowam.toml", "encoder.onnx", "denoiser.onnx", "verifier.onnx"] {
+        for target in [
+            "mowam.toml",
+            "encoder.onnx",
+            "denoiser.onnx",
+            "verifier.onnx",
+        ] {
             let (_t, b) = copy_tiny();
             std::fs::write(b.join(target), bytes).unwrap();
             if target != "mowam.toml" {
@@ -51,7 +62,10 @@ fn garbage_inputs_never_panic() {
             }
             let (code, _, err) = run(mowam_run().arg("inspect").arg("--model").arg(&b));
             assert_eq!(code, 3, "payload {i} as {target}: exit {code}\n{err}");
-            assert!(err.contains(target), "payload {i} as {target}: the message names the file:\n{err}");
+            assert!(
+                err.contains(target),
+                "payload {i} as {target}: the message names the file:\n{err}"
+            );
         }
     }
     assert!(!out.exists());

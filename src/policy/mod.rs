@@ -63,10 +63,16 @@ impl Source {
     }
 }
 
-struct Stage {
+/// What a graph takes and from where; kept apart from the session so both can be borrowed
+/// at once (the plan shared, the session mutably) without cloning per step.
+struct Plan {
     label: String,
-    session: GraphSession,
     inputs: Vec<(String, Source)>,
+}
+
+struct Stage {
+    plan: Plan,
+    session: GraphSession,
 }
 
 /// Wall time of each stage of one chunk.
@@ -146,9 +152,11 @@ impl Policy {
                 .map(|i| (i.name.clone(), Source::of(&i.name)))
                 .collect();
             Ok(Some(Stage {
-                label: graph.file.clone(),
+                plan: Plan {
+                    label: graph.file.clone(),
+                    inputs,
+                },
                 session,
-                inputs,
             }))
         };
         let encoder = stage(Role::Encoder)?
@@ -193,7 +201,7 @@ impl Policy {
         .flatten()
         .map(|s| {
             (
-                s.label.clone(),
+                s.plan.label.clone(),
                 s.session.provider,
                 s.session.fallback_reason.clone(),
             )
@@ -259,17 +267,17 @@ impl Policy {
         // Encoder, once. Its outputs stay ONNX Runtime values.
         let t0 = Instant::now();
         let no_cache = HashMap::new();
-        let encoder_label = self.encoder.label.clone();
+        let Stage { plan, session } = &mut self.encoder;
         let cache: HashMap<String, DynValue> = {
-            let inputs = feed(&self.encoder, &obs_values, &no_cache, None)?;
-            let mut out = run(&mut self.encoder, inputs)?;
+            let inputs = feed(plan, &obs_values, &no_cache, None)?;
+            let mut out = run(session, &plan.label, inputs)?;
             self.kept_outputs
                 .iter()
                 .map(|name| {
                     out.remove(name.as_str())
                         .map(|v| (name.clone(), v))
                         .ok_or_else(|| PolicyError::Output {
-                            graph: encoder_label.clone(),
+                            graph: plan.label.clone(),
                             output: name.clone(),
                             got: "nothing".into(),
                             expected: "the output its signature declares".into(),
@@ -284,33 +292,28 @@ impl Policy {
         for (i, step) in self.steps.iter().enumerate() {
             t_buf.fill(step.t);
             let t0 = Instant::now();
-            let label = self.denoiser.label.clone();
+            let Stage { plan, session } = &mut self.denoiser;
+            let label = plan.label.as_str();
             {
-                let dynamic = Dynamic {
-                    x_action: TensorRef::from_array_view(x_action.view())
-                        .map_err(|e| run_err(&label, e))?,
-                    x_motion: TensorRef::from_array_view(x_motion.view())
-                        .map_err(|e| run_err(&label, e))?,
-                    t: TensorRef::from_array_view(t_buf.view()).map_err(|e| run_err(&label, e))?,
-                };
-                let inputs = feed(&self.denoiser, &obs_values, &cache, Some(&dynamic))?;
-                let out = run(&mut self.denoiser, inputs)?;
-                let v_action = extract(&label, &out, "v_action", x_action.shape())?;
-                let v_motion = extract(&label, &out, "v_motion", x_motion.shape())?;
-                finite(&label, "v_action", Some(i), v_action.iter())?;
-                finite(&label, "v_motion", Some(i), v_motion.iter())?;
+                let dynamic = Dynamic::new(&x_action, &x_motion, &t_buf, label)?;
+                let inputs = feed(plan, &obs_values, &cache, Some(&dynamic))?;
+                let out = run(session, label, inputs)?;
+                let v_action = extract(label, &out, "v_action", x_action.shape())?;
+                let v_motion = extract(label, &out, "v_motion", x_motion.shape())?;
+                finite(label, "v_action", Some(i), v_action.iter())?;
+                finite(label, "v_motion", Some(i), v_motion.iter())?;
                 drop(dynamic);
                 x_action.scaled_add(
                     step.dt,
                     &v_action
                         .into_dimensionality::<ndarray::Ix3>()
-                        .map_err(|e| run_err(&label, e))?,
+                        .map_err(|e| run_err(label, e))?,
                 );
                 x_motion.scaled_add(
                     step.dt,
                     &v_motion
                         .into_dimensionality::<ndarray::Ix4>()
-                        .map_err(|e| run_err(&label, e))?,
+                        .map_err(|e| run_err(label, e))?,
                 );
             }
             timing.steps.push(t0.elapsed());
@@ -318,20 +321,14 @@ impl Policy {
 
         // Verifier picks among candidates; with one candidate there is nothing to pick.
         let scores = match (&mut self.verifier, k > 1) {
-            (Some(verifier), true) => {
+            (Some(Stage { plan, session }), true) => {
                 let t0 = Instant::now();
-                let label = verifier.label.clone();
-                let dynamic = Dynamic {
-                    x_action: TensorRef::from_array_view(x_action.view())
-                        .map_err(|e| run_err(&label, e))?,
-                    x_motion: TensorRef::from_array_view(x_motion.view())
-                        .map_err(|e| run_err(&label, e))?,
-                    t: TensorRef::from_array_view(t_buf.view()).map_err(|e| run_err(&label, e))?,
-                };
-                let inputs = feed(verifier, &obs_values, &cache, Some(&dynamic))?;
-                let out = run(verifier, inputs)?;
-                let score = extract(&label, &out, "score", &[k])?;
-                finite(&label, "score", None, score.iter())?;
+                let label = plan.label.as_str();
+                let dynamic = Dynamic::new(&x_action, &x_motion, &t_buf, label)?;
+                let inputs = feed(plan, &obs_values, &cache, Some(&dynamic))?;
+                let out = run(session, label, inputs)?;
+                let score = extract(label, &out, "score", &[k])?;
+                finite(label, "score", None, score.iter())?;
                 let score: Array1<f32> = score.iter().copied().collect();
                 timing.verifier = Some(t0.elapsed());
                 Some(score)
@@ -374,31 +371,46 @@ struct ObsValues {
     state: Tensor<f32>,
 }
 
+/// The per-step tensors, borrowed zero-copy from the sampler's buffers.
 struct Dynamic<'a> {
     x_action: TensorRef<'a, f32>,
     x_motion: TensorRef<'a, f32>,
     t: TensorRef<'a, f32>,
 }
 
-type Inputs<'v> = Vec<(
-    std::borrow::Cow<'static, str>,
+impl<'a> Dynamic<'a> {
+    fn new(
+        x_action: &'a Array3<f32>,
+        x_motion: &'a ndarray::Array4<f32>,
+        t: &'a Array1<f32>,
+        label: &str,
+    ) -> Result<Self, PolicyError> {
+        Ok(Self {
+            x_action: TensorRef::from_array_view(x_action.view()).map_err(|e| run_err(label, e))?,
+            x_motion: TensorRef::from_array_view(x_motion.view()).map_err(|e| run_err(label, e))?,
+            t: TensorRef::from_array_view(t.view()).map_err(|e| run_err(label, e))?,
+        })
+    }
+}
+
+type Inputs<'i, 'v> = Vec<(
+    std::borrow::Cow<'i, str>,
     ort::session::SessionInputValue<'v>,
 )>;
 
-fn feed<'v>(
-    stage: &Stage,
+fn feed<'i, 'v>(
+    plan: &'i Plan,
     obs: &'v ObsValues,
     cache: &'v HashMap<String, DynValue>,
     dynamic: Option<&'v Dynamic<'_>>,
-) -> Result<Inputs<'v>, PolicyError> {
+) -> Result<Inputs<'i, 'v>, PolicyError> {
     let missing = |name: &str| {
         PolicyError::Request(format!(
             "{}: input {name} has no value at this stage",
-            stage.label
+            plan.label
         ))
     };
-    stage
-        .inputs
+    plan.inputs
         .iter()
         .map(|(name, source)| {
             let value: ort::session::SessionInputValue<'v> = match source {
@@ -413,21 +425,17 @@ fn feed<'v>(
                 Source::T => dynamic.ok_or_else(|| missing(name))?.t.view().into(),
                 Source::Encoder(n) => cache.get(n).ok_or_else(|| missing(name))?.into(),
             };
-            Ok((std::borrow::Cow::Owned(name.clone()), value))
+            Ok((std::borrow::Cow::Borrowed(name.as_str()), value))
         })
         .collect()
 }
 
 fn run<'s>(
-    stage: &'s mut Stage,
-    inputs: Inputs<'_>,
+    session: &'s mut GraphSession,
+    label: &str,
+    inputs: Inputs<'_, '_>,
 ) -> Result<ort::session::SessionOutputs<'s>, PolicyError> {
-    let label = stage.label.clone();
-    stage
-        .session
-        .session
-        .run(inputs)
-        .map_err(|e| run_err(&label, e))
+    session.session.run(inputs).map_err(|e| run_err(label, e))
 }
 
 fn run_err(graph: &str, e: impl std::fmt::Display) -> PolicyError {
