@@ -16,7 +16,10 @@ use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
 
-use crate::engine::EngineConfig;
+use crate::{
+    engine::EngineConfig,
+    pipeline::{PipelineConfig, SafetyConfig},
+};
 
 /// The whole config file.
 #[derive(Debug, Clone, Default, Deserialize, PartialEq)]
@@ -28,6 +31,40 @@ pub struct Config {
     /// Which bundle to run and how.
     #[serde(default)]
     pub model: ModelConfig,
+    /// The robot to drive.
+    #[serde(default)]
+    pub robot: RobotConfig,
+    /// The robot's limits, enforced on every action.
+    #[serde(default)]
+    pub safety: SafetyConfig,
+    /// Chunk transitions and scheduling.
+    #[serde(default)]
+    pub pipeline: PipelineConfig,
+    /// `--record` defaults.
+    #[serde(default)]
+    pub record: RecordConfig,
+}
+
+/// `[robot]`.
+#[derive(Debug, Clone, Default, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct RobotConfig {
+    /// `sim` (default) or `serial:/dev/PATH`.
+    pub kind: Option<String>,
+    /// Control rate; default the bundle's `control.rate_hz`.
+    pub rate_hz: Option<f64>,
+    /// Seed of the simulated scene.
+    pub sim_seed: Option<u64>,
+}
+
+/// `[record]`.
+#[derive(Debug, Clone, Default, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct RecordConfig {
+    /// MCAP file to write.
+    pub path: Option<PathBuf>,
+    /// Record images with every Nth observation (0 = never; default 10).
+    pub image_every: Option<u32>,
 }
 
 /// `[model]`.
@@ -65,9 +102,13 @@ impl Config {
         let mut config: Config =
             toml::from_str(&text).map_err(|e| fail(e.to_string().trim_end().to_string()))?;
         let base = path.parent().unwrap_or(Path::new("."));
-        for p in [config.model.dir.as_mut(), config.runtime.ort_lib.as_mut()]
-            .into_iter()
-            .flatten()
+        for p in [
+            config.model.dir.as_mut(),
+            config.runtime.ort_lib.as_mut(),
+            config.record.path.as_mut(),
+        ]
+        .into_iter()
+        .flatten()
         {
             if p.is_relative() {
                 *p = base.join(&*p);

@@ -19,19 +19,29 @@ pub enum Error {
     /// The config file is wrong.
     #[error(transparent)]
     Config(#[from] crate::config::ConfigError),
+    /// The closed loop could not run or stopped on a fault.
+    #[error(transparent)]
+    Pipeline(#[from] crate::pipeline::PipelineError),
 }
 
 impl Error {
-    /// Exit code: 2 bad input or request, 3 invalid bundle, 4 ONNX Runtime or provider
+    /// Exit code: 6 robot fault (the arm was left holding), 2 bad input or request, 3 invalid bundle, 4 ONNX Runtime or provider
     /// unavailable, 5 inference failed (a graph errored or produced NaN).
     pub fn exit_code(&self) -> i32 {
         use crate::policy::PolicyError as P;
         match self {
             Error::Npz(_) | Error::Config(_) => 2,
             Error::Bundle(_) => 3,
-            Error::Engine(_) | Error::Policy(P::Engine(_)) => 4,
-            Error::Policy(P::Input { .. } | P::Request(_)) => 2,
-            Error::Policy(_) => 5,
+            Error::Engine(_) => 4,
+            Error::Policy(p) | Error::Pipeline(crate::pipeline::PipelineError::Policy(p)) => {
+                match p {
+                    P::Engine(_) => 4,
+                    P::Input { .. } | P::Request(_) => 2,
+                    _ => 5,
+                }
+            }
+            Error::Pipeline(crate::pipeline::PipelineError::Config(_)) => 2,
+            Error::Pipeline(_) => 6,
         }
     }
 }

@@ -19,6 +19,10 @@ pub mod config;
 pub mod engine;
 mod error;
 pub mod npz;
+pub mod pipeline;
 pub mod policy;
+pub mod record;
+pub mod robot;
+pub mod sim;
 
 pub use error::Error;

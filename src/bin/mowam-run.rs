@@ -28,7 +28,7 @@ struct Cli {
     #[arg(long, global = true, default_value = "warn")]
     log: String,
     #[command(subcommand)]
-    command: Command,
+    command: Option<Command>,
 }
 
 #[derive(Args)]
@@ -58,6 +58,8 @@ struct RuntimeArgs {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Drive a robot in closed loop (the default): the built-in simulated arm unless told otherwise.
+    Run(RunArgs),
     /// Produce one action chunk from an observation file.
     Infer(InferArgs),
     /// Validate a bundle and describe its graphs, dims and instructions (no ONNX Runtime needed).
@@ -68,6 +70,43 @@ enum Command {
     },
     /// Show the ONNX Runtime library found and which execution providers work here.
     Doctor,
+}
+
+#[derive(Args, Default)]
+struct RunArgs {
+    /// Bundle directory (default: [model] dir, else the committed tiny bundle).
+    #[arg(long, value_name = "DIR")]
+    model: Option<PathBuf>,
+    /// `sim`, or `serial:/dev/PATH` for a controller on a serial line.
+    #[arg(long)]
+    robot: Option<String>,
+    /// Candidates K per chunk.
+    #[arg(long, short = 'k')]
+    candidates: Option<usize>,
+    /// Instruction text as listed in the bundle (default: its first).
+    #[arg(long)]
+    instruction: Option<String>,
+    /// Episodes (the simulated scene is reset with a new seed for each).
+    #[arg(long)]
+    episodes: Option<u32>,
+    /// Seconds of control per episode.
+    #[arg(long, value_name = "S")]
+    duration: Option<f64>,
+    /// Chunk hand-over: switch, blend or inpaint.
+    #[arg(long, value_enum)]
+    transition: Option<mowam::pipeline::Transition>,
+    /// Record observations, chunks, actions and events to an MCAP file (opens in Foxglove).
+    #[arg(long, value_name = "FILE.mcap")]
+    record: Option<PathBuf>,
+    /// As fast as possible in virtual time (evaluation), instead of real time.
+    #[arg(long)]
+    fast: bool,
+    /// Seed for noise and scenes.
+    #[arg(long)]
+    seed: Option<u64>,
+    /// No live progress line.
+    #[arg(long)]
+    quiet: bool,
 }
 
 #[derive(Args)]
@@ -132,7 +171,33 @@ fn run(cli: Cli) -> anyhow::Result<String> {
         flag.or_else(|| config.model.dir.clone())
             .context("no bundle given: pass --model DIR (or set [model] dir in --config)")
     };
-    match cli.command {
+    match cli.command.unwrap_or(Command::Run(RunArgs::default())) {
+        Command::Run(a) => {
+            let model = a
+                .model
+                .or_else(|| config.model.dir.clone())
+                .unwrap_or_else(default_bundle);
+            let stop =
+                mowam::record::install_interrupt_flag().map_err(|e| anyhow::anyhow!("{e}"))?;
+            let req = mowam::commands::run::RunRequest {
+                model,
+                robot: a
+                    .robot
+                    .or_else(|| config.robot.kind.clone())
+                    .unwrap_or_else(|| "sim".into()),
+                candidates: a.candidates.or(config.model.candidates).unwrap_or(1),
+                instruction: a.instruction.or_else(|| config.model.instruction.clone()),
+                episodes: a.episodes.unwrap_or(1),
+                duration_s: a.duration.unwrap_or(10.0),
+                transition: a.transition,
+                record: a.record,
+                fast: a.fast,
+                seed: a.seed.or(config.model.seed).unwrap_or(0),
+                progress: !a.quiet,
+                config: config.clone(),
+            };
+            Ok(mowam::commands::run::run(&req, engine, stop)?)
+        }
         Command::Inspect { model: m } => {
             let bundle = Bundle::open(model(m)?).map_err(mowam::Error::from)?;
             Ok(inspect::render(&bundle))
@@ -159,6 +224,11 @@ fn run(cli: Cli) -> anyhow::Result<String> {
             Ok(infer::run(&req, engine)?)
         }
     }
+}
+
+/// The committed tiny bundle, so a bare `mowam-run` in a checkout does something real.
+fn default_bundle() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("models/mowam-tiny")
 }
 
 fn engine_config(flags: &RuntimeArgs, mut from_file: EngineConfig) -> EngineConfig {

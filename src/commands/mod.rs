@@ -3,3 +3,4 @@
 pub mod doctor;
 pub mod infer;
 pub mod inspect;
+pub mod run;

@@ -10,6 +10,7 @@
 //! ```
 
 mod error;
+mod guidance;
 mod inputs;
 pub mod schedule;
 
@@ -22,6 +23,7 @@ use ndarray::{Array1, Array2, Array3, ArrayView, Axis, Dimension};
 use ort::value::{DynValue, Tensor, TensorRef};
 
 pub use error::PolicyError;
+pub use guidance::Guidance;
 pub use inputs::{Noise, Observation};
 pub use schedule::Step;
 
@@ -122,6 +124,7 @@ pub struct Policy {
     bundle: Bundle,
     dims: Dims,
     steps: Vec<Step>,
+    sigmas: Vec<f64>,
     encoder: Stage,
     denoiser: Stage,
     verifier: Option<Stage>,
@@ -177,6 +180,7 @@ impl Policy {
         Ok(Self {
             dims: bundle.dims,
             steps: schedule::steps(s.steps, s.shift, s.time_scale),
+            sigmas: schedule::sigmas(s.steps, s.shift),
             bundle,
             encoder,
             denoiser,
@@ -188,6 +192,18 @@ impl Policy {
     /// The bundle this policy runs.
     pub fn bundle(&self) -> &Bundle {
         &self.bundle
+    }
+
+    /// Converts raw actions `[H, A]` to the model's normalised units (inverse of decoding).
+    pub fn actions_to_model(&self, raw: ndarray::ArrayView2<'_, f32>) -> Array2<f32> {
+        let a = &self.bundle.manifest.action;
+        let mut out = raw.to_owned();
+        for mut row in out.rows_mut() {
+            for ((v, s), o) in row.iter_mut().zip(&a.scale).zip(&a.offset) {
+                *v = (*v - o) / s;
+            }
+        }
+        out
     }
 
     /// The provider each graph runs on, with the fallback reason if one happened.
@@ -240,12 +256,39 @@ impl Policy {
         k: usize,
         noise: &Noise,
     ) -> Result<Chunk, PolicyError> {
+        self.infer_guided(obs, lang, k, noise, None)
+    }
+
+    /// Like [`Policy::infer`], with the action prefix held to committed actions (inpainting).
+    pub fn infer_guided(
+        &mut self,
+        obs: &Observation,
+        lang: &Language,
+        k: usize,
+        noise: &Noise,
+        guidance: Option<&Guidance>,
+    ) -> Result<Chunk, PolicyError> {
         let started = Instant::now();
         let k = noise.candidates().unwrap_or(k);
         self.check_candidates(k)?;
         obs.check(&self.dims)?;
         check_language(lang, &self.dims)?;
+        if let Some(g) = guidance {
+            let want = (self.dims.horizon, self.dims.action_dim);
+            if g.actions.dim() != want || g.weights.len() != want.0 {
+                return Err(PolicyError::Request(format!(
+                    "inpainting guidance is [{}, {}] with {} weights, the bundle's chunk is [{}, {}]",
+                    g.actions.nrows(),
+                    g.actions.ncols(),
+                    g.weights.len(),
+                    want.0,
+                    want.1
+                )));
+            }
+        }
         let (mut x_action, mut x_motion) = noise.draw(k, &self.dims)?;
+        // Inpainting needs each candidate's starting noise at every step.
+        let initial_action = guidance.map(|_| x_action.clone());
         let mut timing = ChunkTiming::default();
 
         // Observation-level tensors: built once, batch 1, shared by every graph by reference.
@@ -292,6 +335,9 @@ impl Policy {
         for (i, step) in self.steps.iter().enumerate() {
             t_buf.fill(step.t);
             let t0 = Instant::now();
+            if let (Some(g), Some(eps)) = (guidance, &initial_action) {
+                g.apply(&mut x_action, eps, self.sigmas[i] as f32);
+            }
             let Stage { plan, session } = &mut self.denoiser;
             let label = plan.label.as_str();
             {
@@ -317,6 +363,9 @@ impl Policy {
                 );
             }
             timing.steps.push(t0.elapsed());
+        }
+        if let (Some(g), Some(eps)) = (guidance, &initial_action) {
+            g.apply(&mut x_action, eps, 0.0);
         }
 
         // Verifier picks among candidates; with one candidate there is nothing to pick.

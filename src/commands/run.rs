@@ -1,0 +1,310 @@
+//! `mowam-run run`: the closed loop on a robot (the built-in simulated arm by default).
+
+use std::{
+    fmt::Write,
+    path::PathBuf,
+    sync::{atomic::AtomicBool, Arc},
+    time::Duration,
+};
+
+use crate::{
+    bundle::{Bundle, Language},
+    config::Config,
+    engine::{Engine, EngineConfig},
+    pipeline::{self, PipelineConfig, PipelineError, Producer, RunReport, Timing, Transition},
+    policy::{Policy, PolicyError},
+    record::{RecordOptions, Recorder},
+    robot::sim::sim_pair,
+    sim::SimConfig,
+};
+
+/// Everything `run` needs beyond the engine settings.
+#[derive(Debug, Clone)]
+pub struct RunRequest {
+    /// Bundle directory.
+    pub model: PathBuf,
+    /// `sim` or `serial:/dev/PATH`.
+    pub robot: String,
+    /// Candidates per chunk.
+    pub candidates: usize,
+    /// Instruction text (default: the bundle's first).
+    pub instruction: Option<String>,
+    /// Episodes to run.
+    pub episodes: u32,
+    /// Seconds of control per episode.
+    pub duration_s: f64,
+    /// Overrides `[pipeline] transition`.
+    pub transition: Option<Transition>,
+    /// MCAP file to record to.
+    pub record: Option<PathBuf>,
+    /// Virtual time, as fast as possible (evaluation) instead of real time.
+    pub fast: bool,
+    /// Seed for noise and scenes.
+    pub seed: u64,
+    /// Print progress while running.
+    pub progress: bool,
+    /// Robot, safety, pipeline and record settings from the config file.
+    pub config: Config,
+}
+
+fn config_err(e: impl Into<String>) -> crate::Error {
+    PipelineError::Config(e.into()).into()
+}
+
+/// Runs the closed loop; returns the summary. `stop` ends the run early (Ctrl-C).
+pub fn run(
+    req: &RunRequest,
+    engine_config: EngineConfig,
+    stop: Arc<AtomicBool>,
+) -> Result<String, crate::Error> {
+    let bundle = Bundle::open(&req.model)?;
+    let m = bundle.manifest.clone();
+    let instruction = match &req.instruction {
+        Some(t) => bundle.instruction(t).ok_or_else(|| {
+            PolicyError::Request(format!(
+                "instruction {t:?} is not in the bundle; it lists: {}",
+                bundle
+                    .instructions
+                    .iter()
+                    .map(|i| format!("{:?}", i.text))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ))
+        })?,
+        None => bundle.instructions.first().ok_or_else(|| {
+            PolicyError::Request("the bundle lists no instructions; pass --instruction".into())
+        })?,
+    };
+    let language: Language = instruction.language.clone();
+    let text = instruction.text.clone();
+    if req.robot != "sim" {
+        return Err(match req.robot.strip_prefix("serial:") {
+            Some(path) => config_err(format!(
+                "--robot serial:{path}: the serial controller link is not part of this build yet; use --robot sim"
+            )),
+            None => config_err(format!("--robot {}: expected `sim` or `serial:/dev/PATH`", req.robot)),
+        });
+    }
+    req.config.safety.validate().map_err(config_err)?;
+    let mut pcfg: PipelineConfig = req.config.pipeline.clone();
+    if let Some(t) = req.transition {
+        pcfg.transition = t;
+    }
+    let rate = req.config.robot.rate_hz.unwrap_or(m.control.rate_hz);
+    if !(rate.is_finite() && rate > 0.0) {
+        return Err(config_err(format!(
+            "robot.rate_hz is {rate}, must be positive"
+        )));
+    }
+    if !(req.duration_s.is_finite() && req.duration_s > 0.0) || req.episodes == 0 {
+        return Err(config_err(
+            "--duration must be positive and --episodes at least 1",
+        ));
+    }
+    let timing = Timing {
+        period: Duration::from_secs_f64(1.0 / rate),
+        execute: m.control.execute,
+        horizon: m.action.horizon,
+    };
+    let steps = (req.duration_s * rate).round() as u64;
+    let sim_config = SimConfig {
+        views: m.observation.views.clone(),
+        height: m.observation.height,
+        width: m.observation.width,
+        rate_hz: rate,
+        seed: req.config.robot.sim_seed.unwrap_or(req.seed),
+        ..SimConfig::default()
+    };
+
+    let engine = Engine::load(engine_config)?;
+    let record_path = req
+        .record
+        .clone()
+        .or_else(|| req.config.record.path.clone());
+    let recorder = match &record_path {
+        Some(p) => Some(
+            Recorder::create(
+                p,
+                RecordOptions {
+                    image_every: req.config.record.image_every.unwrap_or(10),
+                    ..RecordOptions::default()
+                },
+            )
+            .map_err(|e| config_err(e.to_string()))?,
+        ),
+        None => None,
+    };
+    let sender = recorder.as_ref().map(Recorder::sender);
+
+    let mut out = String::new();
+    let _ = writeln!(
+        out,
+        "run        {} on the simulated arm, {} candidates, \"{text}\", {} transition, {rate} Hz, {} episode(s) x {:.1} s, {}",
+        m.name,
+        req.candidates,
+        pcfg.transition,
+        req.episodes,
+        req.duration_s,
+        if req.fast { "as fast as possible (virtual time)" } else { "real time" }
+    );
+    let mut fast_producer: Option<Producer> = None;
+    let mut reports: Vec<RunReport> = Vec::new();
+    for episode in 0..req.episodes {
+        if stop.load(std::sync::atomic::Ordering::Relaxed) {
+            break;
+        }
+        let ep_seed = req.seed.wrapping_add(episode as u64);
+        let (mut arm, mut cameras) =
+            sim_pair(sim_config.clone(), ep_seed).map_err(|e| config_err(e.to_string()))?;
+        let report = if req.fast {
+            let producer = match fast_producer.as_mut() {
+                Some(p) => p,
+                None => {
+                    let policy = Policy::load(bundle.clone(), &engine)?;
+                    fast_producer.insert(Producer::new(
+                        policy,
+                        language.clone(),
+                        req.candidates,
+                        pcfg.transition,
+                        req.seed,
+                    )?)
+                }
+            };
+            let delay = match pcfg.simulated_delay_steps {
+                Some(d) => d,
+                None => measured_delay(producer, &mut cameras, &arm, timing)?,
+            };
+            pipeline::run_fast(
+                producer,
+                &mut arm,
+                &mut cameras,
+                &pcfg,
+                &req.config.safety,
+                timing,
+                delay,
+                steps,
+                sender.as_ref(),
+                |_, _, _, _, _| {},
+            )?
+        } else {
+            let b = bundle.clone();
+            let e = engine.clone();
+            let lang = language.clone();
+            let (k, tr, seed) = (req.candidates, pcfg.transition, req.seed);
+            let make: pipeline::MakeProducer =
+                Box::new(move || Producer::new(Policy::load(b, &e)?, lang, k, tr, seed));
+            let clock: Arc<dyn pipeline::Clock> = Arc::new(pipeline::RealClock::new());
+            let started = std::time::Instant::now();
+            let mut p = pipeline::Pipeline::start(
+                make,
+                Box::new(arm),
+                Box::new(cameras),
+                clock,
+                timing,
+                pcfg.clone(),
+                req.config.safety,
+                bundle.dims,
+                sender.clone(),
+                m.observation.views.clone(),
+                m.motion.views.clone(),
+            )?;
+            if episode == 0 {
+                for w in &p.rt.warnings {
+                    tracing::warn!("real-time: {w}");
+                }
+            }
+            let printer = req
+                .progress
+                .then(|| spawn_progress(p.progress.clone(), steps, stop.clone()));
+            let ran = p.control.run(steps, &stop);
+            let result = p.finish(ran, started.elapsed());
+            if let Some((done, h)) = printer {
+                done.store(true, std::sync::atomic::Ordering::Relaxed);
+                let _ = h.join();
+            }
+            result?
+        };
+        let _ = writeln!(
+            out,
+            "\nepisode {episode} (seed {ep_seed})\n{}",
+            indent(&report.render(rate))
+        );
+        reports.push(report);
+    }
+    if let Some(rec) = recorder {
+        let stats = rec.finish().map_err(|e| config_err(e.to_string()))?;
+        let _ = writeln!(
+            out,
+            "recorded   {} ({} messages, {} dropped)",
+            record_path
+                .as_ref()
+                .map(|p| p.display().to_string())
+                .unwrap_or_default(),
+            stats.messages_per_topic.values().sum::<u64>(),
+            stats.dropped
+        );
+    }
+    if stop.load(std::sync::atomic::Ordering::Relaxed) {
+        let _ = writeln!(out, "stopped    by interrupt; the arm was left holding");
+    }
+    Ok(out)
+}
+
+/// Measures the inference delay in control steps from two warm-up chunks.
+fn measured_delay(
+    producer: &mut Producer,
+    cameras: &mut crate::robot::sim::SimCameras,
+    arm: &crate::robot::sim::SimArmIo,
+    timing: Timing,
+) -> Result<u32, crate::Error> {
+    use crate::robot::Arm;
+    let dims = producer.policy().bundle().dims;
+    let mut images = ndarray::Array4::<u8>::zeros((dims.views, dims.height, dims.width, 3));
+    let obs = pipeline::observe(cameras, &arm.state(), &mut images).map_err(PipelineError::from)?;
+    let mut worst = Duration::ZERO;
+    for _ in 0..2 {
+        worst = worst.max(producer.policy_mut_infer_once(&obs)?);
+    }
+    Ok((worst.as_secs_f64() / timing.period.as_secs_f64()).ceil() as u32 + 1)
+}
+
+fn indent(s: &str) -> String {
+    s.lines()
+        .map(|l| format!("  {l}"))
+        .collect::<Vec<_>>()
+        .join("\n")
+}
+
+fn spawn_progress(
+    progress: pipeline::Progress,
+    steps: u64,
+    stop: Arc<AtomicBool>,
+) -> (Arc<AtomicBool>, std::thread::JoinHandle<()>) {
+    use std::io::IsTerminal;
+    let done = Arc::new(AtomicBool::new(false));
+    let d = done.clone();
+    let tty = std::io::stderr().is_terminal();
+    let h = std::thread::spawn(move || {
+        let every = if tty {
+            Duration::from_millis(250)
+        } else {
+            Duration::from_secs(2)
+        };
+        while !d.load(std::sync::atomic::Ordering::Relaxed)
+            && !stop.load(std::sync::atomic::Ordering::Relaxed)
+        {
+            std::thread::sleep(every);
+            let (step, chunks, holds) = progress.read();
+            let line = format!("step {step:>6}/{steps}  chunks {chunks:>4}  holds {holds:>4}");
+            if tty {
+                eprint!("\r{line}");
+            } else {
+                eprintln!("{line}");
+            }
+        }
+        if tty {
+            eprintln!();
+        }
+    });
+    (done, h)
+}

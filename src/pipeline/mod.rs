@@ -1,0 +1,342 @@
+//! The closed loop: inference of the next chunk overlaps execution of the current one.
+//!
+//! ```text
+//!  observation thread ──(latest-value slot)──► inference worker (owns the ONNX Runtime sessions)
+//!         ▲                                          │ chunk, tagged with its observation's step
+//!         │ state/snapshots                          ▼
+//!  robot I/O thread ◄──(command queue)── control executor: ticks at control.rate_hz on absolute
+//!                                          deadlines, plays action (now − obs_step), safety layer
+//! ```
+//!
+//! Every hand-off is a lock-free `crossbeam` queue; the control thread never allocates, locks,
+//! blocks or logs in steady state (`tests/control_alloc.rs` counts its allocations). The same
+//! executor, scheduler and safety layer also run in a single-threaded, virtual-time mode
+//! ([`run_fast`]) for evaluation as fast as possible, with a fixed simulated inference delay.
+
+pub mod clock;
+pub mod executor;
+mod producer;
+mod realtime;
+mod recording;
+pub mod rt;
+pub mod safety;
+pub mod schedule;
+pub mod stats;
+
+use std::time::Duration;
+
+use serde::Deserialize;
+
+pub use clock::{Clock, ManualClock, RealClock};
+pub use executor::{ChunkBuf, Executor, ExecutorCounters, HoldReason, Play, Transition};
+pub use producer::{Produced, Producer};
+pub use realtime::{run_realtime, ControlLoop, MakeProducer, Pipeline, Progress};
+pub use safety::{SafetyConfig, SafetyEvent};
+
+use crate::{
+    policy::{Observation, PolicyError},
+    robot::{Arm, ArmState, Cameras, Command, RobotError},
+};
+
+/// How the loop runs. The `[pipeline]` table of the robot config.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct PipelineConfig {
+    /// Chunk hand-over.
+    pub transition: Transition,
+    /// Steps of cross-fade for `blend`.
+    pub blend_steps: usize,
+    /// Extra steps of head start on top of the p95 delay when requesting the next chunk.
+    pub request_margin: u32,
+    /// An observation older than this is not used for inference.
+    #[serde(with = "millis")]
+    pub max_observation_age: Duration,
+    /// Inference delay (control steps) assumed in virtual-time mode; `None`: measured at
+    /// start-up from warm-up chunks.
+    pub simulated_delay_steps: Option<u32>,
+}
+
+impl Default for PipelineConfig {
+    fn default() -> Self {
+        Self {
+            transition: Transition::Inpaint,
+            blend_steps: 4,
+            request_margin: 1,
+            max_observation_age: Duration::from_millis(200),
+            simulated_delay_steps: None,
+        }
+    }
+}
+
+mod millis {
+    use serde::{Deserialize, Deserializer};
+    use std::time::Duration;
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Duration, D::Error> {
+        let ms = f64::deserialize(d)?;
+        if !(ms.is_finite() && ms > 0.0) {
+            return Err(serde::de::Error::custom(format!(
+                "{ms} ms must be a positive number"
+            )));
+        }
+        Ok(Duration::from_secs_f64(ms / 1e3))
+    }
+}
+
+/// A loop that could not run, or stopped on a fault.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum PipelineError {
+    /// The policy failed (the arm held; nothing unsafe was sent).
+    #[error(transparent)]
+    Policy(#[from] PolicyError),
+    /// The robot failed.
+    #[error("robot: {0}")]
+    Robot(#[from] RobotError),
+    /// A setting that cannot work.
+    #[error("{0}")]
+    Config(String),
+}
+
+/// What a run did, for the summary.
+#[derive(Debug, Clone, Default)]
+pub struct RunReport {
+    /// Control steps run.
+    pub steps: u64,
+    /// Executor counters (holds, starvations, chunks...).
+    pub executor: ExecutorCounters,
+    /// Chunks produced by the policy.
+    pub chunks_produced: u64,
+    /// Inference wall latency per chunk, ms, in order.
+    pub latencies_ms: Vec<f64>,
+    /// Inference delay in control steps, p95, at the end.
+    pub delay_p95_steps: u32,
+    /// Ticks whose start missed its deadline by more than one period.
+    pub deadline_misses: u64,
+    /// Control-period jitter (wake-up lateness).
+    pub jitter: stats::DurationHistogram,
+    /// Safety events by kind.
+    pub safety: [u64; 5],
+    /// Observations too old to use.
+    pub stale_observations: u64,
+    /// Commands the robot I/O side did not take in time.
+    pub commands_dropped: u64,
+    /// Wall time of the run.
+    pub wall: Duration,
+}
+
+impl RunReport {
+    /// Human-readable summary table.
+    pub fn render(&self, rate_hz: f64) -> String {
+        use std::fmt::Write;
+        let mut s = String::new();
+        let mut lat = self.latencies_ms.clone();
+        lat.sort_by(f64::total_cmp);
+        let e = &self.executor;
+        let _ = writeln!(
+            s,
+            "steps            {} ({:.1} s of control at {rate_hz} Hz, {:.1} s wall)",
+            self.steps,
+            self.steps as f64 / rate_hz,
+            self.wall.as_secs_f64()
+        );
+        let _ = writeln!(
+            s,
+            "chunks           {} produced, {} started, {} late (dropped), {} stale actions skipped",
+            self.chunks_produced, e.chunks_started, e.chunks_late, e.actions_skipped
+        );
+        let _ = writeln!(
+            s,
+            "inference        p50 {:.1} ms  p95 {:.1} ms  p99 {:.1} ms  max {:.1} ms  (delay p95 {} steps)",
+            stats::percentile(&lat, 0.5),
+            stats::percentile(&lat, 0.95),
+            stats::percentile(&lat, 0.99),
+            lat.last().copied().unwrap_or(f64::NAN),
+            self.delay_p95_steps
+        );
+        let us = |d: Duration| d.as_secs_f64() * 1e6;
+        let _ = writeln!(
+            s,
+            "control jitter   p50 {:.0} µs  p99 {:.0} µs  max {:.0} µs  deadline misses {}",
+            us(self.jitter.quantile(0.5)),
+            us(self.jitter.quantile(0.99)),
+            us(self.jitter.max()),
+            self.deadline_misses
+        );
+        let _ = writeln!(
+            s,
+            "holds            {} at start-up, {} starved",
+            e.startup_holds, e.starvations
+        );
+        let names = [
+            "delta clipped",
+            "workspace clipped",
+            "gripper clipped",
+            "non-finite",
+            "wrong length",
+        ];
+        let safety: Vec<String> = names
+            .iter()
+            .zip(self.safety)
+            .map(|(n, c)| format!("{n} {c}"))
+            .collect();
+        let _ = writeln!(s, "safety events    {}", safety.join(", "));
+        let _ = writeln!(
+            s,
+            "observations     {} too old to use; commands dropped {}",
+            self.stale_observations, self.commands_dropped
+        );
+        s
+    }
+}
+
+/// Control-step bookkeeping shared by both modes.
+#[derive(Debug, Clone, Copy)]
+pub struct Timing {
+    /// Control period.
+    pub period: Duration,
+    /// Actions per chunk executed before the next takes over.
+    pub execute: usize,
+    /// Chunk length.
+    pub horizon: usize,
+}
+
+impl Timing {
+    /// Step whose deadline is the latest at or before `t`.
+    pub fn step_at(&self, t: Duration) -> u64 {
+        (t.as_nanos() / self.period.as_nanos().max(1)) as u64
+    }
+    /// Deadline of `step`.
+    pub fn deadline(&self, step: u64) -> Duration {
+        self.period * step as u32
+    }
+}
+
+fn command_from(
+    play: &Play,
+    action: &[f32],
+    state: &ArmState,
+    safety_cfg: &SafetyConfig,
+    counts: &mut [u64; 5],
+) -> (Command, safety::SafetyEvents) {
+    match play {
+        Play::Hold(_) => (Command::Hold, safety::SafetyEvents::default()),
+        Play::Action { .. } => {
+            let mut values = [0.0f32; 16];
+            let len = action.len().min(16);
+            values[..len].copy_from_slice(&action[..len]);
+            let (verdict, events) =
+                safety::check(safety_cfg, &mut values[..len], state.ee_position);
+            for e in events.iter() {
+                counts[e as usize] += 1;
+            }
+            match verdict {
+                safety::Verdict::Send => (Command::Action { values, len }, events),
+                safety::Verdict::Hold => (Command::Hold, events),
+            }
+        }
+    }
+}
+
+/// Observation from the cameras and the arm state, in the bundle's layout.
+pub fn observe(
+    cameras: &mut dyn Cameras,
+    state: &ArmState,
+    images: &mut ndarray::Array4<u8>,
+) -> Result<Observation, RobotError> {
+    let buf = images
+        .as_slice_mut()
+        .ok_or_else(|| RobotError("image buffer not contiguous".into()))?;
+    cameras.capture(buf)?;
+    Ok(Observation {
+        images: images.clone(),
+        state: ndarray::Array1::from(state.vector().to_vec()),
+    })
+}
+
+/// Runs `steps` control steps in virtual time, single-threaded and deterministic: a chunk
+/// requested at step `n` arrives at `n + delay`.
+#[allow(clippy::too_many_arguments)]
+pub fn run_fast(
+    producer: &mut Producer,
+    arm: &mut dyn Arm,
+    cameras: &mut dyn Cameras,
+    config: &PipelineConfig,
+    safety_cfg: &SafetyConfig,
+    timing: Timing,
+    delay: u32,
+    steps: u64,
+    recorder: Option<&crate::record::RecordSender>,
+    mut on_step: impl FnMut(u64, &Play, &Command, &ArmState, Option<&Produced>),
+) -> Result<RunReport, PipelineError> {
+    schedule::check_horizons(delay as usize, timing.execute, timing.horizon)
+        .map_err(PipelineError::Config)?;
+    let started = std::time::Instant::now();
+    let dims = producer.policy().bundle().dims;
+    let mut images = ndarray::Array4::<u8>::zeros((dims.views, dims.height, dims.width, 3));
+    let mut executor = Executor::new(config.transition, config.blend_steps);
+    let mut tracker = schedule::LatencyTracker::new();
+    let mut report = RunReport::default();
+    let mut pending: Option<(ChunkBuf, u64)> = None;
+    let mut spare: Vec<ChunkBuf> = Vec::new();
+    let mut action = vec![0.0f32; dims.action_dim];
+    let manifest = &producer.policy().bundle().manifest;
+    let views = manifest.observation.views.clone();
+    let motion_views = manifest.motion.views.clone();
+    for step in 0..steps {
+        let time_ns = timing.deadline(step).as_nanos() as u64;
+        let mut produced = None;
+        if let Some((buf, arrive)) = pending.take() {
+            if arrive <= step {
+                tracker.record((step - buf.obs_step) as u32);
+                spare.extend(executor.accept(buf, step).into_iter().flatten());
+            } else {
+                pending = Some((buf, arrive));
+            }
+        }
+        spare.extend(executor.retire_faded(step));
+        let d95 = tracker.p95().unwrap_or(delay);
+        if pending.is_none()
+            && schedule::should_request(
+                step,
+                executor.active().map(|c| c.obs_step),
+                timing.execute,
+                timing.horizon,
+                d95,
+                config.request_margin,
+            )
+        {
+            let obs = observe(cameras, &arm.state(), &mut images)?;
+            if let Some(rec) = recorder {
+                recording::observation(rec, step, time_ns, &obs, &views);
+            }
+            let p = producer.produce(&obs, step, delay, spare.pop())?;
+            if let Some(rec) = recorder {
+                // In virtual time the chunk becomes available when it arrives.
+                recording::chunk(
+                    rec,
+                    &p,
+                    timing.deadline(step + delay as u64).as_nanos() as u64,
+                    &motion_views,
+                );
+            }
+            report.chunks_produced += 1;
+            report.latencies_ms.push(p.latency.as_secs_f64() * 1e3);
+            pending = Some((p.buf.clone(), step + delay as u64));
+            produced = Some(p);
+        }
+        let play = executor.tick(step, &mut action);
+        let state = arm.state();
+        let (command, events) =
+            command_from(&play, &action, &state, safety_cfg, &mut report.safety);
+        arm.apply(&command)?;
+        if let Some(rec) = recorder {
+            recording::tick(rec, step, time_ns, &play, &command, events);
+        }
+        on_step(step, &play, &command, &state, produced.as_ref());
+    }
+    report.steps = steps;
+    report.executor = executor.counters();
+    report.delay_p95_steps = tracker.p95().unwrap_or(delay);
+    report.wall = started.elapsed();
+    Ok(report)
+}

@@ -1,0 +1,144 @@
+//! Turns observations into executor chunks: the policy plus the bookkeeping around it
+//! (chunk ids, per-chunk seeds, inpainting guidance from the chunk being executed).
+
+use std::time::Duration;
+
+use ndarray::Array2;
+
+use super::executor::{ChunkBuf, Transition};
+use crate::{
+    bundle::Language,
+    policy::{Chunk, Guidance, Noise, Observation, Policy, PolicyError},
+};
+
+/// One produced chunk with what the summary and the recording need.
+#[derive(Debug)]
+pub struct Produced {
+    /// For the executor.
+    pub buf: ChunkBuf,
+    /// The full policy output (motion, scores, timing).
+    pub chunk: Chunk,
+    /// Wall time of the inference.
+    pub latency: Duration,
+}
+
+/// Owns the policy on the inference side.
+pub struct Producer {
+    policy: Policy,
+    language: Language,
+    candidates: usize,
+    transition: Transition,
+    seed: u64,
+    next_id: u64,
+    /// The last chunk handed out (obs step, raw actions), for inpainting the next one.
+    last: Option<(u64, Array2<f32>)>,
+}
+
+impl Producer {
+    /// A producer for `candidates` candidates per chunk.
+    pub fn new(
+        policy: Policy,
+        language: Language,
+        candidates: usize,
+        transition: Transition,
+        seed: u64,
+    ) -> Result<Self, PolicyError> {
+        policy.check_candidates(candidates)?;
+        Ok(Self {
+            policy,
+            language,
+            candidates,
+            transition,
+            seed,
+            next_id: 1,
+            last: None,
+        })
+    }
+
+    /// The policy.
+    pub fn policy(&self) -> &Policy {
+        &self.policy
+    }
+
+    /// Runs one throw-away chunk (warm-up), returning its wall time.
+    pub fn policy_mut_infer_once(&mut self, obs: &Observation) -> Result<Duration, PolicyError> {
+        let started = std::time::Instant::now();
+        self.policy.infer(
+            obs,
+            &self.language,
+            self.candidates,
+            &Noise::Seeded(self.seed),
+        )?;
+        Ok(started.elapsed())
+    }
+
+    /// Computes the chunk for an observation taken at control step `obs_step`; `delay` is the
+    /// expected number of steps until it arrives (the frozen prefix when inpainting).
+    /// `reuse` is a retired buffer to fill instead of allocating a new one.
+    pub fn produce(
+        &mut self,
+        obs: &Observation,
+        obs_step: u64,
+        delay: u32,
+        reuse: Option<ChunkBuf>,
+    ) -> Result<Produced, PolicyError> {
+        let guidance = match (self.transition, &self.last) {
+            (Transition::Inpaint, Some((last_step, last))) => {
+                self.guidance(obs_step, *last_step, last, delay)
+            }
+            _ => None,
+        };
+        let id = self.next_id;
+        let started = std::time::Instant::now();
+        let chunk = self.policy.infer_guided(
+            obs,
+            &self.language,
+            self.candidates,
+            &Noise::Seeded(self.seed.wrapping_add(id)),
+            guidance.as_ref(),
+        )?;
+        let latency = started.elapsed();
+        self.next_id += 1;
+        let (h, a) = chunk.action.dim();
+        let mut buf = reuse.unwrap_or_else(|| ChunkBuf {
+            id,
+            obs_step,
+            horizon: h,
+            dim: a,
+            actions: Vec::with_capacity(h * a),
+        });
+        buf.id = id;
+        buf.obs_step = obs_step;
+        buf.horizon = h;
+        buf.dim = a;
+        buf.actions.clear();
+        buf.actions.extend(chunk.action.iter());
+        self.last = Some((obs_step, chunk.action.clone()));
+        Ok(Produced {
+            buf,
+            chunk,
+            latency,
+        })
+    }
+
+    fn guidance(
+        &self,
+        obs_step: u64,
+        last_step: u64,
+        last: &Array2<f32>,
+        delay: u32,
+    ) -> Option<Guidance> {
+        let offset = obs_step.checked_sub(last_step)? as usize;
+        let h = last.nrows();
+        if offset >= h {
+            return None;
+        }
+        // Row j of the new chunk happens at obs_step + j = last_step + offset + j.
+        let mut committed = Array2::<f32>::zeros(last.dim());
+        committed
+            .slice_mut(ndarray::s![..h - offset, ..])
+            .assign(&last.slice(ndarray::s![offset.., ..]));
+        let model = self.policy.actions_to_model(committed.view());
+        Some(Guidance::ramp(model, delay as usize, h - offset))
+    }
+}

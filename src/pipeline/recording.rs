@@ -1,0 +1,96 @@
+//! What the loop records, in one place for both modes.
+
+use super::{safety::SafetyEvents, Play, Produced, SafetyEvent};
+use crate::{
+    record::{ActionSource, Images, Record, RecordSender, SafetyKind},
+    robot::Command,
+};
+
+fn kind(e: SafetyEvent) -> SafetyKind {
+    match e {
+        SafetyEvent::DeltaClipped => SafetyKind::DeltaClipped,
+        SafetyEvent::WorkspaceClipped => SafetyKind::WorkspaceClipped,
+        SafetyEvent::GripperClipped => SafetyKind::GripperClipped,
+        SafetyEvent::NonFinite => SafetyKind::NonFinite,
+        SafetyEvent::WrongLength => SafetyKind::WrongLength,
+    }
+}
+
+/// Records the executed command and any safety events of one tick. Allocation-free.
+pub(crate) fn tick(
+    rec: &RecordSender,
+    step: u64,
+    time_ns: u64,
+    play: &Play,
+    command: &Command,
+    events: SafetyEvents,
+) {
+    let (values, len) = match command {
+        Command::Action { values, len } => (*values, *len),
+        Command::Hold => ([0.0; 16], 0),
+    };
+    let source = match (play, command) {
+        (Play::Action { chunk, index, .. }, Command::Action { .. }) => ActionSource::Chunk {
+            chunk_id: *chunk,
+            index: *index as u32,
+        },
+        _ => ActionSource::Hold,
+    };
+    if let Ok(r) = Record::action(step, time_ns, &values[..len], source) {
+        let _ = rec.try_record(r);
+    }
+    for e in events.iter() {
+        let _ = rec.try_record(Record::Safety {
+            step,
+            time_ns,
+            kind: kind(e),
+            detail: [0.0; 4],
+        });
+    }
+    if matches!(play, Play::Hold(super::HoldReason::Starved)) {
+        let _ = rec.try_record(Record::Safety {
+            step,
+            time_ns,
+            kind: SafetyKind::ChunkLate,
+            detail: [0.0; 4],
+        });
+    }
+}
+
+/// Records a produced chunk.
+pub(crate) fn chunk(rec: &RecordSender, p: &Produced, time_ns: u64, motion_views: &[String]) {
+    let c = &p.chunk;
+    let _ = rec.try_record(Record::Chunk {
+        chunk_id: p.buf.id,
+        obs_step: p.buf.obs_step,
+        time_ns,
+        candidates: c.candidates_action.shape()[0] as u32,
+        chosen: c.chosen as u32,
+        scores: c.scores.as_ref().map(|s| s.to_vec()).unwrap_or_default(),
+        action: c.action.iter().copied().collect(),
+        motion: c.motion.iter().copied().collect(),
+        horizon: c.action.nrows() as u32,
+        action_dim: c.action.ncols() as u32,
+        motion_views: motion_views.to_vec(),
+        latency_ms: (p.latency.as_secs_f64() * 1e3) as f32,
+    });
+}
+
+/// Records an observation (images only every `image_every`th, as the sender decides).
+pub(crate) fn observation(
+    rec: &RecordSender,
+    step: u64,
+    time_ns: u64,
+    obs: &crate::policy::Observation,
+    views: &[String],
+) {
+    let (_, h, w, _) = obs.images.dim();
+    let _ = rec.record_observation(step, time_ns, obs.state.as_slice().unwrap_or(&[]), || {
+        Some(Images {
+            views: views.to_vec(),
+            height: h as u32,
+            width: w as u32,
+            data: obs.images.iter().copied().collect(),
+        })
+    });
+}

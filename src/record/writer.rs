@@ -1,0 +1,448 @@
+//! The recorder: a writer thread that owns the MCAP file.
+
+use std::{
+    collections::{BTreeMap, HashMap},
+    fs::File,
+    io::BufWriter,
+    path::{Path, PathBuf},
+    thread::JoinHandle,
+    time::{Duration, Instant, SystemTime, UNIX_EPOCH},
+};
+
+use crossbeam_channel::{Receiver, RecvTimeoutError, Sender, TryRecvError};
+
+use super::{
+    encode::{self, OutTopic, Outgoing},
+    LogLevel, Record, RecordError, RecordSender,
+};
+
+/// How often the writer thread looks at the channel when it is idle. It polls rather than
+/// blocking on the channel so that senders never have to wake it (see [`RecordSender`]).
+const POLL: Duration = Duration::from_millis(5);
+
+/// Records written between looks at the stop signal.
+const BATCH: usize = 1024;
+
+/// Target uncompressed size of an MCAP chunk; a chunk also ends at every flush.
+const CHUNK_SIZE: u64 = 1024 * 1024;
+
+/// How a [`Recorder`] records.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RecordOptions {
+    /// Record images every Nth observation (the first included); 0 records none. Applies to
+    /// [`RecordSender::record_observation`]; a [`Record::Observation`] sent as is keeps its images.
+    pub image_every: u32,
+    /// How often the file is made durable (chunk ended, buffers flushed, fsync). A crash or
+    /// kill loses at most about this much of the end of the run.
+    pub flush_interval: Duration,
+    /// Records the channel holds before [`RecordSender::try_record`] starts dropping (at least 1).
+    pub channel_capacity: usize,
+}
+
+impl Default for RecordOptions {
+    fn default() -> Self {
+        Self {
+            image_every: 10,
+            flush_interval: Duration::from_secs(1),
+            // Several seconds of every record kind at a 1 kHz control rate.
+            channel_capacity: 4096,
+        }
+    }
+}
+
+/// What a finished recording holds.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct RecordStats {
+    /// Messages written per topic.
+    pub messages_per_topic: BTreeMap<String, u64>,
+    /// Records dropped because the channel was full (or the writer had stopped).
+    pub dropped: u64,
+    /// Records skipped because their sizes did not add up (each is noted on `/mowam/log`).
+    pub malformed: u64,
+    /// Size of the finished file, bytes.
+    pub bytes: u64,
+}
+
+/// Records a run to an MCAP file from a writer thread.
+///
+/// Hand [`sender`](Self::sender)s to the threads that produce records, then call
+/// [`finish`](Self::finish). Dropping a recorder without calling it still finishes the file
+/// (errors are then only logged), so an early return in the caller keeps the file's index.
+#[derive(Debug)]
+pub struct Recorder {
+    path: PathBuf,
+    sender: RecordSender,
+    stop: Option<Sender<()>>,
+    thread: Option<JoinHandle<Result<RecordStats, RecordError>>>,
+}
+
+impl Recorder {
+    /// Creates (or truncates) `path`, writes the MCAP header and channels, makes them durable,
+    /// and starts the writer thread.
+    pub fn create(path: &Path, options: RecordOptions) -> Result<Self, RecordError> {
+        let create_err = |source| RecordError::Create {
+            path: path.to_owned(),
+            source,
+        };
+        let file = File::create(path).map_err(create_err)?;
+        // A second handle to the same open file, kept to fsync while the writer owns the first.
+        let sync_handle = file.try_clone().map_err(create_err)?;
+        let mut writer = FileWriter::new(path.to_owned(), file, sync_handle)?;
+        writer.flush()?;
+
+        let (tx, rx) = crossbeam_channel::bounded(options.channel_capacity.max(1));
+        let sender = RecordSender::new(tx, options.image_every);
+        let (stop_tx, stop_rx) = crossbeam_channel::bounded(1);
+        let flush_interval = options.flush_interval;
+        let thread_sender = sender.clone();
+        let thread = std::thread::Builder::new()
+            .name("mowam-record".into())
+            .spawn(move || run(writer, rx, stop_rx, flush_interval, thread_sender))
+            .map_err(|source| RecordError::Io {
+                path: path.to_owned(),
+                source,
+            })?;
+        Ok(Self {
+            path: path.to_owned(),
+            sender,
+            stop: Some(stop_tx),
+            thread: Some(thread),
+        })
+    }
+
+    /// A handle to send records with; clone it freely.
+    pub fn sender(&self) -> RecordSender {
+        self.sender.clone()
+    }
+
+    /// Whether the writer thread is still running; it stops early only on a write error
+    /// (disk full, device gone), which [`finish`](Self::finish) then returns.
+    pub fn is_writing(&self) -> bool {
+        self.thread.as_ref().is_some_and(|t| !t.is_finished())
+    }
+
+    /// The file being written.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// Writes what is queued, then the MCAP summary and footer, and closes the file.
+    pub fn finish(mut self) -> Result<RecordStats, RecordError> {
+        self.finish_inner()
+    }
+
+    fn finish_inner(&mut self) -> Result<RecordStats, RecordError> {
+        // Dropping the stop sender also wakes the writer: it sees the channel disconnected.
+        if let Some(stop) = self.stop.take() {
+            let _ = stop.try_send(());
+        }
+        let Some(thread) = self.thread.take() else {
+            return Ok(RecordStats::default());
+        };
+        thread.join().map_err(|_| RecordError::WriterPanicked {
+            path: self.path.clone(),
+        })?
+    }
+}
+
+impl Drop for Recorder {
+    fn drop(&mut self) {
+        if self.thread.is_some() {
+            if let Err(e) = self.finish_inner() {
+                tracing::warn!("recording not finished cleanly: {e}");
+            }
+        }
+    }
+}
+
+/// The writer thread's loop: write what arrives, flush on schedule, stop when told.
+fn run(
+    mut writer: FileWriter,
+    rx: Receiver<Record>,
+    stop: Receiver<()>,
+    flush_interval: Duration,
+    sender: RecordSender,
+) -> Result<RecordStats, RecordError> {
+    let mut schedule = FlushSchedule::new(flush_interval, Instant::now());
+    loop {
+        // In batches, so that a flood of records cannot keep finish() waiting.
+        for record in rx.try_iter().take(BATCH) {
+            writer.write(&record)?;
+            schedule.wrote();
+            if schedule.due(Instant::now()) {
+                writer.flush()?;
+                schedule.flushed(Instant::now());
+            }
+        }
+        if schedule.due(Instant::now()) {
+            writer.flush()?;
+            schedule.flushed(Instant::now());
+        }
+        // A stop message, or the stop sender dropped with the Recorder, ends the loop.
+        let stopped = if rx.is_empty() {
+            !matches!(stop.recv_timeout(POLL), Err(RecvTimeoutError::Timeout))
+        } else {
+            !matches!(stop.try_recv(), Err(TryRecvError::Empty))
+        };
+        if stopped {
+            break;
+        }
+    }
+    // Drain only what is queued now, so a sender that keeps going cannot hold finish up.
+    for record in rx.try_iter().take(rx.len()) {
+        writer.write(&record)?;
+    }
+    let dropped = sender.dropped();
+    if dropped > 0 {
+        let text = format!("recorder dropped {dropped} records: the channel was full");
+        writer.write_log(writer.last_time_ns, LogLevel::Warn, &text)?;
+    }
+    writer.finish(dropped)
+}
+
+/// When the next flush is due: `interval` after the last one, and only if something was written.
+#[derive(Debug)]
+struct FlushSchedule {
+    interval: Duration,
+    last: Instant,
+    dirty: bool,
+}
+
+impl FlushSchedule {
+    fn new(interval: Duration, now: Instant) -> Self {
+        Self {
+            interval,
+            last: now,
+            dirty: false,
+        }
+    }
+
+    fn wrote(&mut self) {
+        self.dirty = true;
+    }
+
+    fn due(&self, now: Instant) -> bool {
+        self.dirty && now.saturating_duration_since(self.last) >= self.interval
+    }
+
+    fn flushed(&mut self, now: Instant) {
+        self.last = now;
+        self.dirty = false;
+    }
+}
+
+/// The MCAP writer and its bookkeeping.
+struct FileWriter {
+    path: PathBuf,
+    mcap: mcap::Writer<BufWriter<File>>,
+    sync_handle: File,
+    channels: HashMap<String, u16>,
+    sequence: HashMap<u16, u32>,
+    raw_image_schema: u16,
+    counts: BTreeMap<String, u64>,
+    malformed: u64,
+    last_time_ns: u64,
+    scratch: Vec<Outgoing>,
+}
+
+impl FileWriter {
+    fn new(path: PathBuf, file: File, sync_handle: File) -> Result<Self, RecordError> {
+        let options = mcap::WriteOptions::new()
+            .compression(Some(mcap::Compression::Zstd))
+            // Compress in this thread: zstd's worker threads would compete with the control loop.
+            .compression_threads(0)
+            // Build each chunk in memory and write it whole, so a crash leaves only whole chunks
+            // before the torn end instead of one with a length field never filled in.
+            .disable_seeking(true)
+            .chunk_size(Some(CHUNK_SIZE))
+            .library(format!(
+                "mowam {} ({})",
+                env!("CARGO_PKG_VERSION"),
+                mcap::LIBRARY_IDENTIFIER
+            ));
+        let mcap_err = |source| RecordError::Mcap {
+            path: path.clone(),
+            source,
+        };
+        let mut mcap = options.create(BufWriter::new(file)).map_err(mcap_err)?;
+        let started_unix_ns = SystemTime::now()
+            .duration_since(UNIX_EPOCH)
+            .map(|d| d.as_nanos().to_string())
+            .unwrap_or_default();
+        let metadata = mcap::records::Metadata {
+            name: "mowam.run".into(),
+            metadata: BTreeMap::from([
+                ("started_unix_ns".into(), started_unix_ns),
+                (
+                    "time_base".into(),
+                    "log_time is ns since the run started (monotonic)".into(),
+                ),
+                ("mowam_version".into(), env!("CARGO_PKG_VERSION").into()),
+            ]),
+        };
+        mcap.write_metadata(&metadata).map_err(mcap_err)?;
+
+        let mut channels = HashMap::new();
+        for spec in encode::fixed_channels() {
+            let id = add_channel(&mut mcap, spec.schema_name, &spec.schema, spec.topic)
+                .map_err(mcap_err)?;
+            channels.insert(spec.topic.to_owned(), id);
+        }
+        let schema = serde_json::to_vec(&encode::raw_image_schema()).unwrap_or_default();
+        let raw_image_schema = mcap
+            .add_schema(encode::RAW_IMAGE_SCHEMA_NAME, "jsonschema", &schema)
+            .map_err(mcap_err)?;
+        Ok(Self {
+            path,
+            mcap,
+            sync_handle,
+            channels,
+            sequence: HashMap::new(),
+            raw_image_schema,
+            counts: BTreeMap::new(),
+            malformed: 0,
+            last_time_ns: 0,
+            scratch: Vec::new(),
+        })
+    }
+
+    fn mcap_err(&self, source: mcap::McapError) -> RecordError {
+        RecordError::Mcap {
+            path: self.path.clone(),
+            source,
+        }
+    }
+
+    fn io_err(&self, source: std::io::Error) -> RecordError {
+        RecordError::Io {
+            path: self.path.clone(),
+            source,
+        }
+    }
+
+    fn write(&mut self, record: &Record) -> Result<(), RecordError> {
+        let time_ns = record.time_ns();
+        self.last_time_ns = self.last_time_ns.max(time_ns);
+        let mut out = std::mem::take(&mut self.scratch);
+        out.clear();
+        let result = match encode::encode(record, &mut out) {
+            Ok(()) => out
+                .drain(..)
+                .try_for_each(|msg| self.write_message(msg.topic, time_ns, &msg.body)),
+            Err(reason) => {
+                self.malformed += 1;
+                let text = format!("recorder skipped a malformed record: {reason}");
+                self.write_log(time_ns, LogLevel::Warn, &text)
+            }
+        };
+        self.scratch = out;
+        result
+    }
+
+    fn write_log(&mut self, time_ns: u64, level: LogLevel, text: &str) -> Result<(), RecordError> {
+        // A log body is plain strings and numbers: encoding it cannot fail.
+        let body = encode::log_body(time_ns, level, text).unwrap_or_default();
+        self.write_message(OutTopic::Fixed(encode::topics::LOG), time_ns, &body)
+    }
+
+    fn write_message(
+        &mut self,
+        topic: OutTopic,
+        time_ns: u64,
+        body: &[u8],
+    ) -> Result<(), RecordError> {
+        let topic = match topic {
+            OutTopic::Fixed(t) => t.to_owned(),
+            OutTopic::Camera(view) => format!("{}{view}", encode::topics::CAMERA_PREFIX),
+        };
+        let channel_id = match self.channels.get(&topic) {
+            Some(&id) => id,
+            None => {
+                let id = self
+                    .mcap
+                    .add_channel(self.raw_image_schema, &topic, "json", &BTreeMap::new())
+                    .map_err(|e| self.mcap_err(e))?;
+                self.channels.insert(topic.clone(), id);
+                id
+            }
+        };
+        let sequence = self.sequence.entry(channel_id).or_insert(0);
+        let header = mcap::records::MessageHeader {
+            channel_id,
+            sequence: *sequence,
+            log_time: time_ns,
+            publish_time: time_ns,
+        };
+        *sequence = sequence.wrapping_add(1);
+        self.mcap
+            .write_to_known_channel(&header, body)
+            .map_err(|e| self.mcap_err(e))?;
+        *self.counts.entry(topic).or_insert(0) += 1;
+        Ok(())
+    }
+
+    /// Ends the current chunk and makes everything so far durable.
+    fn flush(&mut self) -> Result<(), RecordError> {
+        self.mcap.flush().map_err(|e| self.mcap_err(e))?;
+        self.sync_handle.sync_data().map_err(|e| self.io_err(e))
+    }
+
+    fn finish(mut self, dropped: u64) -> Result<RecordStats, RecordError> {
+        self.mcap.finish().map_err(|e| self.mcap_err(e))?;
+        let Self {
+            path,
+            mcap,
+            counts,
+            malformed,
+            ..
+        } = self;
+        let io_err = |source| RecordError::Io {
+            path: path.clone(),
+            source,
+        };
+        let file = mcap
+            .into_inner()
+            .into_inner()
+            .map_err(|e| io_err(e.into_error()))?;
+        file.sync_all().map_err(io_err)?;
+        let bytes = file.metadata().map_err(io_err)?.len();
+        Ok(RecordStats {
+            messages_per_topic: counts,
+            dropped,
+            malformed,
+            bytes,
+        })
+    }
+}
+
+fn add_channel(
+    mcap: &mut mcap::Writer<BufWriter<File>>,
+    schema_name: &str,
+    schema: &serde_json::Value,
+    topic: &str,
+) -> Result<u16, mcap::McapError> {
+    // Serializing a Value built from literals cannot fail.
+    let data = serde_json::to_vec(schema).unwrap_or_default();
+    let schema_id = mcap.add_schema(schema_name, "jsonschema", &data)?;
+    mcap.add_channel(schema_id, topic, "json", &BTreeMap::new())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn flush_is_due_an_interval_after_the_last_and_only_when_dirty() {
+        let t0 = Instant::now();
+        let s = Duration::from_secs(1);
+        let mut f = FlushSchedule::new(s, t0);
+        assert!(!f.due(t0 + 2 * s), "nothing written");
+        f.wrote();
+        assert!(!f.due(t0 + s / 2));
+        assert!(f.due(t0 + s));
+        f.flushed(t0 + s);
+        f.wrote();
+        assert!(!f.due(t0 + s + s / 2));
+        assert!(f.due(t0 + 2 * s));
+    }
+}

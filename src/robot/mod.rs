@@ -1,0 +1,58 @@
+//! Robots the pipeline can drive: an arm that takes one command per control step, and the
+//! cameras that observe it.
+//!
+//! The arm side runs on the robot I/O thread, the cameras on the observation thread; for the
+//! built-in simulator the cameras render snapshots the arm side publishes.
+
+pub mod sim;
+
+/// What the arm reports after each step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ArmState {
+    /// The bundle's state vector, raw units (up to 16 numbers; `len` used).
+    pub vector: [f32; 16],
+    /// Used length of `vector`.
+    pub len: usize,
+    /// End-effector position in the base frame (metres), for the safety layer.
+    pub ee_position: [f32; 3],
+}
+
+impl ArmState {
+    /// The used part of the state vector.
+    pub fn vector(&self) -> &[f32] {
+        &self.vector[..self.len]
+    }
+}
+
+/// One command for one control step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Command {
+    /// An action the safety layer passed (raw units; `len` used).
+    Action {
+        /// The action.
+        values: [f32; 16],
+        /// Used length.
+        len: usize,
+    },
+    /// Stay where you are.
+    Hold,
+}
+
+/// A robot-side failure.
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct RobotError(pub String);
+
+/// The arm: commands in, state out. Owned by the robot I/O thread.
+pub trait Arm: Send {
+    /// Applies one command.
+    fn apply(&mut self, command: &Command) -> Result<(), RobotError>;
+    /// The latest state.
+    fn state(&self) -> ArmState;
+}
+
+/// The cameras: images `[V, H, W, 3]` uint8 RGB in the bundle's view order.
+pub trait Cameras: Send {
+    /// Captures one frame set into `out`.
+    fn capture(&mut self, out: &mut [u8]) -> Result<(), RobotError>;
+}

@@ -1,0 +1,89 @@
+//! The built-in simulated arm as a pipeline [`Arm`] and [`Cameras`].
+//!
+//! The arm side steps the simulator once per command and publishes a snapshot of it; the
+//! camera side renders the latest snapshot, so images show the arm as it is, from its own
+//! thread, without sharing a lock with the control path.
+
+use std::sync::Arc;
+
+use crossbeam_queue::ArrayQueue;
+
+use super::{Arm, ArmState, Cameras, Command, RobotError};
+use crate::sim::{SimArm, SimConfig, SimError};
+
+/// Arm side of the simulator.
+pub struct SimArmIo {
+    arm: SimArm,
+    snapshots: Arc<ArrayQueue<SimArm>>,
+}
+
+/// Camera side of the simulator.
+pub struct SimCameras {
+    current: SimArm,
+    snapshots: Arc<ArrayQueue<SimArm>>,
+}
+
+/// Builds both halves of a simulator reset with `seed`.
+pub fn sim_pair(config: SimConfig, seed: u64) -> Result<(SimArmIo, SimCameras), SimError> {
+    let mut arm = SimArm::new(config)?;
+    arm.reset(seed);
+    let snapshots = Arc::new(ArrayQueue::new(1));
+    Ok((
+        SimArmIo {
+            arm: arm.clone(),
+            snapshots: snapshots.clone(),
+        },
+        SimCameras {
+            current: arm,
+            snapshots,
+        },
+    ))
+}
+
+impl SimArmIo {
+    /// The simulator (for evaluation code that inspects the scene).
+    pub fn sim(&self) -> &SimArm {
+        &self.arm
+    }
+}
+
+fn state_of(arm: &SimArm) -> ArmState {
+    let v = arm.state();
+    let mut vector = [0.0f32; 16];
+    vector[..v.len()].copy_from_slice(&v);
+    ArmState {
+        vector,
+        len: v.len(),
+        ee_position: [v[0], v[1], v[2]],
+    }
+}
+
+impl Arm for SimArmIo {
+    fn apply(&mut self, command: &Command) -> Result<(), RobotError> {
+        match command {
+            Command::Action { values, len } => {
+                self.arm
+                    .apply_action(&values[..*len])
+                    .map_err(|e| RobotError(format!("simulator: {e}")))?;
+            }
+            Command::Hold => self.arm.hold(),
+        }
+        self.snapshots.force_push(self.arm.clone());
+        Ok(())
+    }
+
+    fn state(&self) -> ArmState {
+        state_of(&self.arm)
+    }
+}
+
+impl Cameras for SimCameras {
+    fn capture(&mut self, out: &mut [u8]) -> Result<(), RobotError> {
+        while let Some(s) = self.snapshots.pop() {
+            self.current = s;
+        }
+        self.current
+            .render(out)
+            .map_err(|e| RobotError(format!("simulator render: {e}")))
+    }
+}

@@ -1,0 +1,166 @@
+//! The control thread must not allocate in steady state: a counting global allocator counts
+//! allocations made on this test's thread while it runs the real pipeline's control ticks
+//! (inference worker, observation and robot threads running, recording on).
+
+mod common;
+
+use std::{
+    alloc::{GlobalAlloc, Layout, System},
+    cell::Cell,
+    sync::Arc,
+    time::Duration,
+};
+
+use common::*;
+use mowam::{
+    bundle::Bundle,
+    engine::{Engine, EngineConfig},
+    pipeline::{
+        Clock, MakeProducer, Pipeline, PipelineConfig, Producer, RealClock, SafetyConfig, Timing,
+        Transition,
+    },
+    policy::Policy,
+    record::{RecordOptions, Recorder},
+    robot::sim::sim_pair,
+    sim::SimConfig,
+};
+
+struct Counting;
+
+thread_local! {
+    static ARMED: Cell<bool> = const { Cell::new(false) };
+    static COUNT: Cell<u64> = const { Cell::new(0) };
+}
+
+// SAFETY: forwards to the system allocator; the bookkeeping touches only const-initialised
+// thread-locals, which never allocate.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        if ARMED.with(Cell::get) {
+            COUNT.with(|c| c.set(c.get() + 1));
+        }
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        if ARMED.with(Cell::get) {
+            COUNT.with(|c| c.set(c.get() + 1));
+        }
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        if ARMED.with(Cell::get) {
+            COUNT.with(|c| c.set(c.get() + 1));
+        }
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static ALLOC: Counting = Counting;
+
+fn pipeline(
+    transition: Transition,
+) -> (
+    Pipeline,
+    Arc<dyn Clock>,
+    Timing,
+    Recorder,
+    tempfile::TempDir,
+) {
+    let engine = Engine::load(EngineConfig::default()).expect("ONNX Runtime (scripts/setup.sh)");
+    let bundle = Bundle::open(tiny()).unwrap();
+    let m = bundle.manifest.clone();
+    let dims = bundle.dims;
+    let lang = bundle.instructions[0].language.clone();
+    let b = bundle.clone();
+    let make: MakeProducer =
+        Box::new(move || Producer::new(Policy::load(b, &engine)?, lang, 1, transition, 1));
+    let sim = SimConfig {
+        views: m.observation.views.clone(),
+        height: m.observation.height,
+        width: m.observation.width,
+        rate_hz: 25.0,
+        ..SimConfig::default()
+    };
+    let (arm, cams) = sim_pair(sim, 0).unwrap();
+    // A fast control rate so the test covers many chunk hand-overs in little time.
+    let timing = Timing {
+        period: Duration::from_millis(20),
+        execute: 10,
+        horizon: m.action.horizon,
+    };
+    let tmp = tempfile::tempdir().unwrap();
+    let recorder =
+        Recorder::create(&tmp.path().join("alloc.mcap"), RecordOptions::default()).unwrap();
+    let clock: Arc<dyn Clock> = Arc::new(RealClock::new());
+    let p = Pipeline::start(
+        make,
+        Box::new(arm),
+        Box::new(cams),
+        clock.clone(),
+        timing,
+        PipelineConfig {
+            transition,
+            ..PipelineConfig::default()
+        },
+        SafetyConfig::default(),
+        dims,
+        Some(recorder.sender()),
+        m.observation.views.clone(),
+        m.motion.views.clone(),
+    )
+    .unwrap();
+    (p, clock, timing, recorder, tmp)
+}
+
+fn steady_state_allocations(transition: Transition) -> (u64, u64) {
+    let (mut p, clock, timing, recorder, _tmp) = pipeline(transition);
+    let mut step = timing.step_at(clock.now()) + 1;
+    // Warm up until a few chunks have taken over (buffers exist, queues have cycled).
+    while p.progress.read().1 < 3 {
+        clock.sleep_until(timing.deadline(step));
+        p.control.tick(step);
+        step += 1;
+        assert!(step < 100_000, "no chunk arrived");
+    }
+    let chunks_before = p.progress.read().1;
+    COUNT.with(|c| c.set(0));
+    ARMED.with(|a| a.set(true));
+    for _ in 0..250 {
+        clock.sleep_until(timing.deadline(step));
+        p.control.tick(step);
+        step += 1;
+    }
+    ARMED.with(|a| a.set(false));
+    let allocations = COUNT.with(Cell::get);
+    let chunks = p.progress.read().1 - chunks_before;
+    let report = p.finish(250, Duration::ZERO).unwrap();
+    recorder.finish().unwrap();
+    assert!(report.executor.ticks > 250);
+    (allocations, chunks)
+}
+
+#[test]
+fn control_ticks_do_not_allocate_in_steady_state() {
+    for transition in [Transition::Inpaint, Transition::Blend] {
+        let (allocations, chunks) = steady_state_allocations(transition);
+        assert!(
+            chunks >= 10,
+            "{transition}: the window must cover many hand-overs, saw {chunks}"
+        );
+        assert_eq!(
+            allocations, 0,
+            "{transition}: {allocations} allocations on the control thread over 300 ticks"
+        );
+    }
+}
+
+#[test]
+fn the_counter_does_count_on_this_thread() {
+    ARMED.with(|a| a.set(true));
+    COUNT.with(|c| c.set(0));
+    let v = std::hint::black_box(vec![1u8; 32]);
+    drop(v);
+    ARMED.with(|a| a.set(false));
+    assert_eq!(COUNT.with(Cell::get), 2, "one alloc and one free");
+}

@@ -1,0 +1,400 @@
+//! Every record kind through a real MCAP file and back; schemas; drops; Drop; bad paths.
+
+use std::{collections::BTreeMap, path::Path, time::Duration};
+
+use mowam::record::{
+    read_back, read_recording, topics, ActionSource, Images, LinkEvent, LogLevel, Record,
+    RecordError, RecordOptions, Recorder, SafetyKind,
+};
+use serde_json::{json, Value};
+
+fn options() -> RecordOptions {
+    RecordOptions {
+        image_every: 1,
+        flush_interval: Duration::from_millis(100),
+        ..RecordOptions::default()
+    }
+}
+
+fn images(views: &[&str], height: u32, width: u32) -> Images {
+    let n = views.len() * (height * width * 3) as usize;
+    Images {
+        views: views.iter().map(|v| v.to_string()).collect(),
+        height,
+        width,
+        data: (0..n).map(|i| (i % 251) as u8).collect(),
+    }
+}
+
+fn chunk(chunk_id: u64, time_ns: u64) -> Record {
+    Record::Chunk {
+        chunk_id,
+        obs_step: 4,
+        time_ns,
+        candidates: 3,
+        chosen: 2,
+        scores: vec![0.25, 0.5, 0.75],
+        action: (0..8).map(|i| i as f32).collect(),
+        motion: vec![0.5; 2 * 2 * 10],
+        horizon: 2,
+        action_dim: 4,
+        motion_views: vec!["front".into(), "wrist".into()],
+        latency_ms: 31.5,
+    }
+}
+
+/// One record of every kind, in time order.
+fn one_of_each() -> Vec<Record> {
+    vec![
+        Record::Link {
+            time_ns: 1_000,
+            kind: LinkEvent::Connected,
+            counter: 0,
+        },
+        Record::Observation {
+            step: 4,
+            time_ns: 2_000,
+            state: vec![0.1, -0.2, f32::NAN],
+            images: Some(images(&["front", "wrist"], 3, 4)),
+        },
+        Record::Observation {
+            step: 5,
+            time_ns: 2_500,
+            state: vec![0.3],
+            images: None,
+        },
+        chunk(7, 3_000),
+        Record::action(
+            4,
+            4_000,
+            &[1.0, 2.0, 3.0],
+            ActionSource::Chunk {
+                chunk_id: 7,
+                index: 0,
+            },
+        )
+        .unwrap(),
+        Record::action(5, 5_000, &[1.5], ActionSource::Hold).unwrap(),
+        Record::Safety {
+            step: 5,
+            time_ns: 5_500,
+            kind: SafetyKind::DeltaClipped,
+            detail: [0.2, 0.05, 0.0, 0.0],
+        },
+        Record::Link {
+            time_ns: 6_000,
+            kind: LinkEvent::FrameRejected,
+            counter: 3,
+        },
+        Record::Log {
+            time_ns: 7_000,
+            level: LogLevel::Warn,
+            text: "chunk 7 was late".into(),
+        },
+        Record::Summary {
+            time_ns: 8_000,
+            summary: json!({"steps": 6, "chunks": 1}),
+        },
+    ]
+}
+
+fn messages_on<'a>(msgs: &'a [(String, u64, Value)], topic: &str) -> Vec<&'a (String, u64, Value)> {
+    msgs.iter().filter(|m| m.0 == topic).collect()
+}
+
+#[test]
+fn every_record_kind_round_trips() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("run.mcap");
+    let recorder = Recorder::create(&path, options()).unwrap();
+    let sender = recorder.sender();
+    for r in one_of_each() {
+        sender.try_record(r).unwrap();
+    }
+    assert!(recorder.is_writing());
+    let stats = recorder.finish().unwrap();
+    assert_eq!(stats.dropped, 0);
+    assert_eq!(stats.malformed, 0);
+    assert_eq!(stats.bytes, std::fs::metadata(&path).unwrap().len());
+    let expected_counts: BTreeMap<String, u64> = [
+        (topics::LINK, 2),
+        (topics::OBSERVATION_STATE, 2),
+        ("/mowam/camera/front", 1),
+        ("/mowam/camera/wrist", 1),
+        (topics::CHUNK, 1),
+        (topics::ACTION, 2),
+        (topics::SAFETY, 1),
+        (topics::LOG, 1),
+        (topics::SUMMARY, 1),
+    ]
+    .into_iter()
+    .map(|(t, n)| (t.to_string(), n))
+    .collect();
+    assert_eq!(stats.messages_per_topic, expected_counts);
+
+    let recording = read_recording(&path).unwrap();
+    assert!(recording.complete);
+    assert_eq!(recording.stopped_early, None);
+    let msgs = read_back(&path).unwrap();
+    assert_eq!(msgs.len(), 12);
+    let times: Vec<u64> = msgs.iter().map(|m| m.1).collect();
+    assert!(
+        times.windows(2).all(|w| w[0] <= w[1]),
+        "log times follow the records: {times:?}"
+    );
+
+    let state = messages_on(&msgs, topics::OBSERVATION_STATE);
+    assert_eq!(state[0].1, 2_000);
+    assert_eq!(state[0].2, json!({"step": 4, "state": [0.1, -0.2, null]}));
+
+    let wrist = messages_on(&msgs, "/mowam/camera/wrist")[0];
+    assert_eq!(wrist.2["encoding"], "rgb8");
+    assert_eq!(
+        (wrist.2["width"].as_u64(), wrist.2["height"].as_u64()),
+        (Some(4), Some(3))
+    );
+    assert_eq!(wrist.2["step"], 12);
+    assert_eq!(wrist.2["frame_id"], "wrist");
+    assert_eq!(wrist.2["timestamp"], json!({"sec": 0, "nsec": 2_000}));
+    let data = wrist.2["data"].as_str().unwrap();
+    // 36 bytes -> 48 base64 characters; the second view starts at byte 36 of the batch.
+    assert_eq!(data.len(), 48);
+    assert!(
+        data.starts_with("JCUm"),
+        "bytes 36, 37, 38 encode as JCUm: {data}"
+    );
+
+    let chunk = &messages_on(&msgs, topics::CHUNK)[0].2;
+    assert_eq!(chunk["chunk_id"], 7);
+    assert_eq!(
+        chunk["action"],
+        json!([[0.0, 1.0, 2.0, 3.0], [4.0, 5.0, 6.0, 7.0]])
+    );
+    assert_eq!(chunk["motion"][1][1].as_array().unwrap().len(), 10);
+    assert_eq!(chunk["latency_ms"], 31.5);
+
+    let actions = messages_on(&msgs, topics::ACTION);
+    assert_eq!(
+        actions[0].2,
+        json!({"step": 4, "action": [1.0, 2.0, 3.0], "source": "chunk", "chunk_id": 7, "index": 0})
+    );
+    assert_eq!(
+        actions[1].2,
+        json!({"step": 5, "action": [1.5], "source": "hold"})
+    );
+
+    let safety = &messages_on(&msgs, topics::SAFETY)[0].2;
+    assert_eq!(safety["kind"], "delta_clipped");
+    let link = messages_on(&msgs, topics::LINK);
+    assert_eq!(link[1].2, json!({"kind": "frame_rejected", "counter": 3}));
+    let log = &messages_on(&msgs, topics::LOG)[0].2;
+    assert_eq!(
+        (log["level"].as_u64(), log["message"].as_str()),
+        (Some(3), Some("chunk 7 was late"))
+    );
+    assert_eq!(
+        messages_on(&msgs, topics::SUMMARY)[0].2,
+        json!({"steps": 6, "chunks": 1})
+    );
+}
+
+/// Checks `value` against the parts of JSON Schema the recorder's schemas use.
+fn conforms(value: &Value, schema: &Value) -> Result<(), String> {
+    if let Some(t) = schema.get("type") {
+        let types: Vec<&str> = match t {
+            Value::String(s) => vec![s.as_str()],
+            Value::Array(a) => a.iter().filter_map(Value::as_str).collect(),
+            _ => return Err(format!("bad type {t}")),
+        };
+        let ok = types.iter().any(|t| match *t {
+            "object" => value.is_object(),
+            "array" => value.is_array(),
+            "string" => value.is_string(),
+            "integer" => value.is_u64() || value.is_i64(),
+            "number" => value.is_number(),
+            "null" => value.is_null(),
+            _ => false,
+        });
+        if !ok {
+            return Err(format!("{value} is not {types:?}"));
+        }
+    }
+    if let (Some(obj), Some(props)) = (value.as_object(), schema.get("properties")) {
+        for key in schema["required"].as_array().into_iter().flatten() {
+            let key = key.as_str().unwrap_or_default();
+            if !obj.contains_key(key) {
+                return Err(format!("required {key} missing"));
+            }
+        }
+        for (k, v) in obj {
+            let sub = props.get(k).ok_or(format!("{k} is not in the schema"))?;
+            conforms(v, sub).map_err(|e| format!("{k}: {e}"))?;
+        }
+    }
+    if let (Some(items), Some(arr)) = (schema.get("items"), value.as_array()) {
+        for (i, v) in arr.iter().enumerate() {
+            conforms(v, items).map_err(|e| format!("[{i}]: {e}"))?;
+        }
+    }
+    Ok(())
+}
+
+#[test]
+fn every_channel_has_a_json_schema_its_messages_follow() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("schemas.mcap");
+    let recorder = Recorder::create(&path, options()).unwrap();
+    for r in one_of_each() {
+        recorder.sender().try_record(r).unwrap();
+    }
+    recorder.finish().unwrap();
+    let recording = read_recording(&path).unwrap();
+    assert_eq!(recording.channels.len(), 9, "7 fixed topics + 2 cameras");
+    let mut schemas = BTreeMap::new();
+    for (topic, ch) in &recording.channels {
+        assert_eq!(ch.message_encoding, "json", "{topic}");
+        assert_eq!(ch.schema_encoding, "jsonschema", "{topic}");
+        let schema: Value = serde_json::from_slice(&ch.schema)
+            .unwrap_or_else(|e| panic!("{topic}: schema is not JSON: {e}"));
+        assert_eq!(schema["title"], ch.schema_name.as_str(), "{topic}");
+        assert_eq!(schema["type"], "object", "{topic}");
+        schemas.insert(topic.clone(), schema);
+    }
+    assert_eq!(
+        recording.channels["/mowam/camera/front"].schema_name,
+        "foxglove.RawImage"
+    );
+    assert_eq!(recording.channels[topics::LOG].schema_name, "foxglove.Log");
+    for m in &recording.messages {
+        conforms(&m.data, &schemas[&m.topic])
+            .unwrap_or_else(|e| panic!("{} message {} breaks its schema: {e}", m.topic, m.data));
+    }
+}
+
+#[test]
+fn a_full_channel_drops_and_counts_instead_of_blocking() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("drops.mcap");
+    let opts = RecordOptions {
+        channel_capacity: 4,
+        ..options()
+    };
+    let recorder = Recorder::create(&path, opts).unwrap();
+    let sender = recorder.sender();
+    let total = 5_000u64;
+    let started = std::time::Instant::now();
+    let accepted = (0..total)
+        .filter(|&i| {
+            let r = Record::action(i, i, &[0.0; 7], ActionSource::Hold).unwrap();
+            sender.try_record(r).is_ok()
+        })
+        .count() as u64;
+    // Never blocked: a burst of 5000 sends into a 4-slot channel takes far less than a second.
+    assert!(started.elapsed() < Duration::from_secs(1));
+    let dropped = sender.dropped();
+    assert!(dropped > 0, "a 5000-record burst into 4 slots drops some");
+    assert_eq!(accepted + dropped, total);
+    let stats = recorder.finish().unwrap();
+    assert_eq!(stats.dropped, dropped);
+    assert_eq!(stats.messages_per_topic[topics::ACTION], accepted);
+    let msgs = read_back(&path).unwrap();
+    let warning = messages_on(&msgs, topics::LOG);
+    assert_eq!(warning.len(), 1);
+    assert!(warning[0].2["message"]
+        .as_str()
+        .unwrap()
+        .contains(&format!("dropped {dropped}")));
+}
+
+fn fails_half_way(path: &Path) -> Result<(), RecordError> {
+    let recorder = Recorder::create(path, options())?;
+    for r in one_of_each() {
+        let _ = recorder.sender().try_record(r);
+    }
+    // An error path: `recorder` is dropped here without finish().
+    Record::action(0, 0, &[0.0; 40], ActionSource::Hold)?;
+    unreachable!("the action above is too wide");
+}
+
+#[test]
+fn dropping_the_recorder_on_an_error_path_still_finishes_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("dropped.mcap");
+    assert!(matches!(
+        fails_half_way(&path),
+        Err(RecordError::ActionTooWide { .. })
+    ));
+    let recording = read_recording(&path).unwrap();
+    assert!(recording.complete, "summary and footer written by Drop");
+    assert_eq!(recording.messages.len(), 12);
+    // A strict reader that needs the footer agrees.
+    let buf = std::fs::read(&path).unwrap();
+    let summary = mcap::Summary::read(&buf).unwrap().unwrap();
+    assert_eq!(summary.stats.unwrap().message_count, 12);
+}
+
+#[test]
+fn a_malformed_record_is_skipped_and_logged() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("malformed.mcap");
+    let recorder = Recorder::create(&path, options()).unwrap();
+    let mut bad = chunk(1, 10);
+    if let Record::Chunk { action, .. } = &mut bad {
+        action.pop();
+    }
+    recorder.sender().try_record(bad).unwrap();
+    recorder.sender().try_record(chunk(2, 20)).unwrap();
+    let stats = recorder.finish().unwrap();
+    assert_eq!(stats.malformed, 1);
+    let msgs = read_back(&path).unwrap();
+    assert_eq!(messages_on(&msgs, topics::CHUNK).len(), 1);
+    let log = &messages_on(&msgs, topics::LOG)[0].2;
+    assert!(log["message"]
+        .as_str()
+        .unwrap()
+        .contains("chunk 1: action has 7 values"));
+}
+
+#[test]
+fn a_missing_directory_is_a_clear_error_naming_the_path() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("no-such-dir").join("run.mcap");
+    let err = Recorder::create(&path, RecordOptions::default()).unwrap_err();
+    assert!(matches!(&err, RecordError::Create { path: p, .. } if *p == path));
+    let text = err.to_string();
+    assert!(text.contains(&path.display().to_string()), "{text}");
+    assert!(text.contains("directory exists"), "{text}");
+}
+
+#[test]
+fn reading_junk_or_nothing_is_an_error_or_empty_never_a_panic() {
+    let dir = tempfile::tempdir().unwrap();
+    let junk = dir.path().join("junk.mcap");
+    std::fs::write(&junk, b"not an mcap file at all").unwrap();
+    assert!(matches!(read_back(&junk), Err(RecordError::NotMcap { .. })));
+    let empty = dir.path().join("empty.mcap");
+    std::fs::write(&empty, b"").unwrap();
+    let r = read_recording(&empty).unwrap();
+    assert!(r.messages.is_empty() && !r.complete);
+    let missing = dir.path().join("missing.mcap");
+    assert!(matches!(read_back(&missing), Err(RecordError::Open { .. })));
+
+    // Every prefix of a real recording reads without panicking, and longer prefixes hold at
+    // least as many messages.
+    let path = dir.path().join("full.mcap");
+    let recorder = Recorder::create(&path, options()).unwrap();
+    for r in one_of_each() {
+        recorder.sender().try_record(r).unwrap();
+    }
+    recorder.finish().unwrap();
+    let full = std::fs::read(&path).unwrap();
+    let cut = dir.path().join("cut.mcap");
+    let mut last = 0;
+    for len in (0..full.len()).step_by(7) {
+        std::fs::write(&cut, &full[..len]).unwrap();
+        let r = read_recording(&cut).unwrap();
+        assert!(!r.complete);
+        assert!(r.messages.len() >= last, "prefix {len}");
+        last = r.messages.len();
+    }
+}
