@@ -1,4 +1,5 @@
-//! The sim's per-tick paths (apply_action, hold, render, keypoints_into, state) must not
+//! The sim's per-tick paths (apply_action, hold, render, keypoints_into, state, snapshot,
+//! restore) must not
 //! allocate: checked with a counting allocator. The count is per thread, so other tests
 //! running in parallel do not show up.
 
@@ -45,6 +46,7 @@ fn ticks_renders_and_keypoints_do_not_allocate() {
     let mut sim = SimArm::new(SimConfig::default()).unwrap();
     let mut images = vec![0u8; sim.image_len()];
     let mut keypoints = vec![ViewKeypoints::INVALID; 2];
+    let mut render_side = sim.clone();
     // The grasp path included: the cube under the TCP, descend, close, lift, open, push.
     sim.place_object(0, 0.307, 0.0, 0.0).unwrap();
     let schedule = |t: usize| match t {
@@ -61,6 +63,9 @@ fn ticks_renders_and_keypoints_do_not_allocate() {
         held |= sim.apply_action(&schedule(t)).unwrap().held.is_some();
         sim.hold();
         sim.render(&mut images).unwrap();
+        // Handing the pose to a render thread: a Copy snapshot, restored in place.
+        render_side.restore(&sim.snapshot()).unwrap();
+        render_side.render(&mut images).unwrap();
         sim.keypoints_into(&mut keypoints).unwrap();
         checksum +=
             sim.state()[0] + keypoints[0].left[0] + sim.objects()[0].pose.translation.x as f32;

@@ -360,3 +360,62 @@ fn objects_start_on_the_table_apart() {
         }
     }
 }
+
+#[test]
+fn a_restored_snapshot_renders_like_the_original() {
+    let mut config = SimConfig {
+        seed: 11,
+        ..SimConfig::default()
+    };
+    config.perturbation.light_angle_rad = 0.3;
+    config.perturbation.object_colour = 0.2;
+    let mut arm = SimArm::new(config.clone()).unwrap();
+    let mut cameras = SimArm::new(SimConfig {
+        seed: 0,
+        ..config.clone()
+    })
+    .unwrap();
+    let (mut a, mut b) = (vec![0u8; arm.image_len()], vec![0u8; arm.image_len()]);
+    for t in 0..15 {
+        arm.apply_action(&[
+            0.005,
+            0.003,
+            -0.01,
+            0.0,
+            0.01,
+            0.0,
+            if t < 8 { -1.0 } else { 1.0 },
+        ])
+        .unwrap();
+        cameras.restore(&arm.snapshot()).unwrap();
+        arm.render(&mut a).unwrap();
+        cameras.render(&mut b).unwrap();
+        assert_eq!(a, b, "tick {t}");
+        assert_eq!(
+            (arm.state(), arm.keypoints(), arm.objects()),
+            (cameras.state(), cameras.keypoints(), cameras.objects())
+        );
+    }
+    let snap = arm.snapshot();
+    assert_eq!(
+        (
+            snap.seed(),
+            snap.tick(),
+            snap.joints(),
+            snap.object_poses().len()
+        ),
+        (11, 15, arm.joints(), 3)
+    );
+    let mut other = SimArm::new(SimConfig {
+        objects: vec![],
+        ..SimConfig::default()
+    })
+    .unwrap();
+    assert_eq!(
+        other.restore(&snap),
+        Err(SimError::Snapshot {
+            got: 3,
+            expected: 0
+        })
+    );
+}

@@ -9,18 +9,18 @@ use std::sync::Arc;
 use crossbeam_queue::ArrayQueue;
 
 use super::{Arm, ArmState, Cameras, Command, RobotError};
-use crate::sim::{SimArm, SimConfig, SimError};
+use crate::sim::{SimArm, SimConfig, SimError, SimSnapshot};
 
 /// Arm side of the simulator.
 pub struct SimArmIo {
     arm: SimArm,
-    snapshots: Arc<ArrayQueue<SimArm>>,
+    snapshots: Arc<ArrayQueue<SimSnapshot>>,
 }
 
 /// Camera side of the simulator.
 pub struct SimCameras {
     current: SimArm,
-    snapshots: Arc<ArrayQueue<SimArm>>,
+    snapshots: Arc<ArrayQueue<SimSnapshot>>,
 }
 
 /// Builds both halves of a simulator reset with `seed`.
@@ -68,7 +68,8 @@ impl Arm for SimArmIo {
             }
             Command::Hold => self.arm.hold(),
         }
-        self.snapshots.force_push(self.arm.clone());
+        // A fixed-size copy of the moving state: no allocation per step.
+        self.snapshots.force_push(self.arm.snapshot());
         Ok(())
     }
 
@@ -80,7 +81,9 @@ impl Arm for SimArmIo {
 impl Cameras for SimCameras {
     fn capture(&mut self, out: &mut [u8]) -> Result<(), RobotError> {
         while let Some(s) = self.snapshots.pop() {
-            self.current = s;
+            self.current
+                .restore(&s)
+                .map_err(|e| RobotError(format!("simulator snapshot: {e}")))?;
         }
         self.current
             .render(out)

@@ -1,5 +1,6 @@
 //! [`SimArm`]: the arm, gripper, scene and cameras stepped one control tick at a time.
 
+use super::bodies::BodyList;
 use super::camera::{look_at_pose, Intrinsics, PinholeCamera};
 use super::config::SimConfig;
 use super::error::SimError;
@@ -7,7 +8,7 @@ use super::hand;
 use super::kinematics::{self as kin, JOINTS};
 use super::mesh::Meshes;
 use super::motion::ViewKeypoints;
-use super::render::{Body, Lighting, Rasteriser};
+use super::render::{Lighting, Rasteriser};
 use super::scene::{Scene, SceneObject};
 use super::ViewKind;
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
@@ -18,14 +19,6 @@ use rand_chacha::ChaCha8Rng;
 pub const STATE_DIM: usize = 8;
 /// Length of the action vector: delta xyz (m), delta axis-angle (rad), gripper command.
 pub const ACTION_DIM: usize = 7;
-
-/// DLS iterations per tick; small deltas converge in two or three.
-const IK_ITERATIONS: usize = 8;
-/// DLS damping.
-const IK_DAMPING: f64 = 0.05;
-/// Fraction of the way back to [`kin::HOME`] the redundant joints move each tick, in the
-/// Jacobian's null space; keeps the elbow from drifting toward limits over long episodes.
-const POSTURE_GAIN: f64 = 0.02;
 
 /// What one tick did.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -74,8 +67,9 @@ pub struct SimArm {
     lighting: Lighting,
     meshes: Meshes,
     raster: Rasteriser,
-    bodies: Vec<Body>,
+    bodies: BodyList,
     tick: u64,
+    seed: u64,
 }
 
 impl SimArm {
@@ -127,8 +121,9 @@ impl SimArm {
             lighting: lighting(&config, Vector3::from(config.appearance.toward_light), 1.0),
             meshes: Meshes::new(),
             raster: Rasteriser::new(config.height, config.width),
-            bodies: Vec::with_capacity(super::bodies::capacity(config.objects.len())),
+            bodies: BodyList::with_objects(config.objects.len()),
             tick: 0,
+            seed: config.seed,
             config,
         };
         arm.reset(arm.config.seed);
@@ -142,6 +137,7 @@ impl SimArm {
         self.q = kin::HOME;
         self.width = hand::MAX_WIDTH;
         self.tick = 0;
+        self.seed = seed;
         let p = self.config.perturbation;
         self.scene.reset(&mut rng, p.object_colour);
 
@@ -226,6 +222,26 @@ impl SimArm {
         self.tick
     }
 
+    /// Seed of the last reset.
+    pub fn seed(&self) -> u64 {
+        self.seed
+    }
+
+    /// Index of the object the gripper holds, if any.
+    pub fn held(&self) -> Option<usize> {
+        self.scene.held()
+    }
+
+    /// Takes a snapshot's moving parts; the caller has checked it fits.
+    pub(crate) fn restore_parts(&mut self, s: &super::SimSnapshot) {
+        self.tick = s.tick;
+        self.q = s.q;
+        self.width = s.width;
+        let hand_pose = kin::hand_pose(&self.q);
+        self.scene
+            .restore(&s.objects[..s.count], s.held, &hand_pose);
+    }
+
     /// Length of one tick (s).
     pub fn dt(&self) -> f64 {
         self.dt
@@ -260,7 +276,9 @@ impl SimArm {
             Translation3::from(before.translation.vector + Vector3::new(a[0], a[1], a[2])),
             UnitQuaternion::from_scaled_axis(Vector3::new(a[3], a[4], a[5])) * before.rotation,
         );
-        let (joint_limited, velocity_limited) = self.move_toward(&target);
+        let motion = kin::ik_tick(&self.q, &target, self.dt);
+        self.q = motion.q;
+        let (joint_limited, velocity_limited) = (motion.joint_limited, motion.velocity_limited);
         let reached = kin::tcp_pose(&self.q);
         let (position_error, rotation_error) =
             kin::split_norms(&kin::pose_error(&reached, &target));
@@ -284,49 +302,6 @@ impl SimArm {
     /// One tick in which nothing moves: joints and gripper stay where they are.
     pub fn hold(&mut self) {
         self.tick += 1;
-    }
-
-    /// Moves the joints toward the TCP `target` for one tick; returns whether a position
-    /// limit and whether a velocity limit cut the motion short.
-    fn move_toward(&mut self, target: &Isometry3<f64>) -> (bool, bool) {
-        let start = self.q;
-        let mut q = start;
-        // Posture pull first, so the IK iterations below undo its (second-order) TCP drift.
-        let projector = kin::null_space_projector(&kin::jacobian(&q), IK_DAMPING);
-        let rest =
-            nalgebra::SVector::<f64, JOINTS>::from_fn(|i, _| POSTURE_GAIN * (kin::HOME[i] - q[i]));
-        let pull = projector * rest;
-        for (qi, d) in q.iter_mut().zip(pull.iter()) {
-            *qi += d;
-        }
-        let mut joint_limited = kin::clamp_to_limits(&mut q);
-        for _ in 0..IK_ITERATIONS {
-            let err = kin::pose_error(&kin::tcp_pose(&q), target);
-            let (pos, rot) = kin::split_norms(&err);
-            if pos < 1e-6 && rot < 1e-5 {
-                break;
-            }
-            let dq = kin::dls_step(&kin::jacobian(&q), &err, IK_DAMPING);
-            for (qi, d) in q.iter_mut().zip(dq.iter()) {
-                *qi += d;
-            }
-            joint_limited |= kin::clamp_to_limits(&mut q);
-        }
-        // Scale the whole step, not each joint, so the TCP keeps its direction.
-        let mut scale: f64 = 1.0;
-        for i in 0..JOINTS {
-            let step = (q[i] - start[i]).abs();
-            let limit = kin::JOINT_VELOCITY[i] * self.dt;
-            if step > limit {
-                scale = scale.min(limit / step);
-            }
-        }
-        for i in 0..JOINTS {
-            q[i] = start[i] + scale * (q[i] - start[i]);
-        }
-        joint_limited |= kin::clamp_to_limits(&mut q);
-        self.q = q;
-        (joint_limited, scale < 1.0)
     }
 
     /// Moves the fingers toward `target_width`, grasping or releasing, carries a held
@@ -375,14 +350,14 @@ impl SimArm {
                 expected: self.image_len(),
             });
         }
-        super::bodies::build(&mut self.bodies, &self.q, self.width, &self.scene.objects);
+        super::bodies::build(&mut self.bodies.0, &self.q, self.width, &self.scene.objects);
         let frame = self.frame_len();
         for (i, view) in self.views.iter().enumerate() {
             let camera = self.view_camera(view);
             self.raster.render(
                 &camera,
                 &self.meshes,
-                &self.bodies,
+                &self.bodies.0,
                 &self.lighting,
                 &mut out[i * frame..(i + 1) * frame],
             );

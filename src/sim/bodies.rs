@@ -22,9 +22,24 @@ const JOINT_HALF_LENGTH: f64 = 0.055;
 /// Link segments drawn between consecutive joint origins (plus the dog-leg corners).
 const MAX_SEGMENTS: usize = 8;
 
-/// How many bodies [`build`] makes for a scene with `objects` objects, for preallocation.
-pub(crate) fn capacity(objects: usize) -> usize {
-    1 + MAX_SEGMENTS + JOINTS + 3 + objects
+/// Scratch storage for [`build`], sized for the scene up front. Its clone keeps the
+/// capacity (a derived `Vec` clone would not), so a cloned sim renders without allocating.
+#[derive(Debug)]
+pub(crate) struct BodyList(pub(crate) Vec<Body>);
+
+impl BodyList {
+    /// Room for everything [`build`] makes for a scene with `objects` objects.
+    pub(crate) fn with_objects(objects: usize) -> Self {
+        Self(Vec::with_capacity(1 + MAX_SEGMENTS + JOINTS + 3 + objects))
+    }
+}
+
+impl Clone for BodyList {
+    fn clone(&self) -> Self {
+        let mut bodies = Vec::with_capacity(self.0.capacity());
+        bodies.extend_from_slice(&self.0);
+        Self(bodies)
+    }
 }
 
 /// Refills `bodies` for joint positions `q`, gripper opening `width` and `objects`.

@@ -103,9 +103,9 @@ impl Default for CameraConfig {
             agentview_eye: [1.3, 0.3, 0.95],
             agentview_target: [0.35, 0.0, 0.22],
             agentview_fovy_deg: 50.0,
-            // Behind the hand's -x face, looking past the fingers along the gripper.
-            wrist_eye: [-0.055, 0.0, 0.065],
-            wrist_target: [0.0, 0.0, 0.22],
+            // Beside the hand's -x face, looking along the gripper past the fingers.
+            wrist_eye: [-0.07, 0.0, 0.035],
+            wrist_target: [0.0, 0.0, 0.2],
             wrist_fovy_deg: 75.0,
         }
     }
@@ -228,6 +228,13 @@ impl SimConfig {
             "perturbation",
             "negative or non-finite",
             "finite, >= 0",
+        )?;
+        let count = self.objects.len();
+        check(
+            count <= super::MAX_OBJECTS,
+            "objects",
+            count,
+            "at most MAX_OBJECTS (16) objects",
         )?;
         for o in &self.objects {
             check(

@@ -77,6 +77,14 @@ pub enum SimError {
         /// The length required.
         expected: usize,
     },
+    /// A snapshot from a sim with a different scene.
+    #[error("snapshot has {got} objects, this sim has {expected}; restore snapshots only into a sim built with the same config")]
+    Snapshot {
+        /// Objects in the snapshot.
+        got: usize,
+        /// Objects in this sim.
+        expected: usize,
+    },
     /// An object index past the scene's objects.
     #[error("object index {index} is out of range; the scene has {count} objects")]
     ObjectIndex {

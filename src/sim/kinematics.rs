@@ -285,3 +285,67 @@ pub fn state_axis_angle(rotation: &UnitQuaternion<f64>) -> Vector3<f64> {
     let angle = 2.0 * sin_half.atan2(w);
     v * (angle / sin_half)
 }
+
+/// DLS iterations per control tick; deltas of a tick converge in two or three.
+const TICK_ITERATIONS: usize = 8;
+/// DLS damping used per tick.
+const TICK_DAMPING: f64 = 0.05;
+/// Fraction of the way back to [`HOME`] the redundant joints move each tick, in the
+/// Jacobian's null space; keeps the elbow from drifting toward limits over long episodes.
+const POSTURE_GAIN: f64 = 0.02;
+
+/// Joint motion of one control tick, from [`ik_tick`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TickMotion {
+    /// Joint positions after the tick (within limits).
+    pub q: [f64; JOINTS],
+    /// Whether a joint was held at a position limit.
+    pub joint_limited: bool,
+    /// Whether the step was shortened to respect the velocity limits.
+    pub velocity_limited: bool,
+}
+
+/// One control tick of `dt` seconds from `q` toward the TCP pose `target`: a small
+/// null-space pull toward [`HOME`], DLS iterations clamped to the position limits, then
+/// the whole step scaled down if any joint would pass its velocity limit.
+pub fn ik_tick(q: &[f64; JOINTS], target: &Isometry3<f64>, dt: f64) -> TickMotion {
+    let start = *q;
+    let mut q = start;
+    // Posture pull first, so the IK iterations below undo its (second-order) TCP drift.
+    let projector = null_space_projector(&jacobian(&q), TICK_DAMPING);
+    let rest = SMatrix::<f64, JOINTS, 1>::from_fn(|i, _| POSTURE_GAIN * (HOME[i] - q[i]));
+    for (qi, d) in q.iter_mut().zip((projector * rest).iter()) {
+        *qi += d;
+    }
+    let mut joint_limited = clamp_to_limits(&mut q);
+    for _ in 0..TICK_ITERATIONS {
+        let err = pose_error(&tcp_pose(&q), target);
+        let (pos, rot) = split_norms(&err);
+        if pos < 1e-6 && rot < 1e-5 {
+            break;
+        }
+        let dq = dls_step(&jacobian(&q), &err, TICK_DAMPING);
+        for (qi, d) in q.iter_mut().zip(dq.iter()) {
+            *qi += d;
+        }
+        joint_limited |= clamp_to_limits(&mut q);
+    }
+    // Scale the whole step, not each joint, so the TCP keeps its direction.
+    let mut scale: f64 = 1.0;
+    for i in 0..JOINTS {
+        let step = (q[i] - start[i]).abs();
+        let limit = JOINT_VELOCITY[i] * dt;
+        if step > limit {
+            scale = scale.min(limit / step);
+        }
+    }
+    for i in 0..JOINTS {
+        q[i] = start[i] + scale * (q[i] - start[i]);
+    }
+    joint_limited |= clamp_to_limits(&mut q);
+    TickMotion {
+        q,
+        joint_limited,
+        velocity_limited: scale < 1.0,
+    }
+}

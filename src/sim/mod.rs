@@ -38,6 +38,7 @@ pub mod mesh;
 mod motion;
 pub mod render;
 mod scene;
+mod snapshot;
 
 pub use arm::{SimArm, StepReport, ACTION_DIM, STATE_DIM};
 pub use config::{
@@ -49,6 +50,7 @@ pub use scene::{
     ObjectShape, ObjectSpec, SceneObject, PLACEMENT_X, PLACEMENT_Y, TABLE_CENTRE, TABLE_HALF,
     TABLE_THICKNESS,
 };
+pub use snapshot::{SimSnapshot, MAX_OBJECTS};
 
 /// View names the sim renders.
 pub const KNOWN_VIEWS: &[&str] = &["agentview", "wrist"];

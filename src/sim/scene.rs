@@ -184,6 +184,20 @@ impl Scene {
         o.pose = rest_pose(&o.shape, x, y, yaw);
     }
 
+    /// Sets every object's pose and the held object (attached where it is now).
+    pub(crate) fn restore(
+        &mut self,
+        poses: &[Isometry3<f64>],
+        held: Option<usize>,
+        hand: &Isometry3<f64>,
+    ) {
+        for (i, (o, pose)) in self.objects.iter_mut().zip(poses).enumerate() {
+            o.pose = *pose;
+            o.grasped = held == Some(i);
+        }
+        self.held = held.map(|i| (i, hand.inverse() * self.objects[i].pose));
+    }
+
     /// The held object, if any.
     pub(crate) fn held(&self) -> Option<usize> {
         self.held.map(|(i, _)| i)
