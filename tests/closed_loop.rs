@@ -69,7 +69,7 @@ fn played(transition: Transition, delay: u32, steps: u64) -> Vec<(u64, u64, usiz
         delay,
         steps,
         None,
-        |step, play, cmd, _, _| {
+        |step, play, cmd, _| {
             if let (Play::Action { chunk, index, .. }, Command::Action { values, len }) =
                 (play, cmd)
             {
@@ -153,7 +153,7 @@ fn a_delay_longer_than_execute_is_refused() {
         11,
         10,
         None,
-        |_, _, _, _, _| {},
+        |_, _, _, _| {},
     )
     .unwrap_err()
     .to_string();

@@ -4,12 +4,7 @@
 
 mod common;
 
-use std::{
-    alloc::{GlobalAlloc, Layout, System},
-    cell::Cell,
-    sync::Arc,
-    time::Duration,
-};
+use std::{sync::Arc, time::Duration};
 
 use common::*;
 use mowam::{
@@ -25,38 +20,9 @@ use mowam::{
     sim::SimConfig,
 };
 
-struct Counting;
-
-thread_local! {
-    static ARMED: Cell<bool> = const { Cell::new(false) };
-    static COUNT: Cell<u64> = const { Cell::new(0) };
-}
-
-// SAFETY: forwards to the system allocator; the bookkeeping touches only const-initialised
-// thread-locals, which never allocate.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        if ARMED.with(Cell::get) {
-            COUNT.with(|c| c.set(c.get() + 1));
-        }
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        if ARMED.with(Cell::get) {
-            COUNT.with(|c| c.set(c.get() + 1));
-        }
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        if ARMED.with(Cell::get) {
-            COUNT.with(|c| c.set(c.get() + 1));
-        }
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
-
-#[global_allocator]
-static ALLOC: Counting = Counting;
+#[path = "support/counting_alloc.rs"]
+mod counting_alloc;
+use counting_alloc::{allocations, frees};
 
 fn pipeline(
     transition: Transition,
@@ -124,20 +90,18 @@ fn steady_state_allocations(transition: Transition) -> (u64, u64) {
         assert!(step < 100_000, "no chunk arrived");
     }
     let chunks_before = p.progress.read().1;
-    COUNT.with(|c| c.set(0));
-    ARMED.with(|a| a.set(true));
+    let before = allocations() + frees();
     for _ in 0..250 {
         clock.sleep_until(timing.deadline(step));
         p.control.tick(step);
         step += 1;
     }
-    ARMED.with(|a| a.set(false));
-    let allocations = COUNT.with(Cell::get);
+    let made = allocations() + frees() - before;
     let chunks = p.progress.read().1 - chunks_before;
     let report = p.finish(250, Duration::ZERO).unwrap();
     recorder.finish().unwrap();
     assert!(report.executor.ticks > 250);
-    (allocations, chunks)
+    (made, chunks)
 }
 
 #[test]
@@ -150,17 +114,19 @@ fn control_ticks_do_not_allocate_in_steady_state() {
         );
         assert_eq!(
             allocations, 0,
-            "{transition}: {allocations} allocations on the control thread over 300 ticks"
+            "{transition}: {allocations} allocations on the control thread over 250 ticks"
         );
     }
 }
 
 #[test]
 fn the_counter_does_count_on_this_thread() {
-    ARMED.with(|a| a.set(true));
-    COUNT.with(|c| c.set(0));
+    let (a, f) = (allocations(), frees());
     let v = std::hint::black_box(vec![1u8; 32]);
     drop(v);
-    ARMED.with(|a| a.set(false));
-    assert_eq!(COUNT.with(Cell::get), 2, "one alloc and one free");
+    assert_eq!(
+        (allocations() - a, frees() - f),
+        (1, 1),
+        "one alloc and one free"
+    );
 }

@@ -184,7 +184,7 @@ pub fn run(
                 delay,
                 steps,
                 sender.as_ref(),
-                |_, _, _, _, _| {},
+                |_, _, _, _| {},
             )?
         } else {
             let b = bundle.clone();

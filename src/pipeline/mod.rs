@@ -207,7 +207,9 @@ impl Timing {
     }
     /// Deadline of `step`.
     pub fn deadline(&self, step: u64) -> Duration {
-        self.period * step as u32
+        // u128 nanoseconds: no truncation of the step count on long runs.
+        let ns = self.period.as_nanos() * step as u128;
+        Duration::new((ns / 1_000_000_000) as u64, (ns % 1_000_000_000) as u32)
     }
 }
 
@@ -266,7 +268,7 @@ pub fn run_fast(
     delay: u32,
     steps: u64,
     recorder: Option<&crate::record::RecordSender>,
-    mut on_step: impl FnMut(u64, &Play, &Command, &ArmState, Option<&Produced>),
+    mut on_step: impl FnMut(u64, &Play, &Command, &ArmState),
 ) -> Result<RunReport, PipelineError> {
     schedule::check_horizons(delay as usize, timing.execute, timing.horizon)
         .map_err(PipelineError::Config)?;
@@ -284,7 +286,6 @@ pub fn run_fast(
     let motion_views = manifest.motion.views.clone();
     for step in 0..steps {
         let time_ns = timing.deadline(step).as_nanos() as u64;
-        let mut produced = None;
         if let Some((buf, arrive)) = pending.take() {
             if arrive <= step {
                 tracker.record((step - buf.obs_step) as u32);
@@ -321,8 +322,7 @@ pub fn run_fast(
             }
             report.chunks_produced += 1;
             report.latencies_ms.push(p.latency.as_secs_f64() * 1e3);
-            pending = Some((p.buf.clone(), step + delay as u64));
-            produced = Some(p);
+            pending = Some((p.buf, step + delay as u64));
         }
         let play = executor.tick(step, &mut action);
         let state = arm.state();
@@ -332,11 +332,28 @@ pub fn run_fast(
         if let Some(rec) = recorder {
             recording::tick(rec, step, time_ns, &play, &command, events);
         }
-        on_step(step, &play, &command, &state, produced.as_ref());
+        on_step(step, &play, &command, &state);
     }
     report.steps = steps;
     report.executor = executor.counters();
     report.delay_p95_steps = tracker.p95().unwrap_or(delay);
     report.wall = started.elapsed();
     Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn deadlines_do_not_wrap_on_long_runs() {
+        let t = Timing {
+            period: Duration::from_millis(1),
+            execute: 10,
+            horizon: 32,
+        };
+        let step = 5_000_000_000u64; // 58 days at 1 kHz, past u32
+        assert_eq!(t.deadline(step), Duration::from_secs(5_000_000));
+        assert_eq!(t.step_at(t.deadline(step)), step);
+    }
 }

@@ -268,7 +268,9 @@ impl Pipeline {
                     let mut next = Duration::ZERO;
                     while !s.stop.load(Ordering::Relaxed) {
                         clock.sleep_until(next);
-                        next += timing.period;
+                        // After a stall, resume on the period grid rather than capturing a burst.
+                        next = (next + timing.period)
+                            .max(timing.deadline(timing.step_at(clock.now()) + 1));
                         while let Some(st) = s.state_for_capture.pop() {
                             state = st;
                         }
@@ -351,13 +353,12 @@ impl Pipeline {
                             if let Some(o) = s.observation.pop() {
                                 latest = Some(o);
                             }
-                            if let Some((step, _)) = &latest {
-                                let age = clock.now().saturating_sub(timing.deadline(*step));
+                            if let Some((step, obs)) = latest.take() {
+                                let age = clock.now().saturating_sub(timing.deadline(step));
                                 if age <= max_age {
-                                    break latest.take().expect("checked");
+                                    break (step, obs);
                                 }
                                 s.stale.fetch_add(1, Ordering::Relaxed);
-                                latest = None;
                             }
                             if s.stop.load(Ordering::Relaxed) {
                                 return latencies;

@@ -595,9 +595,9 @@ mod tests {
         assert_eq!(first_argmax(&Array1::from(vec![2.0, 2.0])), 0);
     }
 
-    #[test]
-    fn seeded_noise_is_reproducible_and_action_comes_first() {
-        let dims = Dims {
+    /// H = 3, A = 2, Vm = 1; the observation sizes do not matter to noise.
+    fn small_dims() -> Dims {
+        Dims {
             views: 1,
             height: 1,
             width: 1,
@@ -607,7 +607,12 @@ mod tests {
             action_dim: 2,
             horizon: 3,
             motion_views: 1,
-        };
+        }
+    }
+
+    #[test]
+    fn seeded_noise_is_reproducible_and_action_comes_first() {
+        let dims = small_dims();
         let (a1, m1) = Noise::Seeded(5).draw(2, &dims).unwrap();
         let (a2, m2) = Noise::Seeded(5).draw(2, &dims).unwrap();
         assert_eq!((a1.clone(), m1.clone()), (a2, m2));
@@ -623,17 +628,7 @@ mod tests {
 
     #[test]
     fn given_noise_of_the_wrong_shape_is_refused() {
-        let dims = Dims {
-            views: 1,
-            height: 1,
-            width: 1,
-            state_dim: 1,
-            tokens: 1,
-            lang_dim: 1,
-            action_dim: 2,
-            horizon: 3,
-            motion_views: 1,
-        };
+        let dims = small_dims();
         let noise = Noise::Given {
             action: Array3::zeros((2, 3, 5)),
             motion: Array4::zeros((2, 3, 1, 10)),
