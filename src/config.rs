@@ -43,6 +43,10 @@ pub struct Config {
     /// `--record` defaults.
     #[serde(default)]
     pub record: RecordConfig,
+    /// Camera placement and fields of view (the simulator's cameras; real cameras calibrated
+    /// to the same model would read these too).
+    #[serde(default)]
+    pub cameras: crate::sim::CameraConfig,
 }
 
 /// `[robot]`.
@@ -55,6 +59,9 @@ pub struct RobotConfig {
     pub rate_hz: Option<f64>,
     /// Seed of the simulated scene.
     pub sim_seed: Option<u64>,
+    /// Origin of the reported end-effector position in the base frame (the simulator reports
+    /// `tcp − state_frame_base`), so a bundle trained in a world frame sees its own units.
+    pub state_frame_base: Option<[f64; 3]>,
 }
 
 /// `[record]`.
@@ -138,6 +145,28 @@ mod tests {
         assert_eq!(c.runtime.intra_threads, Some(3));
         assert_eq!(c.model.dir, Some(dir.path().join("bundle")));
         assert_eq!(c.model.candidates, Some(8));
+        assert_eq!(c.cameras, crate::sim::CameraConfig::default());
+    }
+
+    #[test]
+    fn camera_settings_override_only_what_they_name() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("robot.toml");
+        std::fs::write(
+            &file,
+            "[cameras]\nagentview_fovy_deg = 40.0\nwrist_eye = [-0.05, 0.0, 0.03]\n",
+        )
+        .unwrap();
+        let c = Config::load(&file).unwrap();
+        let d = crate::sim::CameraConfig::default();
+        assert_eq!(c.cameras.agentview_fovy_deg, 40.0);
+        assert_eq!(c.cameras.wrist_eye, [-0.05, 0.0, 0.03]);
+        assert_eq!(c.cameras.agentview_eye, d.agentview_eye);
+        std::fs::write(&file, "[cameras]\nagentview_fov = 40.0\n").unwrap();
+        assert!(Config::load(&file)
+            .unwrap_err()
+            .to_string()
+            .contains("agentview_fov"));
     }
 
     #[test]

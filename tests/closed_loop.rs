@@ -215,4 +215,13 @@ fn serial_robots_and_bad_settings_are_clear_errors() {
     let (code, _, err) = run(mowam_run().args(["run", "--duration", "0", "--quiet"]));
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("--duration"), "{err}");
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = tmp.path().join("robot.toml");
+    std::fs::write(&cfg, "[cameras]\nagentview_fovy_deg = 500.0\n").unwrap();
+    let (code, _, err) = run(mowam_run()
+        .arg("--config")
+        .arg(&cfg)
+        .args(["run", "--fast", "--quiet"]));
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("cameras.agentview_fovy_deg"), "{err}");
 }

@@ -113,8 +113,14 @@ pub fn run(
         width: m.observation.width,
         rate_hz: rate,
         seed: req.config.robot.sim_seed.unwrap_or(req.seed),
+        cameras: req.config.cameras,
+        state_frame_base: req.config.robot.state_frame_base.unwrap_or_default(),
         ..SimConfig::default()
     };
+    // Check the simulator settings before ONNX Runtime is loaded.
+    sim_config
+        .validate()
+        .map_err(|e| config_err(format!("robot config: {e}")))?;
 
     let engine = Engine::load(engine_config)?;
     let record_path = req

@@ -14,6 +14,21 @@ pub trait Clock: Send + Sync {
     fn now(&self) -> Duration;
     /// Blocks until `deadline` (time since start); returns at once if it has passed.
     fn sleep_until(&self, deadline: Duration);
+
+    /// Like `sleep_until`, but gives up when `stop` is set (checked at least every 10 ms of
+    /// real time); returns whether the deadline was reached.
+    fn sleep_until_unless(&self, deadline: Duration, stop: &std::sync::atomic::AtomicBool) -> bool {
+        loop {
+            if stop.load(Ordering::Relaxed) {
+                return false;
+            }
+            let now = self.now();
+            if now >= deadline {
+                return true;
+            }
+            self.sleep_until(deadline.min(now + Duration::from_millis(10)));
+        }
+    }
 }
 
 /// The real monotonic clock.
@@ -61,9 +76,10 @@ impl Clock for RealClock {
     }
 }
 
-/// Virtual time that only moves when told to: sleeping jumps straight to the deadline.
+/// Virtual time that only moves when told to (`advance` / `set`).
 ///
-/// Used by the as-fast-as-possible evaluation mode and by deterministic tests.
+/// `sleep_until` waits for whoever drives the clock to move it past the deadline, so threads
+/// sleeping on it stay in step with a test that advances time tick by tick.
 #[derive(Debug, Clone, Default)]
 pub struct ManualClock {
     nanos: Arc<AtomicU64>,
@@ -92,7 +108,20 @@ impl Clock for ManualClock {
     }
 
     fn sleep_until(&self, deadline: Duration) {
-        self.set(deadline);
+        while self.now() < deadline {
+            std::thread::park_timeout(Duration::from_micros(200));
+        }
+    }
+
+    fn sleep_until_unless(&self, deadline: Duration, stop: &std::sync::atomic::AtomicBool) -> bool {
+        // Time may never move again (the driver stopped), so poll the stop flag while waiting.
+        while self.now() < deadline {
+            if stop.load(Ordering::Relaxed) {
+                return false;
+            }
+            std::thread::park_timeout(Duration::from_micros(200));
+        }
+        true
     }
 }
 
@@ -101,14 +130,22 @@ mod tests {
     use super::*;
 
     #[test]
-    fn manual_clock_jumps_and_never_goes_back() {
+    fn manual_clock_sleepers_wake_when_time_is_moved_past_their_deadline() {
         let c = ManualClock::new();
-        c.sleep_until(Duration::from_millis(50));
-        assert_eq!(c.now(), Duration::from_millis(50));
-        c.sleep_until(Duration::from_millis(10));
-        assert_eq!(c.now(), Duration::from_millis(50));
-        c.advance(Duration::from_millis(5));
-        assert_eq!(c.now(), Duration::from_millis(55));
+        let sleeper = {
+            let c = c.clone();
+            std::thread::spawn(move || {
+                c.sleep_until(Duration::from_millis(50));
+                c.now()
+            })
+        };
+        c.advance(Duration::from_millis(30));
+        std::thread::sleep(Duration::from_millis(20));
+        assert!(!sleeper.is_finished(), "woke before its deadline");
+        c.set(Duration::from_millis(60));
+        assert_eq!(sleeper.join().unwrap(), Duration::from_millis(60));
+        c.set(Duration::from_millis(10));
+        assert_eq!(c.now(), Duration::from_millis(60), "never backwards");
     }
 
     #[test]

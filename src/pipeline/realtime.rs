@@ -267,7 +267,9 @@ impl Pipeline {
                     let mut state = initial;
                     let mut next = Duration::ZERO;
                     while !s.stop.load(Ordering::Relaxed) {
-                        clock.sleep_until(next);
+                        if !clock.sleep_until_unless(next, &s.stop) {
+                            break;
+                        }
                         // After a stall, resume on the period grid rather than capturing a burst.
                         next = (next + timing.period)
                             .max(timing.deadline(timing.step_at(clock.now()) + 1));

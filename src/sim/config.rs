@@ -80,7 +80,9 @@ pub fn default_objects() -> Vec<ObjectSpec> {
 }
 
 /// Camera placement (base frame, metres) and vertical fields of view (degrees).
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// Also the `[cameras]` table of the robot config; missing keys keep their defaults.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
 pub struct CameraConfig {
     /// Agentview camera position.
     pub agentview_eye: [f64; 3],
