@@ -225,3 +225,36 @@ fn serial_robots_and_bad_settings_are_clear_errors() {
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("cameras.agentview_fovy_deg"), "{err}");
 }
+
+#[test]
+fn ctrl_c_stops_the_run_holding_and_keeps_the_recording() {
+    let tmp = tempfile::tempdir().unwrap();
+    let rec = tmp.path().join("interrupted.mcap");
+    let child = mowam_run()
+        .args(["run", "--quiet", "--duration", "60", "--record"])
+        .arg(&rec)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Let it get going (bundle, sessions, warm-up, a few seconds of control).
+    std::thread::sleep(Duration::from_secs(4));
+    // SAFETY: sending a signal to our own child process.
+    assert_eq!(unsafe { libc::kill(child.id() as i32, libc::SIGINT) }, 0);
+    let out = child.wait_with_output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(stdout.contains("stopped    by interrupt"), "{stdout}");
+    let recording = mowam::record::read_recording(&rec).unwrap();
+    assert!(recording.complete, "finished cleanly, with its index");
+    let actions = recording
+        .messages
+        .iter()
+        .filter(|m| m.topic == "/mowam/action")
+        .count();
+    assert!(actions > 10, "{actions} actions recorded");
+}
