@@ -11,7 +11,7 @@ use mowam::{
     bundle::Bundle,
     engine::{Engine, EngineConfig},
     pipeline::{
-        Clock, MakeProducer, Pipeline, PipelineConfig, Producer, RealClock, SafetyConfig, Timing,
+        Clock, MakeProducer, ManualClock, Pipeline, PipelineConfig, Producer, SafetyConfig, Timing,
         Transition,
     },
     policy::Policy,
@@ -26,13 +26,7 @@ use counting_alloc::{allocations, frees};
 
 fn pipeline(
     transition: Transition,
-) -> (
-    Pipeline,
-    Arc<dyn Clock>,
-    Timing,
-    Recorder,
-    tempfile::TempDir,
-) {
+) -> (Pipeline, ManualClock, Timing, Recorder, tempfile::TempDir) {
     let engine = Engine::load(EngineConfig::default()).expect("ONNX Runtime (scripts/setup.sh)");
     let bundle = Bundle::open(tiny()).unwrap();
     let m = bundle.manifest.clone();
@@ -45,28 +39,31 @@ fn pipeline(
         views: m.observation.views.clone(),
         height: m.observation.height,
         width: m.observation.width,
-        rate_hz: 25.0,
+        rate_hz: 10.0,
         ..SimConfig::default()
     };
     let (arm, cams) = sim_pair(sim, 0).unwrap();
-    // A fast control rate so the test covers many chunk hand-overs in little time.
+    // Virtual time (the test moves it): a 100 ms period keeps the start-up delay check clear
+    // of a loaded machine, while ticks run every 5 ms of real time for many hand-overs.
     let timing = Timing {
-        period: Duration::from_millis(20),
-        execute: 10,
+        period: Duration::from_millis(100),
+        execute: 16,
         horizon: m.action.horizon,
     };
     let tmp = tempfile::tempdir().unwrap();
     let recorder =
         Recorder::create(&tmp.path().join("alloc.mcap"), RecordOptions::default()).unwrap();
-    let clock: Arc<dyn Clock> = Arc::new(RealClock::new());
+    let clock = ManualClock::new();
     let p = Pipeline::start(
         make,
         Box::new(arm),
         Box::new(cams),
-        clock.clone(),
+        Arc::new(clock.clone()),
         timing,
         PipelineConfig {
             transition,
+            // Virtual time outruns the camera thread here; freshness is not under test.
+            max_observation_age: Duration::from_secs(3600),
             ..PipelineConfig::default()
         },
         SafetyConfig::default(),
@@ -84,16 +81,18 @@ fn steady_state_allocations(transition: Transition) -> (u64, u64) {
     let mut step = timing.step_at(clock.now()) + 1;
     // Warm up until a few chunks have taken over (buffers exist, queues have cycled).
     while p.progress.read().1 < 3 {
-        clock.sleep_until(timing.deadline(step));
+        clock.set(timing.deadline(step));
         p.control.tick(step);
+        std::thread::sleep(Duration::from_millis(5));
         step += 1;
         assert!(step < 100_000, "no chunk arrived");
     }
     let chunks_before = p.progress.read().1;
     let before = allocations() + frees();
     for _ in 0..250 {
-        clock.sleep_until(timing.deadline(step));
+        clock.set(timing.deadline(step));
         p.control.tick(step);
+        std::thread::sleep(Duration::from_millis(5));
         step += 1;
     }
     let made = allocations() + frees() - before;

@@ -80,8 +80,10 @@ fn rig(max_observation_age: Duration) -> Rig {
         open: open.clone(),
         captures: captures.clone(),
     };
+    // Virtual time: a long period costs nothing and keeps the start-up delay check (real
+    // inference time against the period) clear of a loaded machine.
     let timing = Timing {
-        period: Duration::from_millis(50),
+        period: Duration::from_millis(100),
         execute: m.control.execute,
         horizon: m.action.horizon,
     };

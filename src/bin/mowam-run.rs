@@ -7,7 +7,7 @@ use clap::{Args, Parser, Subcommand};
 use mowam::{
     bundle::Bundle,
     commands::{
-        doctor,
+        doctor, emulate,
         infer::{self, InferRequest, LanguageChoice},
         inspect,
     },
@@ -70,6 +70,47 @@ enum Command {
     },
     /// Show the ONNX Runtime library found and which execution providers work here.
     Doctor,
+    /// Emulate the arm's controller (firmware-bridge state machine on the simulated arm) on a
+    /// serial device or a new pseudo-terminal, for `run --robot serial:PATH` without hardware.
+    EmulateController(EmulateArgs),
+}
+
+#[derive(Args)]
+#[command(group = clap::ArgGroup::new("line").required(true).args(["port", "pty"]))]
+struct EmulateArgs {
+    /// Serial device to attach to (e.g. one end of a null-modem cable).
+    #[arg(long, value_name = "PATH")]
+    port: Option<PathBuf>,
+    /// Create a pseudo-terminal pair and print the path to connect to.
+    #[arg(long)]
+    pty: bool,
+    /// With --pty: keep a symlink at PATH pointing at the pseudo-terminal.
+    #[arg(long, value_name = "PATH", requires = "pty")]
+    link: Option<PathBuf>,
+    /// Line rate of --port (a pseudo-terminal ignores it).
+    #[arg(long, default_value_t = mowam::robot::serial::DEFAULT_BAUD)]
+    baud: u32,
+    /// Controller ticks per second.
+    #[arg(long, value_name = "HZ", default_value_t = 1000.0)]
+    tick_hz: f64,
+    /// State feedback messages per second.
+    #[arg(long, value_name = "HZ", default_value_t = 50.0)]
+    feedback_hz: f64,
+    /// Fault: probability that a byte has a bit flipped, both directions.
+    #[arg(long, value_name = "P", default_value_t = 0.0)]
+    corrupt: f64,
+    /// Fault: probability that a frame is lost, both directions.
+    #[arg(long, value_name = "P", default_value_t = 0.0)]
+    drop: f64,
+    /// Fault: extra latency of every frame, both directions.
+    #[arg(long, value_name = "MS", default_value_t = 0.0)]
+    delay_ms: f64,
+    /// Seed of the scene and the faults.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Stop after this many seconds (default: until Ctrl-C).
+    #[arg(long, value_name = "S")]
+    duration: Option<f64>,
 }
 
 #[derive(Args, Default)]
@@ -203,6 +244,35 @@ fn run(cli: Cli) -> anyhow::Result<String> {
             Ok(inspect::render(&bundle))
         }
         Command::Doctor => Ok(doctor::run(engine).map_err(mowam::Error::from)?),
+        Command::EmulateController(a) => {
+            anyhow::ensure!(
+                a.delay_ms.is_finite() && a.delay_ms >= 0.0,
+                "--delay-ms {} must be a non-negative number",
+                a.delay_ms
+            );
+            let req = emulate::EmulateRequest {
+                port: a.port,
+                link: a.link,
+                baud: a.baud,
+                tick_hz: a.tick_hz,
+                feedback_hz: a.feedback_hz,
+                faults: mowam::robot::emulator::Faults {
+                    corrupt_byte_rate: a.corrupt,
+                    drop_frame_rate: a.drop,
+                    delay: std::time::Duration::from_secs_f64(a.delay_ms / 1e3),
+                },
+                seed: a.seed,
+                duration_s: a.duration,
+            };
+            let stop =
+                mowam::record::install_interrupt_flag().map_err(|e| anyhow::anyhow!("{e}"))?;
+            Ok(emulate::run(&req, &stop, |line| {
+                use std::io::Write;
+                let mut out = std::io::stdout().lock();
+                let _ = writeln!(out, "{line}");
+                let _ = out.flush();
+            })?)
+        }
         Command::Infer(a) => {
             let language = match (a.instruction, a.lang, config.model.instruction.clone()) {
                 (Some(text), _, _) => LanguageChoice::Instruction(text),

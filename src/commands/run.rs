@@ -78,12 +78,18 @@ pub fn run(
     let language: Language = instruction.language.clone();
     let text = instruction.text.clone();
     if req.robot != "sim" {
-        return Err(match req.robot.strip_prefix("serial:") {
-            Some(path) => config_err(format!(
-                "--robot serial:{path}: the serial controller link is not part of this build yet; use --robot sim"
-            )),
-            None => config_err(format!("--robot {}: expected `sim` or `serial:/dev/PATH`", req.robot)),
-        });
+        return match req.robot.strip_prefix("serial:") {
+            #[cfg(unix)]
+            Some(spec) => {
+                super::run_serial::run(req, &bundle, language, &text, spec, engine_config, stop)
+            }
+            #[cfg(not(unix))]
+            Some(_) => Err(config_err("--robot serial:PATH needs a Unix host")),
+            None => Err(config_err(format!(
+                "--robot {}: expected `sim` or `serial:/dev/PATH`",
+                req.robot
+            ))),
+        };
     }
     req.config.safety.validate().map_err(config_err)?;
     let mut pcfg: PipelineConfig = req.config.pipeline.clone();
@@ -267,11 +273,7 @@ fn measured_delay(
     let dims = producer.policy().bundle().dims;
     let mut images = ndarray::Array4::<u8>::zeros((dims.views, dims.height, dims.width, 3));
     let obs = pipeline::observe(cameras, &arm.state(), &mut images).map_err(PipelineError::from)?;
-    let mut worst = Duration::ZERO;
-    for _ in 0..2 {
-        worst = worst.max(producer.policy_mut_infer_once(&obs)?);
-    }
-    Ok((worst.as_secs_f64() / timing.period.as_secs_f64()).ceil() as u32 + 1)
+    Ok(producer.warm_up(&obs, timing.period)?)
 }
 
 fn indent(s: &str) -> String {

@@ -90,11 +90,18 @@ pub enum PipelineError {
     #[error(transparent)]
     Policy(#[from] PolicyError),
     /// The robot failed.
-    #[error("robot: {0}")]
-    Robot(#[from] RobotError),
+    #[error("{0}")]
+    Robot(RobotError),
     /// A setting that cannot work.
     #[error("{0}")]
     Config(String),
+}
+
+impl From<RobotError> for PipelineError {
+    fn from(e: RobotError) -> Self {
+        // The message already names the side that failed; no source chain to repeat it.
+        Self::Robot(e)
+    }
 }
 
 /// What a run did, for the summary.

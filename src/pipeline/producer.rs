@@ -60,16 +60,24 @@ impl Producer {
         &self.policy
     }
 
-    /// Runs one throw-away chunk (warm-up), returning its wall time.
-    pub fn policy_mut_infer_once(&mut self, obs: &Observation) -> Result<Duration, PolicyError> {
-        let started = std::time::Instant::now();
-        self.policy.infer(
-            obs,
-            &self.language,
-            self.candidates,
-            &Noise::Seeded(self.seed),
-        )?;
-        Ok(started.elapsed())
+    /// Warms ONNX Runtime up on `obs` and returns the inference delay in control steps of
+    /// `period`: the slower of two chunks after a first one (which pays for lazy
+    /// initialisation and is not representative), rounded up, plus one step of hand-over.
+    pub fn warm_up(&mut self, obs: &Observation, period: Duration) -> Result<u32, PolicyError> {
+        let mut worst = Duration::ZERO;
+        for i in 0..3 {
+            let started = std::time::Instant::now();
+            self.policy.infer(
+                obs,
+                &self.language,
+                self.candidates,
+                &Noise::Seeded(self.seed),
+            )?;
+            if i > 0 {
+                worst = worst.max(started.elapsed());
+            }
+        }
+        Ok((worst.as_secs_f64() / period.as_secs_f64()).ceil() as u32 + 1)
     }
 
     /// Computes the chunk for an observation taken at control step `obs_step`; `delay` is the

@@ -332,18 +332,13 @@ impl Pipeline {
                         }
                         thread::park_timeout(Duration::from_millis(1));
                     };
-                    let mut worst = Duration::ZERO;
-                    for _ in 0..2 {
-                        match producer.policy_mut_infer_once(&first) {
-                            Ok(d) => worst = worst.max(d),
-                            Err(e) => {
-                                let _ = ready_tx.send(Err(e.into()));
-                                return latencies;
-                            }
+                    let delay = match producer.warm_up(&first, timing.period) {
+                        Ok(d) => d,
+                        Err(e) => {
+                            let _ = ready_tx.send(Err(e.into()));
+                            return latencies;
                         }
-                    }
-                    let delay =
-                        (worst.as_secs_f64() / timing.period.as_secs_f64()).ceil() as u32 + 1;
+                    };
                     let _ = ready_tx.send(Ok(delay));
                     let mut latest: Option<(u64, Observation)> = None;
                     while !s.stop.load(Ordering::Relaxed) {

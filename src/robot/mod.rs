@@ -4,6 +4,10 @@
 //! The arm side runs on the robot I/O thread, the cameras on the observation thread; for the
 //! built-in simulator the cameras render snapshots the arm side publishes.
 
+#[cfg(unix)]
+pub mod emulator;
+#[cfg(unix)]
+pub mod serial;
 pub mod sim;
 
 /// What the arm reports after each step.

@@ -1,0 +1,986 @@
+//! [`SerialLink`]: the device, the reader thread that decodes and supervises it, handshakes
+//! and reconnection. See the [module docs](super) for the picture.
+
+use std::{
+    io::{self, Read, Write},
+    sync::{
+        atomic::{AtomicBool, AtomicI64, AtomicU32, AtomicU64, AtomicU8, Ordering},
+        mpsc, Arc, Mutex, MutexGuard, PoisonError,
+    },
+    thread::{self, JoinHandle},
+    time::{Duration, Instant},
+};
+
+use crossbeam_queue::ArrayQueue;
+use firmware_bridge::{
+    controller_to_host::{ControllerHello, ControllerMessage, Mode, NakReason, StateFeedback},
+    encode_frame,
+    host_to_controller::{Heartbeat, Hello, HostMessage, HostMessageType},
+    Decoder,
+};
+use serialport::{ClearBuffer, SerialPort};
+
+use super::{
+    config::SerialConfig,
+    counters::{LinkCounters, LinkStats, RoundTrip},
+    latency::latency_timer_warning,
+    supervisor::{Supervisor, Timeouts},
+    SerialError,
+};
+use crate::{
+    pipeline::{stats::DurationHistogram, Clock},
+    record::{LinkEvent, Record, RecordSender},
+};
+
+/// Longest one read waits, so heartbeats and supervision run on time.
+const READ_POLL: Duration = Duration::from_millis(5);
+/// How often each handshake message is sent before the attempt counts as failed.
+const HANDSHAKE_TRIES: u32 = 3;
+/// Setpoints whose round trip can be measured at once (a round trip of up to this many
+/// control periods).
+const RTT_SLOTS: usize = 16;
+/// How fast the clock offset estimate relaxes (µs per s), so that it follows the drift between
+/// the two crystals (tens of ppm) and recovers from one unusually quick sample.
+const CLOCK_RELAX_US_PER_S: i64 = 200;
+/// "No offset known yet".
+const NO_OFFSET: i64 = i64::MIN;
+
+/// Where link events go: the run's recorder, stamped with the run's clock.
+#[derive(Clone)]
+pub struct LinkRecorder {
+    /// The recorder's sending side.
+    pub sender: RecordSender,
+    /// The run clock the other records use.
+    pub clock: Arc<dyn Clock>,
+}
+
+impl LinkRecorder {
+    fn event(&self, kind: LinkEvent, counter: u64) {
+        let time_ns = self.clock.now().as_nanos() as u64;
+        // A full channel counts the drop in the recorder's own stats.
+        let _ = self.sender.try_record(Record::Link {
+            time_ns,
+            kind,
+            counter,
+        });
+    }
+}
+
+/// One state feedback message and when and in which session it arrived.
+#[derive(Debug, Clone)]
+pub struct LinkFeedback {
+    /// The message.
+    pub state: StateFeedback,
+    /// When the reader decoded it.
+    pub received_at: Instant,
+    /// The handshake's session it belongs to (see [`SerialLink::session`]).
+    pub session: u32,
+}
+
+impl LinkFeedback {
+    /// The controller's clock now, estimated from this message's time and its age (µs).
+    pub fn controller_now_us(&self) -> u64 {
+        let age = self.received_at.elapsed().as_micros();
+        self.state
+            .controller_time_us
+            .saturating_add(u64::try_from(age).unwrap_or(u64::MAX))
+    }
+}
+
+/// Where a link stands.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u8)]
+pub enum LinkStatus {
+    /// Opening the device and shaking hands for the first time.
+    Connecting = 0,
+    /// Enabled session, state feedback flowing.
+    Up = 1,
+    /// Lost; reopening and shaking hands again.
+    Lost = 2,
+    /// Down for longer than `give_up_after`, or the controller cannot be used: for good.
+    Failed = 3,
+    /// Closed by the host.
+    Closed = 4,
+}
+
+impl LinkStatus {
+    fn from_u8(v: u8) -> Self {
+        match v {
+            0 => Self::Connecting,
+            1 => Self::Up,
+            2 => Self::Lost,
+            3 => Self::Failed,
+            _ => Self::Closed,
+        }
+    }
+}
+
+/// Why a frame was not sent.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum SendError {
+    /// The link is not up (nothing was written).
+    #[error("the serial link is down")]
+    Down,
+    /// The write failed or timed out.
+    #[error("writing to the serial device failed: {0}")]
+    Io(io::Error),
+}
+
+/// Everything the link thread and the link's users share.
+struct Shared {
+    config: SerialConfig,
+    path: String,
+    epoch: Instant,
+    /// Taken for each frame written, so frames never interleave; swapped on reconnect.
+    writer: Mutex<Option<Box<dyn SerialPort>>>,
+    latest: ArrayQueue<LinkFeedback>,
+    /// Setpoints sent and not yet acknowledged, slot `seq % RTT_SLOTS`:
+    /// `seq << 32 | sent_us as u32` (0: empty). Several, as a round trip can outlast a period.
+    pending_rtt: [AtomicU64; RTT_SLOTS],
+    /// Highest setpoint seq the controller refused as late.
+    late_seq: AtomicU32,
+    /// Highest setpoint seq the controller refused for any reason.
+    refused_seq: AtomicU32,
+    status: AtomicU8,
+    session: AtomicU32,
+    failure: Mutex<Option<String>>,
+    hello: Mutex<Option<ControllerHello>>,
+    counters: LinkCounters,
+    rtt: Mutex<DurationHistogram>,
+    stop: AtomicBool,
+    recorder: Option<LinkRecorder>,
+    warnings: Vec<String>,
+    /// Loss to recovery of the latest outage (µs; 0 before any).
+    last_outage_us: AtomicU64,
+    /// Controller clock minus host clock (µs since `epoch`), from the least delayed feedback
+    /// of this session; written by the link thread only.
+    clock_offset_us: AtomicI64,
+    /// Host time of the last offset update (µs since `epoch`).
+    clock_updated_us: AtomicU64,
+}
+
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    // A panic elsewhere while holding the lock leaves plain data behind; keep going.
+    m.lock().unwrap_or_else(PoisonError::into_inner)
+}
+
+impl Shared {
+    fn status(&self) -> LinkStatus {
+        LinkStatus::from_u8(self.status.load(Ordering::SeqCst))
+    }
+
+    /// Changes the status under the writer lock, so no frame that checked "up" is written
+    /// after the link was declared down; optionally closes the writer.
+    fn set_status(&self, status: LinkStatus, close_writer: bool) {
+        let mut w = lock(&self.writer);
+        self.status.store(status as u8, Ordering::SeqCst);
+        if close_writer {
+            *w = None;
+        }
+    }
+
+    fn event(&self, kind: LinkEvent, counter: u64) {
+        if let Some(r) = &self.recorder {
+            r.event(kind, counter);
+        }
+    }
+
+    fn fail(&self, why: String) {
+        lock(&self.failure).get_or_insert(why);
+        self.set_status(LinkStatus::Failed, true);
+    }
+
+    fn now_us(&self) -> u64 {
+        u64::try_from(self.epoch.elapsed().as_micros()).unwrap_or(u64::MAX)
+    }
+
+    fn send(&self, msg: &HostMessage, require_up: bool) -> Result<(), SendError> {
+        let frame = encode_frame(msg);
+        let mut guard = lock(&self.writer);
+        if require_up && self.status() != LinkStatus::Up {
+            return Err(SendError::Down);
+        }
+        let port = guard.as_mut().ok_or(SendError::Down)?;
+        if let HostMessage::Setpoint(sp) = msg {
+            // Before the write, so the reader cannot see the acknowledgement first.
+            let stamp = (u64::from(sp.seq) << 32) | (self.now_us() & 0xFFFF_FFFF);
+            self.pending_rtt[sp.seq as usize % RTT_SLOTS].store(stamp, Ordering::Release);
+        }
+        if let Err(e) = port.write_all(&frame) {
+            LinkCounters::bump(&self.counters.send_errors);
+            return Err(SendError::Io(e));
+        }
+        let c = &self.counters;
+        LinkCounters::bump(&c.frames_sent);
+        c.bytes_sent
+            .fetch_add(frame.len() as u64, Ordering::Relaxed);
+        match msg {
+            HostMessage::Setpoint(_) => LinkCounters::bump(&c.setpoints_sent),
+            HostMessage::Hold => LinkCounters::bump(&c.holds_sent),
+            HostMessage::Heartbeat(_) => LinkCounters::bump(&c.heartbeats_sent),
+            _ => 0,
+        };
+        Ok(())
+    }
+
+    /// Records the round trip when `acked` is the pending setpoint.
+    fn note_ack(&self, acked: u32) {
+        if acked == 0 {
+            return;
+        }
+        let slot = &self.pending_rtt[acked as usize % RTT_SLOTS];
+        let p = slot.load(Ordering::Acquire);
+        if (p >> 32) as u32 == acked
+            && slot
+                .compare_exchange(p, 0, Ordering::AcqRel, Ordering::Relaxed)
+                .is_ok()
+        {
+            let us = (self.now_us() as u32).wrapping_sub(p as u32);
+            lock(&self.rtt).record(Duration::from_micros(u64::from(us)));
+        }
+    }
+
+    fn stats(&self) -> LinkStats {
+        self.counters.snapshot()
+    }
+
+    /// Takes one feedback timestamp into the clock offset: every sample is the true offset
+    /// minus that message's delay, so the largest (relaxed for drift) is the best estimate.
+    fn note_clock(&self, controller_us: u64, received_us: u64) {
+        let sample = controller_us as i64 - received_us as i64;
+        let prev = self.clock_offset_us.load(Ordering::Relaxed);
+        let since = received_us.saturating_sub(self.clock_updated_us.load(Ordering::Relaxed));
+        self.clock_offset_us
+            .store(next_offset(prev, sample, since), Ordering::Relaxed);
+        self.clock_updated_us.store(received_us, Ordering::Relaxed);
+    }
+
+    fn controller_now_us(&self) -> Option<u64> {
+        match self.clock_offset_us.load(Ordering::Relaxed) {
+            NO_OFFSET => None,
+            offset => u64::try_from(self.now_us() as i64 + offset).ok(),
+        }
+    }
+
+    fn round_trip(&self) -> RoundTrip {
+        let h = lock(&self.rtt);
+        RoundTrip {
+            count: h.count(),
+            p50: h.quantile(0.5),
+            p99: h.quantile(0.99),
+            max: h.max(),
+        }
+    }
+}
+
+/// The offset estimate after one more sample, `since_us` after the previous one.
+fn next_offset(prev: i64, sample: i64, since_us: u64) -> i64 {
+    if prev == NO_OFFSET {
+        return sample;
+    }
+    let relax = i64::try_from(since_us).unwrap_or(i64::MAX / 2) * CLOCK_RELAX_US_PER_S / 1_000_000;
+    prev.saturating_sub(relax).max(sample)
+}
+
+/// A read-only handle on a link, for reporting from another thread (the arm itself moves
+/// into the pipeline).
+#[derive(Clone)]
+pub struct LinkMonitor(Arc<Shared>);
+
+impl LinkMonitor {
+    /// Where the link stands.
+    pub fn status(&self) -> LinkStatus {
+        self.0.status()
+    }
+    /// The counters so far.
+    pub fn stats(&self) -> LinkStats {
+        self.0.stats()
+    }
+    /// Setpoint → state round trips so far.
+    pub fn round_trip(&self) -> RoundTrip {
+        self.0.round_trip()
+    }
+    /// Why the link failed for good, if it did.
+    pub fn failure(&self) -> Option<String> {
+        lock(&self.0.failure).clone()
+    }
+    /// Warnings found when opening (e.g. a slow USB-serial latency timer).
+    pub fn warnings(&self) -> &[String] {
+        &self.0.warnings
+    }
+    /// How long the latest outage lasted, from the loss to the new session.
+    pub fn last_outage(&self) -> Option<Duration> {
+        match self.0.last_outage_us.load(Ordering::Relaxed) {
+            0 => None,
+            us => Some(Duration::from_micros(us)),
+        }
+    }
+    /// The device path.
+    pub fn path(&self) -> &str {
+        &self.0.path
+    }
+}
+
+/// A supervised link to a controller: opened, shaken hands with and enabled by
+/// [`open`](Self::open); kept alive, and brought back after a loss, by its thread.
+pub struct SerialLink {
+    shared: Arc<Shared>,
+    thread: Option<JoinHandle<()>>,
+    last: Option<LinkFeedback>,
+}
+
+impl SerialLink {
+    /// Opens the device and completes the first handshake (Hello, ConfigureLimits when
+    /// configured, Enable, first feedback), retrying for up to `give_up_after`.
+    pub fn open(config: SerialConfig, recorder: Option<LinkRecorder>) -> Result<Self, SerialError> {
+        config.validate()?;
+        let warnings: Vec<String> = latency_timer_warning(&config.path).into_iter().collect();
+        for w in &warnings {
+            tracing::warn!("{w}");
+        }
+        let shared = Arc::new(Shared {
+            path: config.path.display().to_string(),
+            config,
+            epoch: Instant::now(),
+            writer: Mutex::new(None),
+            latest: ArrayQueue::new(1),
+            pending_rtt: std::array::from_fn(|_| AtomicU64::new(0)),
+            late_seq: AtomicU32::new(0),
+            refused_seq: AtomicU32::new(0),
+            status: AtomicU8::new(LinkStatus::Connecting as u8),
+            session: AtomicU32::new(0),
+            failure: Mutex::new(None),
+            hello: Mutex::new(None),
+            counters: LinkCounters::default(),
+            rtt: Mutex::new(DurationHistogram::new()),
+            stop: AtomicBool::new(false),
+            recorder,
+            warnings,
+            last_outage_us: AtomicU64::new(0),
+            clock_offset_us: AtomicI64::new(NO_OFFSET),
+            clock_updated_us: AtomicU64::new(0),
+        });
+        let (tx, rx) = mpsc::channel();
+        let s = shared.clone();
+        let thread = thread::Builder::new()
+            .name("mowam-serial".into())
+            .spawn(move || link_main(&s, tx))
+            .map_err(SerialError::Thread)?;
+        let first = rx.recv();
+        let link = Self {
+            shared,
+            thread: Some(thread),
+            last: None,
+        };
+        match first {
+            Ok(Ok(())) => Ok(link),
+            Ok(Err(e)) => Err(e),
+            Err(_) => Err(SerialError::NotConnected {
+                path: link.shared.path.clone(),
+                reason: "the link thread stopped".into(),
+                waited_ms: link.shared.epoch.elapsed().as_millis() as u64,
+            }),
+        }
+    }
+
+    /// Sends one message if the link is up; counted either way.
+    pub fn send(&self, msg: &HostMessage) -> Result<(), SendError> {
+        self.shared.send(msg, true)
+    }
+
+    /// The newest state feedback (possibly from an earlier session; compare
+    /// [`LinkFeedback::session`] with [`session`](Self::session)).
+    pub fn latest(&mut self) -> Option<&LinkFeedback> {
+        while let Some(f) = self.shared.latest.pop() {
+            self.last = Some(f);
+        }
+        self.last.as_ref()
+    }
+
+    /// The controller's clock now (µs), estimated from this session's feedback; `None` before
+    /// any.
+    pub fn controller_now_us(&self) -> Option<u64> {
+        self.shared.controller_now_us()
+    }
+
+    /// The current session (changes with every handshake).
+    pub fn session(&self) -> u32 {
+        self.shared.session.load(Ordering::SeqCst)
+    }
+
+    /// Where the link stands.
+    pub fn status(&self) -> LinkStatus {
+        self.shared.status()
+    }
+
+    /// Why the link failed for good, if it did.
+    pub fn failure(&self) -> Option<String> {
+        lock(&self.shared.failure).clone()
+    }
+
+    /// The controller's hello from the latest handshake.
+    pub fn controller(&self) -> Option<ControllerHello> {
+        *lock(&self.shared.hello)
+    }
+
+    /// The counters so far.
+    pub fn stats(&self) -> LinkStats {
+        self.shared.stats()
+    }
+
+    /// Setpoint → state round trips so far.
+    pub fn round_trip(&self) -> RoundTrip {
+        self.shared.round_trip()
+    }
+
+    /// A handle for reading status and counters from elsewhere.
+    pub fn monitor(&self) -> LinkMonitor {
+        LinkMonitor(self.shared.clone())
+    }
+
+    /// The highest setpoint seq refused as `Late` so far (0: none).
+    pub fn late_seq(&self) -> u32 {
+        self.shared.late_seq.load(Ordering::Relaxed)
+    }
+
+    /// The highest setpoint seq refused for any reason so far (0: none).
+    pub fn refused_seq(&self) -> u32 {
+        self.shared.refused_seq.load(Ordering::Relaxed)
+    }
+
+    pub(crate) fn count_dropped_command(&self) {
+        LinkCounters::bump(&self.shared.counters.commands_dropped);
+    }
+
+    /// Disables the controller (if the link is up), stops the thread and closes the device.
+    pub fn close(mut self) -> LinkStats {
+        self.shutdown();
+        self.stats()
+    }
+
+    fn shutdown(&mut self) {
+        if let Some(t) = self.thread.take() {
+            // The clean end of a run: motion off, then the port closed.
+            let _ = self.shared.send(&HostMessage::Disable, true);
+            self.shared.stop.store(true, Ordering::SeqCst);
+            let _ = t.join();
+        }
+    }
+}
+
+impl Drop for SerialLink {
+    fn drop(&mut self) {
+        self.shutdown();
+    }
+}
+
+/// The receiving half of an open device.
+struct Rx {
+    port: Box<dyn SerialPort>,
+    decoder: Decoder<ControllerMessage>,
+    buf: [u8; 512],
+    session: u32,
+    last_feedback_seq: Option<u32>,
+}
+
+impl Rx {
+    /// Reads once (waiting up to [`READ_POLL`]); each intact message goes to `on_msg`, state
+    /// feedback then into the latest-state slot. Damaged frames are counted and recorded.
+    fn pump(
+        &mut self,
+        shared: &Shared,
+        on_msg: &mut dyn FnMut(&ControllerMessage),
+    ) -> io::Result<()> {
+        let n = match self.port.read(&mut self.buf) {
+            Ok(0) => {
+                return Err(io::Error::new(
+                    io::ErrorKind::UnexpectedEof,
+                    "the device closed",
+                ))
+            }
+            Ok(n) => n,
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    io::ErrorKind::TimedOut
+                        | io::ErrorKind::WouldBlock
+                        | io::ErrorKind::Interrupted
+                ) =>
+            {
+                return Ok(())
+            }
+            Err(e) => return Err(e),
+        };
+        let c = &shared.counters;
+        c.bytes_received.fetch_add(n as u64, Ordering::Relaxed);
+        for result in self.decoder.feed(&self.buf[..n]) {
+            let msg = match result {
+                Ok(msg) => msg,
+                Err(e) => {
+                    let total = c.reject(e);
+                    tracing::debug!("serial frame rejected: {e}");
+                    shared.event(LinkEvent::FrameRejected, total);
+                    continue;
+                }
+            };
+            LinkCounters::bump(&c.frames_received);
+            match &msg {
+                ControllerMessage::Ack(_) => {
+                    LinkCounters::bump(&c.acks);
+                }
+                ControllerMessage::Nak(n) => {
+                    LinkCounters::bump(&c.naks);
+                    if n.reason == NakReason::Late {
+                        LinkCounters::bump(&c.naks_late);
+                        shared.late_seq.fetch_max(n.seq, Ordering::Relaxed);
+                    }
+                    if n.of == HostMessageType::JointSetpoint as u8 {
+                        shared.refused_seq.fetch_max(n.seq, Ordering::Relaxed);
+                    }
+                    tracing::debug!(
+                        "controller nak: {:?} of 0x{:02x} seq {}",
+                        n.reason,
+                        n.of,
+                        n.seq
+                    );
+                }
+                _ => {}
+            }
+            on_msg(&msg);
+            if let ControllerMessage::State(fb) = msg {
+                LinkCounters::bump(&c.feedback_received);
+                if let Some(prev) = self.last_feedback_seq {
+                    let gap = fb.seq.wrapping_sub(prev).wrapping_sub(1);
+                    // A huge "gap" is a controller that restarted its counter, not loss.
+                    if gap > 0 && gap < 1 << 16 {
+                        c.feedback_gaps.fetch_add(u64::from(gap), Ordering::Relaxed);
+                    }
+                }
+                self.last_feedback_seq = Some(fb.seq);
+                shared.note_ack(fb.last_setpoint_seq);
+                shared.note_clock(fb.controller_time_us, shared.now_us());
+                shared.latest.force_push(LinkFeedback {
+                    state: fb,
+                    received_at: Instant::now(),
+                    session: self.session,
+                });
+            }
+        }
+        Ok(())
+    }
+}
+
+fn open_port(config: &SerialConfig) -> Result<Rx, serialport::Error> {
+    let path = config.path.to_string_lossy();
+    let poll = READ_POLL
+        .min(config.heartbeat_period / 2)
+        .max(Duration::from_millis(1));
+    let reader = serialport::new(path, config.baud).timeout(poll).open()?;
+    // Bytes from before this session (an earlier run, boot chatter) would only be rejected.
+    let _ = reader.clear(ClearBuffer::Input);
+    Ok(Rx {
+        port: reader,
+        decoder: Decoder::new(),
+        buf: [0; 512],
+        session: 0,
+        last_feedback_seq: None,
+    })
+}
+
+enum HandshakeError {
+    /// Try again (after reopening the device when `port_broken`).
+    Retry { reason: String, port_broken: bool },
+    /// The controller cannot be used; retrying will not help.
+    Fatal(String),
+    /// The link is being closed.
+    Stopped,
+}
+
+/// Sends `msg` up to [`HANDSHAKE_TRIES`] times, each time reading for `handshake_timeout`
+/// until `answer` recognises the reply.
+fn exchange<T>(
+    shared: &Shared,
+    rx: &mut Rx,
+    msg: &HostMessage,
+    what: &str,
+    mut answer: impl FnMut(&ControllerMessage) -> Option<Result<T, HandshakeError>>,
+) -> Result<T, HandshakeError> {
+    for _ in 0..HANDSHAKE_TRIES {
+        if let Err(e) = shared.send(msg, false) {
+            return Err(HandshakeError::Retry {
+                reason: format!("cannot send {what}: {e}"),
+                port_broken: true,
+            });
+        }
+        let deadline = Instant::now() + shared.config.handshake_timeout;
+        let mut got = None;
+        while got.is_none() && Instant::now() < deadline {
+            if shared.stop.load(Ordering::SeqCst) {
+                return Err(HandshakeError::Stopped);
+            }
+            rx.pump(shared, &mut |m| {
+                if got.is_none() {
+                    got = answer(m);
+                }
+            })
+            .map_err(|e| HandshakeError::Retry {
+                reason: format!("the device failed during the handshake: {e}"),
+                port_broken: true,
+            })?;
+        }
+        if let Some(result) = got {
+            return result;
+        }
+    }
+    Err(HandshakeError::Retry {
+        reason: format!(
+            "no answer to {what} ({HANDSHAKE_TRIES} tries, {} ms each)",
+            shared.config.handshake_timeout.as_millis()
+        ),
+        port_broken: false,
+    })
+}
+
+/// Hello (a new session), ConfigureLimits if configured, Enable, then the first feedback of
+/// the enabled session, so the arm has measured joints to start from.
+fn handshake(
+    shared: &Shared,
+    rx: &mut Rx,
+    session: u32,
+) -> Result<ControllerHello, HandshakeError> {
+    rx.session = session;
+    rx.last_feedback_seq = None;
+    // A new session may be a new controller clock (after a reboot): learn it afresh.
+    shared.clock_offset_us.store(NO_OFFSET, Ordering::Relaxed);
+    shared.session.store(session, Ordering::SeqCst);
+    if let Some(port) = lock(&shared.writer).as_mut() {
+        // A lone delimiter ends whatever partial frame the controller holds.
+        let _ = port.write_all(&[0]);
+    }
+    let hello = exchange(
+        shared,
+        rx,
+        &HostMessage::Hello(Hello { session }),
+        "Hello",
+        |m| match m {
+            ControllerMessage::Hello(h) if h.session == session => Some(Ok(*h)),
+            _ => None,
+        },
+    )?;
+    if let Some(n) = shared.config.expected_joints {
+        if hello.joint_count != n {
+            return Err(HandshakeError::Fatal(format!(
+                "it has {} joints; this arm needs {n}",
+                hello.joint_count
+            )));
+        }
+    }
+    *lock(&shared.hello) = Some(hello);
+    if let Some(limits) = &shared.config.limits {
+        let msg = HostMessage::ConfigureLimits(limits.clone());
+        exchange(shared, rx, &msg, "ConfigureLimits", |m| {
+            match m {
+            ControllerMessage::Ack(a) if a.of == HostMessageType::ConfigureLimits => Some(Ok(())),
+            ControllerMessage::Nak(n) if n.of == HostMessageType::ConfigureLimits as u8 => {
+                Some(Err(HandshakeError::Fatal(format!(
+                    "it refused the limits ({:?}); they must be consistent and within its hard limits",
+                    n.reason
+                ))))
+            }
+            _ => None,
+        }
+        })?;
+    }
+    exchange(shared, rx, &HostMessage::Enable, "Enable", |m| match m {
+        ControllerMessage::Ack(a) if a.of == HostMessageType::Enable => Some(Ok(())),
+        ControllerMessage::Nak(n) if n.of == HostMessageType::Enable as u8 => {
+            Some(Err(HandshakeError::Retry {
+                reason: format!("the controller refused Enable ({:?})", n.reason),
+                port_broken: false,
+            }))
+        }
+        _ => None,
+    })?;
+    let deadline = Instant::now() + shared.config.handshake_timeout * HANDSHAKE_TRIES;
+    let mut enabled = false;
+    while !enabled {
+        if Instant::now() > deadline {
+            return Err(HandshakeError::Retry {
+                reason: "no state feedback after Enable".into(),
+                port_broken: false,
+            });
+        }
+        if shared.stop.load(Ordering::SeqCst) {
+            return Err(HandshakeError::Stopped);
+        }
+        rx.pump(shared, &mut |m| {
+            if let ControllerMessage::State(fb) = m {
+                enabled |= matches!(fb.mode, Mode::Tracking | Mode::Holding);
+            }
+        })
+        .map_err(|e| HandshakeError::Retry {
+            reason: format!("the device failed during the handshake: {e}"),
+            port_broken: true,
+        })?;
+    }
+    Ok(hello)
+}
+
+enum Served {
+    Stopped,
+    Lost {
+        reason: String,
+        port_broken: bool,
+        fault: bool,
+    },
+}
+
+/// Runs an enabled session until it is lost or the link is closed.
+fn serve(shared: &Shared, rx: &mut Rx, sup: &mut Supervisor) -> Served {
+    loop {
+        if shared.stop.load(Ordering::SeqCst) {
+            return Served::Stopped;
+        }
+        let duties = sup.poll(shared.epoch.elapsed());
+        if let Some(reason) = duties.lost {
+            return Served::Lost {
+                reason: reason.to_string(),
+                port_broken: false,
+                fault: false,
+            };
+        }
+        if duties.heartbeat_missed {
+            let n = LinkCounters::bump(&shared.counters.heartbeats_missed);
+            shared.event(LinkEvent::HeartbeatMissed, n);
+        }
+        if let Some(counter) = duties.heartbeat {
+            // A failed heartbeat is counted; supervision notices if they keep failing.
+            let _ = shared.send(&HostMessage::Heartbeat(Heartbeat { counter }), false);
+        }
+        let mut lost: Option<(String, bool)> = None;
+        let epoch = shared.epoch;
+        let read = rx.pump(shared, &mut |m| match m {
+            ControllerMessage::State(fb) => {
+                sup.feedback(epoch.elapsed(), fb.last_heartbeat);
+                match fb.mode {
+                    Mode::Faulted => {
+                        lost.get_or_insert((
+                            format!("the controller faulted (code {})", fb.fault.0),
+                            true,
+                        ));
+                    }
+                    Mode::Disabled | Mode::AwaitingHello => {
+                        lost.get_or_insert((
+                            "the controller left the enabled session".into(),
+                            false,
+                        ));
+                    }
+                    Mode::Tracking | Mode::Holding => {}
+                }
+            }
+            ControllerMessage::Fault(f) => {
+                lost.get_or_insert((
+                    format!(
+                        "the controller faulted (code {}, detail {})",
+                        f.code.0, f.detail
+                    ),
+                    true,
+                ));
+            }
+            ControllerMessage::Nak(n) => match n.reason {
+                NakReason::NoSession => {
+                    lost.get_or_insert((
+                        "the controller has no session (it restarted)".into(),
+                        false,
+                    ));
+                }
+                NakReason::NotEnabled | NakReason::Faulted => {
+                    lost.get_or_insert((
+                        format!("the controller is not enabled ({:?})", n.reason),
+                        false,
+                    ));
+                }
+                _ => {}
+            },
+            ControllerMessage::Ack(_) | ControllerMessage::Hello(_) => {}
+        });
+        if let Err(e) = read {
+            return Served::Lost {
+                reason: format!("the device failed: {e}"),
+                port_broken: true,
+                fault: false,
+            };
+        }
+        if let Some((reason, fault)) = lost {
+            return Served::Lost {
+                reason,
+                port_broken: false,
+                fault,
+            };
+        }
+    }
+}
+
+/// The link thread: open, handshake, serve; after a loss, again, until closed or given up.
+fn link_main(shared: &Shared, ready: mpsc::Sender<Result<(), SerialError>>) {
+    let config = &shared.config;
+    let mut ready = Some(ready);
+    let mut sup = Supervisor::new(
+        Timeouts {
+            link_timeout: config.link_timeout,
+            heartbeat_period: config.heartbeat_period,
+            give_up_after: config.give_up_after,
+        },
+        shared.epoch.elapsed(),
+    );
+    let mut rx: Option<Rx> = None;
+    let mut last_error = String::from("the device was never opened");
+    // Distinct per run, so a stale hello from an earlier run is never taken for ours.
+    let mut session = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(1, |d| d.subsec_nanos());
+    let mut lost_at: Option<Instant> = None;
+    while !shared.stop.load(Ordering::SeqCst) {
+        let now = shared.epoch.elapsed();
+        if sup.should_give_up(now) {
+            let waited = sup.down_for(now);
+            match ready.take() {
+                Some(tx) => {
+                    shared.set_status(LinkStatus::Failed, true);
+                    let _ = tx.send(Err(SerialError::NotConnected {
+                        path: shared.path.clone(),
+                        reason: last_error,
+                        waited_ms: waited.as_millis() as u64,
+                    }));
+                }
+                None => shared.fail(format!(
+                    "the serial link to {} was lost {:.1} s ago and did not come back ({last_error}); \
+                     the controller holds the arm on its watchdog",
+                    shared.path,
+                    waited.as_secs_f64()
+                )),
+            }
+            return;
+        }
+        let Some(port) = rx.as_mut() else {
+            match open_port(config).and_then(|r| {
+                let mut w = r.port.try_clone()?;
+                w.set_timeout(config.write_timeout)?;
+                Ok((r, w))
+            }) {
+                Ok((r, w)) => {
+                    *lock(&shared.writer) = Some(w);
+                    rx = Some(r);
+                }
+                Err(e) => {
+                    last_error = format!("cannot open {}: {e}", shared.path);
+                    thread::sleep(config.retry_interval);
+                }
+            }
+            continue;
+        };
+        session = session.wrapping_add(1).max(1);
+        match handshake(shared, port, session) {
+            Ok(_) => {}
+            Err(HandshakeError::Stopped) => break,
+            Err(HandshakeError::Fatal(reason)) => {
+                let e = SerialError::Incompatible {
+                    path: shared.path.clone(),
+                    reason,
+                };
+                match ready.take() {
+                    Some(tx) => {
+                        shared.set_status(LinkStatus::Failed, true);
+                        let _ = tx.send(Err(e));
+                    }
+                    None => shared.fail(e.to_string()),
+                }
+                return;
+            }
+            Err(HandshakeError::Retry {
+                reason,
+                port_broken,
+            }) => {
+                LinkCounters::bump(&shared.counters.handshake_failures);
+                tracing::debug!("serial handshake on {} failed: {reason}", shared.path);
+                last_error = reason;
+                if port_broken {
+                    rx = None;
+                    *lock(&shared.writer) = None;
+                }
+                thread::sleep(config.retry_interval);
+                continue;
+            }
+        }
+        sup.up(shared.epoch.elapsed());
+        shared.set_status(LinkStatus::Up, false);
+        match (ready.take(), lost_at.take()) {
+            (Some(tx), _) => {
+                shared.event(LinkEvent::Connected, 0);
+                let _ = tx.send(Ok(()));
+            }
+            (None, lost) => {
+                let n = LinkCounters::bump(&shared.counters.reconnects);
+                let outage = lost.map_or(Duration::ZERO, |t| t.elapsed());
+                shared
+                    .last_outage_us
+                    .store(outage.as_micros().max(1) as u64, Ordering::Relaxed);
+                shared.event(LinkEvent::Reconnected, n);
+                tracing::info!(
+                    "serial link to {} back after {:.0} ms (new session)",
+                    shared.path,
+                    outage.as_secs_f64() * 1e3
+                );
+            }
+        }
+        let Some(port) = rx.as_mut() else { continue };
+        match serve(shared, port, &mut sup) {
+            Served::Stopped => break,
+            Served::Lost {
+                reason,
+                port_broken,
+                fault,
+            } => {
+                shared.set_status(LinkStatus::Lost, port_broken);
+                if port_broken {
+                    rx = None;
+                }
+                if fault {
+                    LinkCounters::bump(&shared.counters.controller_faults);
+                }
+                let n = LinkCounters::bump(&shared.counters.losses);
+                shared.event(LinkEvent::Lost, n);
+                tracing::warn!(
+                    "serial link to {} lost: {reason}; the controller holds the arm on its watchdog; reconnecting",
+                    shared.path
+                );
+                lost_at = Some(Instant::now());
+                sup.down(shared.epoch.elapsed());
+                last_error = reason;
+            }
+        }
+    }
+    shared.set_status(LinkStatus::Closed, true);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_clock_offset_keeps_the_least_delayed_sample_and_follows_drift() {
+        // True offset 1000 µs; messages delayed by 50..5000 µs.
+        let mut o = NO_OFFSET;
+        for (i, delay) in [3000, 50, 4000, 5000, 200].iter().enumerate() {
+            o = next_offset(o, 1000 - delay, if i == 0 { 0 } else { 20_000 });
+        }
+        assert!((930..=950).contains(&o), "{o}");
+        // A clock running 100 ppm slower: the estimate follows within the relax rate.
+        let mut o = 0;
+        for s in 1..=100 {
+            o = next_offset(o, -100 * s, 1_000_000);
+        }
+        assert!((-10_100..=-9_900).contains(&o), "{o}");
+    }
+}

@@ -1,0 +1,125 @@
+//! The real binaries end to end: `mowam-run emulate-controller --pty` as a child process, and
+//! `mowam-run run --robot serial:<its pty>` driving it in real time with the tiny bundle.
+
+mod common;
+
+use std::{
+    io::{BufRead, BufReader},
+    process::{Child, Stdio},
+    sync::mpsc,
+    time::{Duration, Instant},
+};
+
+use common::*;
+
+/// The emulator, with its stdout lines arriving on a channel.
+struct Emulator {
+    child: Child,
+    lines: mpsc::Receiver<String>,
+}
+
+impl Emulator {
+    fn start() -> (Self, String) {
+        let mut child = mowam_run()
+            .args(["emulate-controller", "--pty"])
+            .stdout(Stdio::piped())
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("spawn the emulator");
+        let stdout = child.stdout.take().unwrap();
+        let (tx, lines) = mpsc::channel();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+                if tx.send(line).is_err() {
+                    break;
+                }
+            }
+        });
+        let mut emulator = Self { child, lines };
+        let connect = emulator.wait_for("connect with:");
+        let path = connect
+            .split("serial:")
+            .nth(1)
+            .expect("a serial: path")
+            .trim()
+            .to_string();
+        (emulator, path)
+    }
+
+    fn wait_for(&mut self, needle: &str) -> String {
+        let deadline = Instant::now() + Duration::from_secs(20);
+        loop {
+            let left = deadline.saturating_duration_since(Instant::now());
+            match self.lines.recv_timeout(left) {
+                Ok(line) if line.contains(needle) => return line,
+                Ok(_) => {}
+                Err(_) => panic!("the emulator never printed {needle:?}"),
+            }
+        }
+    }
+}
+
+impl Drop for Emulator {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+#[test]
+fn run_drives_the_emulated_controller_over_a_pty() {
+    let (_emulator, path) = Emulator::start();
+    assert!(path.starts_with("/dev/pts/"), "{path}");
+    let (code, out, err) = run(mowam_run()
+        .args(["run", "--duration", "3", "--quiet", "--robot"])
+        .arg(format!("serial:{path}")));
+    assert_eq!(code, 0, "stdout:\n{out}\nstderr:\n{err}");
+    let chunks: u64 = out
+        .lines()
+        .find_map(|l| l.trim().strip_prefix("chunks"))
+        .and_then(|l| l.split_whitespace().next()?.parse().ok())
+        .unwrap_or_else(|| panic!("no chunks line:\n{out}"));
+    assert!(chunks >= 2, "{out}");
+    assert!(out.contains("on the controller at /dev/pts/"), "{out}");
+    // A pty never corrupts bytes; a brief loss under a loaded machine is allowed, since the
+    // run completed (exit 0) and the summary must report it.
+    assert!(
+        out.contains("lost ") && out.contains(" 0 rejected"),
+        "{out}"
+    );
+    assert!(out.contains("setpoint→state"), "{out}");
+    println!("{out}");
+}
+
+#[test]
+fn killing_the_controller_mid_run_stops_with_a_clear_message() {
+    let (mut emulator, path) = Emulator::start();
+    let run_child = mowam_run()
+        .args(["run", "--duration", "20", "--quiet", "--robot"])
+        .arg(format!("serial:{path}?give_up_ms=1000"))
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn run");
+    emulator.wait_for("session 1 opened");
+    // Let the loop get going, then pull the plug on the controller process.
+    std::thread::sleep(Duration::from_millis(1500));
+    let killed = Instant::now();
+    drop(emulator);
+    let out = run_child.wait_with_output().unwrap();
+    let stopped = killed.elapsed();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    let code = out.status.code().unwrap_or(-1);
+    println!("exit {code} {stopped:?} after the kill:\n{stderr}");
+    assert!(code != 0 && code != 101, "exit {code}: {stderr}");
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert!(
+        stderr.contains("did not come back") && stderr.contains(&path),
+        "{stderr}"
+    );
+    assert!(
+        stderr.contains("link: sent"),
+        "counters with the message: {stderr}"
+    );
+    assert!(stopped < Duration::from_secs(10), "{stopped:?}");
+}
