@@ -112,6 +112,7 @@ impl Config {
         for p in [
             config.model.dir.as_mut(),
             config.runtime.ort_lib.as_mut(),
+            config.runtime.tensorrt.cache_dir.as_mut(),
             config.record.path.as_mut(),
         ]
         .into_iter()

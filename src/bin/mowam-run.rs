@@ -7,12 +7,12 @@ use clap::{Args, Parser, Subcommand};
 use mowam::{
     bundle::Bundle,
     commands::{
-        doctor, emulate,
+        doctor, emulate, engines,
         infer::{self, InferRequest, LanguageChoice},
         inspect,
     },
     config::Config,
-    engine::{EngineConfig, Fallback, Provider},
+    engine::{EngineConfig, Fallback, IoBindingMode, Provider},
 };
 
 #[derive(Parser)]
@@ -54,6 +54,27 @@ struct RuntimeArgs {
     /// GPU index for cuda / tensorrt.
     #[arg(long, global = true, value_name = "N")]
     device_id: Option<i32>,
+    /// IoBinding between graphs: auto (on for cuda/tensorrt), on, off.
+    #[arg(long, global = true, value_enum)]
+    io_binding: Option<IoBindingMode>,
+    /// Let TensorRT build missing engines at start-up (minutes on a Jetson) instead of refusing.
+    #[arg(long, global = true)]
+    allow_engine_build: bool,
+    /// TensorRT engine cache root ([runtime.tensorrt] cache_dir).
+    #[arg(long, global = true, value_name = "DIR")]
+    engine_cache: Option<PathBuf>,
+    /// TensorRT float16 kernels ([runtime.tensorrt] fp16).
+    #[arg(long, global = true)]
+    fp16: bool,
+    /// TensorRT bfloat16 kernels ([runtime.tensorrt] bf16).
+    #[arg(long, global = true)]
+    bf16: bool,
+    /// TensorRT int8 kernels ([runtime.tensorrt] int8; needs calibration).
+    #[arg(long, global = true)]
+    int8: bool,
+    /// Capture CUDA graphs on cuda/tensorrt ([runtime] cuda_graph).
+    #[arg(long, global = true)]
+    cuda_graph: bool,
 }
 
 #[derive(Subcommand)]
@@ -70,9 +91,25 @@ enum Command {
     },
     /// Show the ONNX Runtime library found and which execution providers work here.
     Doctor,
+    /// TensorRT engines: build them ahead of time so `run` never builds on the control path.
+    #[command(subcommand)]
+    Engines(EnginesCommand),
     /// Emulate the arm's controller (firmware-bridge state machine on the simulated arm) on a
     /// serial device or a new pseudo-terminal, for `run --robot serial:PATH` without hardware.
     EmulateController(EmulateArgs),
+}
+
+#[derive(Subcommand)]
+enum EnginesCommand {
+    /// Build and cache every engine of a bundle (TensorRT), with progress.
+    Build {
+        /// Bundle directory (default: [model] dir).
+        #[arg(long, value_name = "DIR")]
+        model: Option<PathBuf>,
+        /// Largest K the engines accept (default: [runtime.tensorrt] candidates_max, 8).
+        #[arg(long, value_name = "K")]
+        candidates_max: Option<usize>,
+    },
 }
 
 #[derive(Args)]
@@ -244,6 +281,16 @@ fn run(cli: Cli) -> anyhow::Result<String> {
             Ok(inspect::render(&bundle))
         }
         Command::Doctor => Ok(doctor::run(engine).map_err(mowam::Error::from)?),
+        Command::Engines(EnginesCommand::Build {
+            model: m,
+            candidates_max,
+        }) => {
+            let req = engines::BuildRequest {
+                model: model(m)?,
+                candidates_max,
+            };
+            Ok(engines::build(&req, engine, &|line| eprintln!("{line}"))?)
+        }
         Command::EmulateController(a) => {
             anyhow::ensure!(
                 a.delay_ms.is_finite() && a.delay_ms >= 0.0,
@@ -320,5 +367,16 @@ fn engine_config(flags: &RuntimeArgs, mut from_file: EngineConfig) -> EngineConf
     if let Some(d) = flags.device_id {
         from_file.device_id = d;
     }
+    if let Some(m) = flags.io_binding {
+        from_file.io_binding = m;
+    }
+    if flags.engine_cache.is_some() {
+        from_file.tensorrt.cache_dir = flags.engine_cache.clone();
+    }
+    from_file.allow_engine_build |= flags.allow_engine_build;
+    from_file.cuda_graph |= flags.cuda_graph;
+    from_file.tensorrt.fp16 |= flags.fp16;
+    from_file.tensorrt.bf16 |= flags.bf16;
+    from_file.tensorrt.int8 |= flags.int8;
     from_file
 }

@@ -207,6 +207,36 @@ fn role_outputs(role: Role, d: &Dims) -> Vec<RoleTensor> {
     }
 }
 
+/// One dimension of a runtime-fed input as the contract defines it, for building
+/// TensorRT optimisation profiles.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ContractDim {
+    /// Observation batch, always 1.
+    One,
+    /// The candidate axis K.
+    Candidates,
+    /// A size fixed by the manifest.
+    Size(usize),
+}
+
+/// The contract's dims for runtime-fed input `name` of `role`; `None` for names the runtime
+/// does not feed (encoder outputs passed through).
+pub fn contract_input_dims(role: Role, name: &str, d: &Dims) -> Option<Vec<ContractDim>> {
+    role_inputs(role, d)
+        .into_iter()
+        .find(|r| r.name == name)
+        .map(|r| {
+            r.dims
+                .iter()
+                .map(|w| match w {
+                    Want::One => ContractDim::One,
+                    Want::K => ContractDim::Candidates,
+                    Want::Size(n, _) => ContractDim::Size(*n),
+                })
+                .collect()
+        })
+}
+
 /// What the contract check learned about how data flows between the graphs.
 #[derive(Debug, Clone, Default)]
 pub struct Routing {

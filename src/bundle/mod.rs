@@ -19,7 +19,7 @@ use std::{
 
 use sha2::{Digest, Sha256};
 
-pub use contract::{Dims, Role, Routing};
+pub use contract::{contract_input_dims, ContractDim, Dims, Role, Routing};
 pub use error::{BundleError, Problem};
 pub use instructions::Language;
 pub use manifest::{

@@ -30,7 +30,7 @@ pub fn run(config: EngineConfig) -> Result<String, EngineError> {
     let _ = writeln!(s, "\nprovider   compiled in   runs here");
     for probe in engine.probe_providers() {
         let works = match &probe.works {
-            Ok(()) => "yes".to_string(),
+            Ok(placement) => format!("yes (profiled: {})", placement.summary()),
             Err(e) => format!("no: {}", e.lines().next().unwrap_or_default()),
         };
         let _ = writeln!(
@@ -40,5 +40,17 @@ pub fn run(config: EngineConfig) -> Result<String, EngineError> {
             if probe.compiled_in { "yes" } else { "no" }
         );
     }
+    let _ = writeln!(
+        s,
+        "\nTensorRT   {} (libnvinfer)\nGPU        {}",
+        crate::engine::tensorrt::tensorrt_version().unwrap_or_else(|| "not found".into()),
+        crate::engine::tensorrt::gpu_name(engine.config().device_id)
+            .unwrap_or_else(|| "none found".into())
+    );
+    let _ = writeln!(
+        s,
+        "engines    {} (TensorRT engine cache root)",
+        engine.config().tensorrt.cache_root().display()
+    );
     Ok(s)
 }

@@ -3,8 +3,10 @@
 pub mod doctor;
 #[cfg(unix)]
 pub mod emulate;
+pub mod engines;
 pub mod infer;
 pub mod inspect;
+pub mod placement;
 pub mod run;
 #[cfg(unix)]
 pub mod run_serial;

@@ -129,6 +129,7 @@ pub fn run(
         .map_err(|e| config_err(format!("robot config: {e}")))?;
 
     let engine = Engine::load(engine_config)?;
+    let placement = super::placement::check(&bundle, &engine, req.candidates)?;
     let record_path = req
         .record
         .clone()
@@ -159,6 +160,7 @@ pub fn run(
         req.duration_s,
         if req.fast { "as fast as possible (virtual time)" } else { "real time" }
     );
+    out.push_str(&super::placement::render(&placement));
     let mut fast_producer: Option<Producer> = None;
     let mut reports: Vec<RunReport> = Vec::new();
     for episode in 0..req.episodes {

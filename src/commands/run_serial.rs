@@ -85,6 +85,7 @@ pub fn run(
     twin.validate()
         .map_err(|e| config_err(format!("robot config: {e}")))?;
     let engine = Engine::load(engine_config)?;
+    let placement = super::placement::check(bundle, &engine, req.candidates)?;
     let record_path = req
         .record
         .clone()
@@ -105,6 +106,7 @@ pub fn run(
     let sender = recorder.as_ref().map(Recorder::sender);
 
     let mut out = String::new();
+    out.push_str(&super::placement::render(&placement));
     let _ = writeln!(
         out,
         "run        {} on the controller at {} ({} baud), {} candidates, \"{text}\", {} transition, {rate} Hz, {} episode(s) x {:.1} s, real time",

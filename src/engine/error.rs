@@ -57,6 +57,35 @@ pub enum EngineError {
         /// ONNX Runtime's message.
         message: String,
     },
+    /// TensorRT engines for this bundle and machine were never built, and building them now
+    /// would stall start-up for minutes.
+    #[error("no prebuilt TensorRT engines for {bundle} in {} (cache key {key}: bundle checksums, ONNX Runtime {ort}, TensorRT {trt}, GPU {gpu}, precision, candidates_max {k_max}). Build them once with `mowam-run engines build --model {bundle} --candidates-max {k_max}` (same --config and provider settings), or pass --allow-engine-build to build them now", dir.display())]
+    EnginesNotBuilt {
+        /// The bundle folder.
+        bundle: String,
+        /// The cache folder that should hold them.
+        dir: PathBuf,
+        /// Its key.
+        key: String,
+        /// ONNX Runtime version in the key.
+        ort: String,
+        /// TensorRT version in the key.
+        trt: String,
+        /// GPU in the key.
+        gpu: String,
+        /// Largest K in the key.
+        k_max: usize,
+    },
+    /// The start-up check found nodes on a provider other than the requested one.
+    #[error("placement check of {graph} on {provider} failed: {detail}. The graph does not run where it was asked to; `mowam-run doctor` shows what this machine supports")]
+    Placement {
+        /// The graph file.
+        graph: String,
+        /// The provider its session was built for.
+        provider: Provider,
+        /// Where its nodes ran, or why the profile could not be read.
+        detail: String,
+    },
     /// Invalid engine settings.
     #[error("invalid engine setting: {0}")]
     Config(String),

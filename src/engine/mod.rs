@@ -6,7 +6,9 @@
 
 mod error;
 mod library;
+pub mod placement;
 mod provider;
+pub mod tensorrt;
 
 use std::path::{Path, PathBuf};
 
@@ -17,7 +19,8 @@ pub use error::EngineError;
 pub use library::{
     candidates, locate, project_local_dir, LibrarySource, LoadedLibrary, LIB_NAME, MIN_ORT_MINOR,
 };
-pub use provider::{Fallback, Provider};
+pub use provider::{Fallback, IoBindingMode, Provider};
+pub use tensorrt::{EnginePlan, TensorrtConfig};
 
 /// How sessions are built. Also the `[runtime]` table of the config file.
 #[derive(Debug, Clone, Deserialize, PartialEq)]
@@ -35,6 +38,15 @@ pub struct EngineConfig {
     pub device_id: i32,
     /// Explicit ONNX Runtime library (`--ort-lib`).
     pub ort_lib: Option<PathBuf>,
+    /// IoBinding between graphs: `auto` (on for cuda/tensorrt), `on`, `off`.
+    pub io_binding: IoBindingMode,
+    /// Capture CUDA graphs on cuda/tensorrt (static shapes only: one K per process).
+    pub cuda_graph: bool,
+    /// Let TensorRT build missing engines while loading (minutes on a Jetson); otherwise a
+    /// missing engine cache is an error that says how to prebuild.
+    pub allow_engine_build: bool,
+    /// `[runtime.tensorrt]`: precision, caches, largest K.
+    pub tensorrt: TensorrtConfig,
 }
 
 impl Default for EngineConfig {
@@ -46,6 +58,10 @@ impl Default for EngineConfig {
             inter_threads: None,
             device_id: 0,
             ort_lib: None,
+            io_binding: IoBindingMode::Auto,
+            cuda_graph: false,
+            allow_engine_build: false,
+            tensorrt: TensorrtConfig::default(),
         }
     }
 }
@@ -110,13 +126,47 @@ impl Engine {
 
     /// Builds a session for the graph at `path` on the configured provider.
     pub fn session_from_file(&self, path: &Path) -> Result<GraphSession, EngineError> {
+        self.session_for_graph(path, &SessionOptions::default())
+    }
+
+    /// Like [`Engine::session_from_file`], with TensorRT options and profiling.
+    pub fn session_for_graph(
+        &self,
+        path: &Path,
+        options: &SessionOptions,
+    ) -> Result<GraphSession, EngineError> {
         let label = path.file_name().map_or_else(
             || path.display().to_string(),
             |n| n.to_string_lossy().into_owned(),
         );
-        self.session_with(&label, self.config.provider, self.config.fallback, |b| {
-            b.commit_from_file(path)
-        })
+        self.session_with(
+            &label,
+            self.config.provider,
+            self.config.fallback,
+            options,
+            |b| b.commit_from_file(path),
+        )
+    }
+
+    /// The TensorRT plan for `bundle` when the configured provider is TensorRT and the library
+    /// has it; `None` otherwise (then there are no engines to plan).
+    pub fn engine_plan(
+        &self,
+        bundle: &crate::bundle::Bundle,
+    ) -> Result<Option<EnginePlan>, EngineError> {
+        if self.config.provider != Provider::Tensorrt || !self.has_provider(Provider::Tensorrt) {
+            return Ok(None);
+        }
+        let platform = tensorrt::Platform::detect(&self.library.version, self.config.device_id);
+        EnginePlan::new(bundle, platform, &self.config.tensorrt).map(Some)
+    }
+
+    /// Whether every library part `provider` needs is compiled in.
+    pub fn has_provider(&self, provider: Provider) -> bool {
+        provider
+            .required_in_library()
+            .iter()
+            .all(|n| self.library.providers.iter().any(|p| p == n))
     }
 
     /// Builds a session for an in-memory graph on `provider`, never falling back.
@@ -126,7 +176,26 @@ impl Engine {
         provider: Provider,
         bytes: &[u8],
     ) -> Result<GraphSession, EngineError> {
-        self.session_with(label, provider, None, |b| b.commit_from_memory(bytes))
+        self.session_with(label, provider, None, &SessionOptions::default(), |b| {
+            b.commit_from_memory(bytes)
+        })
+    }
+
+    /// Like [`Engine::session_from_memory`], writing an ONNX Runtime profile under `prefix`.
+    pub fn profiled_session_from_memory(
+        &self,
+        label: &str,
+        provider: Provider,
+        bytes: &[u8],
+        prefix: &Path,
+    ) -> Result<GraphSession, EngineError> {
+        let options = SessionOptions {
+            profile_prefix: Some(prefix.to_path_buf()),
+            ..SessionOptions::default()
+        };
+        self.session_with(label, provider, None, &options, |b| {
+            b.commit_from_memory(bytes)
+        })
     }
 
     fn session_with(
@@ -134,9 +203,10 @@ impl Engine {
         label: &str,
         provider: Provider,
         fallback: Option<Fallback>,
+        options: &SessionOptions,
         commit: impl Fn(&mut ort::session::builder::SessionBuilder) -> ort::Result<Session>,
     ) -> Result<GraphSession, EngineError> {
-        match self.try_session(label, provider, &commit) {
+        match self.try_session(label, provider, options, &commit) {
             Ok(session) => Ok(GraphSession {
                 session,
                 provider,
@@ -149,7 +219,7 @@ impl Engine {
                         "PROVIDER FALLBACK: {provider} cannot run ({reason}); running {label} on the CPU because --fallback cpu was given"
                     );
                     let session = self
-                        .try_session(label, Provider::Cpu, &commit)
+                        .try_session(label, Provider::Cpu, options, &commit)
                         .map_err(|f| f.into_error(label, Provider::Cpu))?;
                     Ok(GraphSession {
                         session,
@@ -167,6 +237,7 @@ impl Engine {
         &self,
         label: &str,
         provider: Provider,
+        options: &SessionOptions,
         commit: &impl Fn(&mut ort::session::builder::SessionBuilder) -> ort::Result<Session>,
     ) -> Result<Session, Failure> {
         if let Some(missing) = provider
@@ -195,8 +266,18 @@ impl Engine {
                 .with_inter_threads(n)
                 .map_err(|e| Failure::Other(e.to_string()))?;
         }
-        let mut builder = provider::register(builder, provider, self.config.device_id)
-            .map_err(Failure::Provider)?;
+        if let Some(prefix) = &options.profile_prefix {
+            builder = builder
+                .with_profiling(prefix)
+                .map_err(|e| Failure::Other(e.to_string()))?;
+        }
+        let provider_options = provider::ProviderOptions {
+            tensorrt: options.tensorrt.as_ref(),
+            cuda_graph: self.config.cuda_graph,
+        };
+        let mut builder =
+            provider::register(builder, provider, self.config.device_id, &provider_options)
+                .map_err(Failure::Provider)?;
         commit(&mut builder).map_err(|e| {
             let msg = e.to_string();
             // With CPU fallback disabled, ONNX Runtime reports a provider that cannot take the
@@ -208,6 +289,15 @@ impl Engine {
             }
         })
     }
+}
+
+/// Per-graph session settings.
+#[derive(Debug, Clone, Default)]
+pub struct SessionOptions {
+    /// TensorRT options for this graph (ignored on other providers).
+    pub tensorrt: Option<tensorrt::GraphOptions>,
+    /// Write an ONNX Runtime profile (`<prefix>_<time>.json`), for the placement check.
+    pub profile_prefix: Option<PathBuf>,
 }
 
 enum Failure {
@@ -238,42 +328,44 @@ pub struct ProviderProbe {
     pub provider: Provider,
     /// Compiled into the loaded library.
     pub compiled_in: bool,
-    /// `Ok` when a one-node graph was built and run on it; otherwise why not.
-    pub works: Result<(), String>,
+    /// `Ok` with where its nodes ran when a one-node graph was built, run and profiled on it
+    /// with every node on the provider; otherwise why not.
+    pub works: Result<placement::Placement, String>,
+}
+
+/// A fresh folder for ONNX Runtime profiles under the system temp folder.
+pub fn profile_dir(tag: &str) -> Result<PathBuf, EngineError> {
+    use std::sync::atomic::{AtomicU32, Ordering};
+    static N: AtomicU32 = AtomicU32::new(0);
+    let dir = std::env::temp_dir().join(format!(
+        "mowam-{tag}-{}-{}",
+        std::process::id(),
+        N.fetch_add(1, Ordering::Relaxed)
+    ));
+    std::fs::create_dir_all(&dir).map_err(|e| {
+        EngineError::Config(format!(
+            "cannot create a folder for ONNX Runtime profiles at {}: {e}",
+            dir.display()
+        ))
+    })?;
+    Ok(dir)
 }
 
 impl Engine {
-    /// Builds and runs a one-node graph on each provider, with no fallback.
+    /// Builds, runs and profiles a one-node graph on each provider, with no fallback, and
+    /// checks from the profile that the node ran on that provider.
     pub fn probe_providers(&self) -> Vec<ProviderProbe> {
         let model = crate::bundle::identity_model_bytes();
         Provider::ALL
             .iter()
             .map(|&provider| {
-                let compiled_in = provider
-                    .required_in_library()
-                    .iter()
-                    .all(|n| self.library.providers.iter().any(|p| p == n));
-                let works = self
-                    .session_from_memory("probe", provider, &model)
-                    .map_err(|e| match e {
-                        EngineError::ProviderUnavailable { reason, .. } => reason,
-                        other => other.to_string(),
-                    })
-                    .and_then(|mut s| {
-                        let x = ort::value::Tensor::from_array(([3usize], vec![1.0f32, 2.0, 3.0]))
-                            .map_err(|e| e.to_string())?;
-                        let out = s
-                            .session
-                            .run(ort::inputs!["x" => x])
-                            .map_err(|e| e.to_string())?;
-                        let (_, y) = out["y"]
-                            .try_extract_tensor::<f32>()
-                            .map_err(|e| e.to_string())?;
-                        if y == [1.0, 2.0, 3.0] {
-                            Ok(())
-                        } else {
-                            Err(format!("ran but returned {y:?} for an identity graph"))
-                        }
+                let compiled_in = self.has_provider(provider);
+                let works = profile_dir("probe")
+                    .map_err(|e| e.to_string())
+                    .and_then(|dir| {
+                        let r = self.probe_one(provider, &model, &dir);
+                        let _ = std::fs::remove_dir_all(&dir);
+                        r
                     });
                 ProviderProbe {
                     provider,
@@ -282,5 +374,37 @@ impl Engine {
                 }
             })
             .collect()
+    }
+
+    fn probe_one(
+        &self,
+        provider: Provider,
+        model: &[u8],
+        dir: &Path,
+    ) -> Result<placement::Placement, String> {
+        let mut s = self
+            .profiled_session_from_memory("probe", provider, model, &dir.join("probe"))
+            .map_err(|e| match e {
+                EngineError::ProviderUnavailable { reason, .. } => reason,
+                other => other.to_string(),
+            })?;
+        let x = ort::value::Tensor::from_array(([3usize], vec![1.0f32, 2.0, 3.0]))
+            .map_err(|e| e.to_string())?;
+        {
+            let out = s
+                .session
+                .run(ort::inputs!["x" => x])
+                .map_err(|e| e.to_string())?;
+            let (_, y) = out["y"]
+                .try_extract_tensor::<f32>()
+                .map_err(|e| e.to_string())?;
+            if y != [1.0, 2.0, 3.0] {
+                return Err(format!("ran but returned {y:?} for an identity graph"));
+            }
+        }
+        let file = s.session.end_profiling().map_err(|e| e.to_string())?;
+        let placement = placement::Placement::from_profile_file(Path::new(&file))?;
+        placement.verify(provider)?;
+        Ok(placement)
     }
 }

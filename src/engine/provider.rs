@@ -5,6 +5,31 @@ use std::fmt;
 use ort::{ep, session::builder::SessionBuilder};
 use serde::Deserialize;
 
+/// Whether graphs exchange tensors through ONNX Runtime's IoBinding (device-resident
+/// encoder outputs) or through plain `run` calls.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum IoBindingMode {
+    /// On for CUDA and TensorRT, off for the CPU.
+    #[default]
+    Auto,
+    /// Always (also on the CPU, where it gives the same numbers as `off`).
+    On,
+    /// Never.
+    Off,
+}
+
+impl IoBindingMode {
+    /// Whether binding is used for graphs on `provider`.
+    pub fn enabled_for(self, provider: Provider) -> bool {
+        match self {
+            Self::Auto => provider != Provider::Cpu,
+            Self::On => true,
+            Self::Off => false,
+        }
+    }
+}
+
 /// An execution provider mowam can run graphs on.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
@@ -58,29 +83,43 @@ pub enum Fallback {
     Cpu,
 }
 
+/// Per-session provider settings beyond the provider itself.
+#[derive(Debug, Clone, Default)]
+pub(crate) struct ProviderOptions<'a> {
+    /// TensorRT options of this graph (caches, profile, precision).
+    pub tensorrt: Option<&'a super::tensorrt::GraphOptions>,
+    /// Capture CUDA graphs (static shapes only).
+    pub cuda_graph: bool,
+}
+
 /// Registers `provider` on `builder` so that a failure is an error, and forbids ONNX Runtime
 /// from quietly placing nodes on the CPU.
 pub(crate) fn register(
     builder: SessionBuilder,
     provider: Provider,
     device_id: i32,
+    options: &ProviderOptions<'_>,
 ) -> Result<SessionBuilder, String> {
+    let cuda = || {
+        ep::CUDA::default()
+            .with_device_id(device_id)
+            .with_cuda_graph(options.cuda_graph)
+            .build()
+            .error_on_failure()
+    };
     let eps = match provider {
         Provider::Cpu => return Ok(builder),
-        Provider::Cuda => vec![ep::CUDA::default()
-            .with_device_id(device_id)
-            .build()
-            .error_on_failure()],
-        Provider::Tensorrt => vec![
-            ep::TensorRT::default()
+        Provider::Cuda => vec![cuda()],
+        Provider::Tensorrt => {
+            let mut trt = ep::TensorRT::default()
                 .with_device_id(device_id)
-                .build()
-                .error_on_failure(),
-            ep::CUDA::default()
-                .with_device_id(device_id)
-                .build()
-                .error_on_failure(),
-        ],
+                .with_cuda_graph(options.cuda_graph);
+            if let Some(o) = options.tensorrt {
+                trt = o.apply(trt);
+            }
+            // Nodes TensorRT cannot take go to CUDA (registered after it), never the CPU.
+            vec![trt.build().error_on_failure(), cuda()]
+        }
     };
     let builder = builder
         .with_execution_providers(eps)

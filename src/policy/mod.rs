@@ -9,6 +9,7 @@
 //!                  x_action, x_motion ──► verifier ──► score [K] ──► first argmax ──► decode
 //! ```
 
+mod bound;
 mod error;
 mod guidance;
 mod inputs;
@@ -130,6 +131,15 @@ pub struct Policy {
     verifier: Option<Stage>,
     /// Encoder outputs some later graph consumes.
     kept_outputs: Vec<String>,
+    /// Set when graphs exchange tensors through IoBinding ([`bound`]).
+    binding: Option<bound::Memory>,
+}
+
+/// How [`Policy::load_with`] builds its sessions.
+#[derive(Debug, Clone, Default)]
+pub struct LoadOptions {
+    /// Profile every session into this folder (for the placement check).
+    pub profile_dir: Option<std::path::PathBuf>,
 }
 
 impl std::fmt::Debug for Policy {
@@ -143,11 +153,44 @@ impl std::fmt::Debug for Policy {
 impl Policy {
     /// Builds sessions for every graph of `bundle` on `engine`'s provider.
     pub fn load(bundle: Bundle, engine: &Engine) -> Result<Self, PolicyError> {
+        Self::load_with(bundle, engine, &LoadOptions::default())
+    }
+
+    /// Like [`Policy::load`], with profiling. On TensorRT, engines come from the keyed cache;
+    /// a cache never built is an error unless the engine config allows building.
+    pub fn load_with(
+        bundle: Bundle,
+        engine: &Engine,
+        options: &LoadOptions,
+    ) -> Result<Self, PolicyError> {
+        let plan = engine.engine_plan(&bundle)?;
+        if let Some(plan) = &plan {
+            if !plan.is_built() && !engine.config().allow_engine_build {
+                return Err(crate::engine::EngineError::EnginesNotBuilt {
+                    bundle: bundle.dir.display().to_string(),
+                    dir: plan.dir.clone(),
+                    key: plan.key.clone(),
+                    ort: plan.platform.ort_version.clone(),
+                    trt: plan.platform.tensorrt_version.clone(),
+                    gpu: plan.platform.gpu.clone(),
+                    k_max: plan.config.candidates_max,
+                }
+                .into());
+            }
+            plan.create_dirs()?;
+        }
         let stage = |role: Role| -> Result<Option<Stage>, PolicyError> {
             let Some(graph) = bundle.graph(role) else {
                 return Ok(None);
             };
-            let session = engine.session_from_file(&graph.path)?;
+            let session_options = crate::engine::SessionOptions {
+                tensorrt: plan.as_ref().map(|p| p.graph_options(role, &graph.file)),
+                profile_prefix: options
+                    .profile_dir
+                    .as_ref()
+                    .map(|d| d.join(graph.file.trim_end_matches(".onnx"))),
+            };
+            let session = engine.session_for_graph(&graph.path, &session_options)?;
             let inputs = graph
                 .signature
                 .inputs
@@ -167,6 +210,18 @@ impl Policy {
         let denoiser = stage(Role::Denoiser)?
             .ok_or_else(|| PolicyError::Request("bundle has no denoiser".into()))?;
         let verifier = stage(Role::Verifier)?;
+        if let Some(plan) = &plan {
+            // Every session was committed, so TensorRT built (or loaded) all engines.
+            if !plan.is_built() && encoder.session.fallback_reason.is_none() {
+                plan.mark_built(&bundle)?;
+            }
+        }
+        let on = encoder.session.provider;
+        let binding = if engine.config().io_binding.enabled_for(on) {
+            Some(bound::Memory::for_provider(on, engine.config().device_id)?)
+        } else {
+            None
+        };
         let mut kept_outputs: Vec<String> = bundle
             .routing
             .pass_through
@@ -186,7 +241,34 @@ impl Policy {
             denoiser,
             verifier,
             kept_outputs,
+            binding,
         })
+    }
+
+    /// Whether this policy exchanges tensors through IoBinding.
+    pub fn uses_io_binding(&self) -> bool {
+        self.binding.is_some()
+    }
+
+    /// Ends profiling on every session and returns each graph's profile file.
+    pub fn end_profiling(&mut self) -> Result<Vec<(String, std::path::PathBuf)>, PolicyError> {
+        let mut out = Vec::new();
+        for stage in [
+            Some(&mut self.encoder),
+            Some(&mut self.denoiser),
+            self.verifier.as_mut(),
+        ]
+        .into_iter()
+        .flatten()
+        {
+            let file = stage
+                .session
+                .session
+                .end_profiling()
+                .map_err(|e| run_err(&stage.plan.label, e))?;
+            out.push((stage.plan.label.clone(), std::path::PathBuf::from(file)));
+        }
+        Ok(out)
     }
 
     /// The bundle this policy runs.
@@ -307,6 +389,19 @@ impl Policy {
             state: owned_tensor(state.view().insert_axis(Axis(0)))?,
         };
 
+        if self.binding.is_some() {
+            let (x_action, x_motion, scores) = bound::sample(
+                self,
+                &obs_values,
+                (x_action, x_motion),
+                guidance,
+                initial_action.as_ref(),
+                k,
+                &mut timing,
+            )?;
+            return Ok(self.decode(x_action, x_motion, scores, timing, started));
+        }
+
         // Encoder, once. Its outputs stay ONNX Runtime values.
         let t0 = Instant::now();
         let no_cache = HashMap::new();
@@ -384,8 +479,20 @@ impl Policy {
             }
             _ => None,
         };
-        let chosen = scores.as_ref().map_or(0, first_argmax);
+        Ok(self.decode(x_action, x_motion, scores, timing, started))
+    }
 
+    /// Picks the chosen candidate and converts the model's units back to raw units.
+    fn decode(
+        &self,
+        x_action: Array3<f32>,
+        x_motion: ndarray::Array4<f32>,
+        scores: Option<Array1<f32>>,
+        mut timing: ChunkTiming,
+        started: Instant,
+    ) -> Chunk {
+        let chosen = scores.as_ref().map_or(0, first_argmax);
+        let m = &self.bundle.manifest;
         let a = &m.action;
         let mo = &m.motion;
         let mut candidates_action = x_action;
@@ -402,14 +509,14 @@ impl Policy {
         }
         let action = candidates_action.index_axis(Axis(0), chosen).to_owned();
         timing.total = started.elapsed();
-        Ok(Chunk {
+        Chunk {
             action,
             motion,
             scores,
             chosen,
             candidates_action,
             timing,
-        })
+        }
     }
 }
 

@@ -1,0 +1,119 @@
+//! The start-up check that every graph of a bundle runs on the provider it was built for.
+//!
+//! One chunk is produced with ONNX Runtime profiling on; each node event in the profiles names
+//! the provider that ran it. A node on any other provider fails the check, so a silent CPU
+//! fallback can never go unnoticed on the robot.
+
+use std::fmt::Write;
+
+use ndarray::{Array1, Array4};
+
+use crate::{
+    bundle::Bundle,
+    engine::{placement::Placement, profile_dir, Engine, EngineError, Provider},
+    policy::{LoadOptions, Noise, Observation, Policy},
+};
+
+/// Where each graph's nodes ran in the check chunk.
+#[derive(Debug, Clone)]
+pub struct GraphPlacement {
+    /// Graph file.
+    pub graph: String,
+    /// Provider its session was built for (the CPU after an allowed fallback).
+    pub provider: Provider,
+    /// Why the requested provider was replaced by the CPU, if it was.
+    pub fallback_reason: Option<String>,
+    /// Node counts by provider.
+    pub placement: Placement,
+}
+
+/// Loads `bundle` with profiling, runs one chunk of `k` candidates on a blank observation and
+/// checks every node's provider. An error names the graph and where its nodes ran.
+pub fn check(
+    bundle: &Bundle,
+    engine: &Engine,
+    k: usize,
+) -> Result<Vec<GraphPlacement>, crate::Error> {
+    let dir = profile_dir("placement")?;
+    let result = check_in(bundle, engine, k, &dir);
+    let _ = std::fs::remove_dir_all(&dir);
+    result
+}
+
+fn check_in(
+    bundle: &Bundle,
+    engine: &Engine,
+    k: usize,
+    dir: &std::path::Path,
+) -> Result<Vec<GraphPlacement>, crate::Error> {
+    let options = LoadOptions {
+        profile_dir: Some(dir.to_path_buf()),
+    };
+    let mut policy = Policy::load_with(bundle.clone(), engine, &options)?;
+    let d = bundle.dims;
+    let obs = Observation {
+        images: Array4::zeros((d.views, d.height, d.width, 3)),
+        state: Array1::from(bundle.manifest.observation.state_offset.clone()),
+    };
+    let language = match bundle.instructions.first() {
+        Some(i) => i.language.clone(),
+        None => crate::bundle::Language {
+            lang: ndarray::Array2::zeros((d.tokens, d.lang_dim)),
+            mask: Array1::from_elem(d.tokens, true),
+        },
+    };
+    // The verifier only runs with K > 1; the check must see every graph run.
+    let k = match (
+        bundle.graph(crate::bundle::Role::Verifier),
+        &bundle.routing.fixed_candidates,
+    ) {
+        (Some(_), Some((_, _, n))) => usize::try_from(*n).unwrap_or(k),
+        (Some(_), None) => k.max(2),
+        (None, _) => k,
+    };
+    policy.infer(&obs, &language, k, &Noise::Seeded(0))?;
+    let providers = policy.providers();
+    let files = policy.end_profiling()?;
+    let mut out = Vec::new();
+    for ((graph, provider, fallback_reason), (_, file)) in providers.into_iter().zip(files) {
+        let placement =
+            Placement::from_profile_file(&file).map_err(|reason| EngineError::Placement {
+                graph: graph.clone(),
+                provider,
+                detail: reason,
+            })?;
+        placement
+            .verify(provider)
+            .map_err(|detail| EngineError::Placement {
+                graph: graph.clone(),
+                provider,
+                detail,
+            })?;
+        out.push(GraphPlacement {
+            graph,
+            provider,
+            fallback_reason,
+            placement,
+        });
+    }
+    Ok(out)
+}
+
+/// `placement  encoder.onnx  57 nodes, all on CPUExecutionProvider` lines for reports.
+pub fn render(rows: &[GraphPlacement]) -> String {
+    let mut s = String::new();
+    for r in rows {
+        let _ = writeln!(
+            s,
+            "placement  {:<14} {} nodes checked: {}{}",
+            r.graph,
+            r.placement.total(),
+            r.placement.summary(),
+            match &r.fallback_reason {
+                Some(why) => format!(" (FALLBACK to cpu: {why})"),
+                None => String::new(),
+            }
+        );
+    }
+    s
+}

@@ -1,0 +1,248 @@
+//! The IoBinding path of the sampler: encoder outputs stay where the provider put them.
+//!
+//! On CUDA and TensorRT the plain path hands encoder outputs to the denoiser as values that
+//! already live on the GPU too, but every `run` re-validates and re-binds all inputs. Here each
+//! graph gets one binding per chunk: the observation tensors and the encoder's K/V cache are
+//! bound once and reused by all denoising steps and the verifier; only `x_action`, `x_motion`
+//! and `t` are re-bound per step. Outputs are re-bound before every run, because a binding
+//! reuses an output buffer on the next run and the previous result must survive.
+//!
+//! Only owned tensors are ever bound: binding a borrowed `TensorRef` takes ONNX Runtime's
+//! global lock twice and deadlocks. The Euler update and inpainting run on the host exactly as
+//! in the plain path, so on the CPU both paths give bit-identical chunks.
+
+use std::{collections::HashMap, time::Instant};
+
+use ndarray::{Array1, Array3, Array4};
+use ort::{
+    memory::{AllocationDevice, AllocatorType, MemoryInfo, MemoryType},
+    session::IoBinding,
+    value::{DynValue, Tensor},
+};
+
+use super::{
+    extract, finite, run_err, ChunkTiming, Guidance, ObsValues, Plan, Policy, PolicyError, Source,
+    Stage,
+};
+use crate::engine::Provider;
+
+/// Where bound outputs are placed.
+#[derive(Debug)]
+pub(super) struct Memory {
+    /// The provider's own memory: encoder outputs stay here for the whole chunk.
+    device: MemoryInfo<'static>,
+    /// Host memory: outputs the sampler reads (velocities, scores).
+    host: MemoryInfo<'static>,
+}
+
+impl Memory {
+    /// Memory for graphs on `provider` (GPU `device_id` for CUDA and TensorRT).
+    pub(super) fn for_provider(provider: Provider, device_id: i32) -> Result<Self, PolicyError> {
+        let info = |device, id| {
+            MemoryInfo::new(device, id, AllocatorType::Device, MemoryType::Default).map_err(|e| {
+                PolicyError::Request(format!("cannot describe memory for IoBinding: {e}"))
+            })
+        };
+        let device = match provider {
+            Provider::Cpu => info(AllocationDevice::CPU, 0)?,
+            Provider::Cuda | Provider::Tensorrt => info(AllocationDevice::CUDA, device_id)?,
+        };
+        Ok(Self {
+            device,
+            host: info(AllocationDevice::CPU, 0)?,
+        })
+    }
+}
+
+fn bind_err(graph: &str, what: &str, e: impl std::fmt::Display) -> PolicyError {
+    PolicyError::Run {
+        graph: graph.to_string(),
+        message: format!("IoBinding of {what}: {e}"),
+    }
+}
+
+/// Binds the inputs that do not change within a chunk: observation tensors and encoder outputs.
+fn bind_chunk_inputs(
+    plan: &Plan,
+    binding: &mut IoBinding,
+    obs: &ObsValues,
+    cache: &HashMap<String, DynValue>,
+) -> Result<(), PolicyError> {
+    let label = plan.label.as_str();
+    for (name, source) in &plan.inputs {
+        let r = match source {
+            Source::Images => binding.bind_input(name, &obs.images),
+            Source::Lang => binding.bind_input(name, &obs.lang),
+            Source::LangMask => binding.bind_input(name, &obs.lang_mask),
+            Source::State => binding.bind_input(name, &obs.state),
+            Source::Encoder(n) => {
+                let v = cache.get(n).ok_or_else(|| {
+                    PolicyError::Request(format!(
+                        "{label}: input {name} has no value at this stage"
+                    ))
+                })?;
+                binding.bind_input(name, v)
+            }
+            Source::XAction | Source::XMotion | Source::Motion | Source::T => continue,
+        };
+        r.map_err(|e| bind_err(label, name, e))?;
+    }
+    Ok(())
+}
+
+/// Binds the per-step inputs as freshly owned tensors (copies of the sampler's buffers).
+fn bind_step_inputs(
+    plan: &Plan,
+    binding: &mut IoBinding,
+    x_action: &Array3<f32>,
+    x_motion: &Array4<f32>,
+    t: &Array1<f32>,
+) -> Result<(), PolicyError> {
+    let label = plan.label.as_str();
+    let owned = |a: ndarray::ArrayD<f32>, what: &str| {
+        Tensor::from_array(a).map_err(|e| bind_err(label, what, e))
+    };
+    for (name, source) in &plan.inputs {
+        let value = match source {
+            Source::XAction => owned(x_action.clone().into_dyn(), name)?,
+            Source::XMotion | Source::Motion => owned(x_motion.clone().into_dyn(), name)?,
+            Source::T => owned(t.clone().into_dyn(), name)?,
+            _ => continue,
+        };
+        binding
+            .bind_input(name, &value)
+            .map_err(|e| bind_err(label, name, e))?;
+    }
+    Ok(())
+}
+
+/// Encoder, N denoising steps and the verifier over IoBinding. Same arithmetic, same order as
+/// the plain path in `Policy::infer_guided`; returns the final candidates and the scores.
+#[allow(clippy::too_many_arguments)]
+pub(super) fn sample(
+    policy: &mut Policy,
+    obs: &ObsValues,
+    (mut x_action, mut x_motion): (Array3<f32>, Array4<f32>),
+    guidance: Option<&Guidance>,
+    initial_action: Option<&Array3<f32>>,
+    k: usize,
+    timing: &mut ChunkTiming,
+) -> Result<(Array3<f32>, Array4<f32>, Option<Array1<f32>>), PolicyError> {
+    let memory = policy
+        .binding
+        .as_ref()
+        .ok_or_else(|| PolicyError::Request("IoBinding is not set up for this policy".into()))?;
+
+    // Encoder, once: its kept outputs are bound to the provider's memory and stay there.
+    let t0 = Instant::now();
+    let Stage { plan, session } = &mut policy.encoder;
+    let label = plan.label.as_str();
+    let cache: HashMap<String, DynValue> = {
+        let mut binding = session
+            .session
+            .create_binding()
+            .map_err(|e| run_err(label, e))?;
+        bind_chunk_inputs(plan, &mut binding, obs, &HashMap::new())?;
+        for name in &policy.kept_outputs {
+            binding
+                .bind_output_to_device(name, &memory.device)
+                .map_err(|e| bind_err(label, name, e))?;
+        }
+        let mut out = session
+            .session
+            .run_binding(&binding)
+            .map_err(|e| run_err(label, e))?;
+        policy
+            .kept_outputs
+            .iter()
+            .map(|name| {
+                out.remove(name.as_str())
+                    .map(|v| (name.clone(), v))
+                    .ok_or_else(|| PolicyError::Output {
+                        graph: label.to_string(),
+                        output: name.clone(),
+                        got: "nothing".into(),
+                        expected: "the output its signature declares".into(),
+                    })
+            })
+            .collect::<Result<_, _>>()?
+    };
+    timing.encoder = t0.elapsed();
+
+    // Denoiser: one binding for all steps; the cache is bound once.
+    let Stage { plan, session } = &mut policy.denoiser;
+    let label = plan.label.clone();
+    let mut binding = session
+        .session
+        .create_binding()
+        .map_err(|e| run_err(&label, e))?;
+    bind_chunk_inputs(plan, &mut binding, obs, &cache)?;
+    let mut t_buf = Array1::<f32>::zeros(k);
+    for (i, step) in policy.steps.iter().enumerate() {
+        t_buf.fill(step.t);
+        let t0 = Instant::now();
+        if let (Some(g), Some(eps)) = (guidance, initial_action) {
+            g.apply(&mut x_action, eps, policy.sigmas[i] as f32);
+        }
+        bind_step_inputs(plan, &mut binding, &x_action, &x_motion, &t_buf)?;
+        // Re-bound every step: the binding would otherwise hand back the same buffers.
+        for name in ["v_action", "v_motion"] {
+            binding
+                .bind_output_to_device(name, &memory.host)
+                .map_err(|e| bind_err(&label, name, e))?;
+        }
+        let out = session
+            .session
+            .run_binding(&binding)
+            .map_err(|e| run_err(&label, e))?;
+        let v_action = extract(&label, &out, "v_action", x_action.shape())?;
+        let v_motion = extract(&label, &out, "v_motion", x_motion.shape())?;
+        finite(&label, "v_action", Some(i), v_action.iter())?;
+        finite(&label, "v_motion", Some(i), v_motion.iter())?;
+        x_action.scaled_add(
+            step.dt,
+            &v_action
+                .into_dimensionality::<ndarray::Ix3>()
+                .map_err(|e| run_err(&label, e))?,
+        );
+        x_motion.scaled_add(
+            step.dt,
+            &v_motion
+                .into_dimensionality::<ndarray::Ix4>()
+                .map_err(|e| run_err(&label, e))?,
+        );
+        timing.steps.push(t0.elapsed());
+    }
+    drop(binding);
+    if let (Some(g), Some(eps)) = (guidance, initial_action) {
+        g.apply(&mut x_action, eps, 0.0);
+    }
+
+    // Verifier: reads the same device-resident cache.
+    let scores = match (&mut policy.verifier, k > 1) {
+        (Some(Stage { plan, session }), true) => {
+            let t0 = Instant::now();
+            let label = plan.label.as_str();
+            let mut binding = session
+                .session
+                .create_binding()
+                .map_err(|e| run_err(label, e))?;
+            bind_chunk_inputs(plan, &mut binding, obs, &cache)?;
+            bind_step_inputs(plan, &mut binding, &x_action, &x_motion, &t_buf)?;
+            binding
+                .bind_output_to_device("score", &memory.host)
+                .map_err(|e| bind_err(label, "score", e))?;
+            let out = session
+                .session
+                .run_binding(&binding)
+                .map_err(|e| run_err(label, e))?;
+            let score = extract(label, &out, "score", &[k])?;
+            finite(label, "score", None, score.iter())?;
+            let score: Array1<f32> = score.iter().copied().collect();
+            timing.verifier = Some(t0.elapsed());
+            Some(score)
+        }
+        _ => None,
+    };
+    Ok((x_action, x_motion, scores))
+}
