@@ -15,7 +15,11 @@ fn doctor_reports_the_library_and_what_runs_here() {
         .lines()
         .find(|l| l.starts_with("cpu "))
         .expect("cpu row");
-    assert!(cpu.ends_with("yes"), "{cpu}");
+    // "yes" only once a profiled run showed the node on the CPU provider.
+    assert!(
+        cpu.ends_with("yes (profiled: 1 on CPUExecutionProvider)"),
+        "{cpu}"
+    );
     // The CPU wheel has no CUDA: doctor must say so rather than claim it works.
     let cuda = out
         .lines()

@@ -85,6 +85,15 @@ pub fn run(req: &InferRequest, engine_config: EngineConfig) -> Result<String, cr
             .unwrap_or_default();
         let _ = writeln!(s, "graph      {graph:<14} on {provider}{note}");
     }
+    let _ = writeln!(
+        s,
+        "binding    {}",
+        if policy.uses_io_binding() {
+            "IoBinding (encoder outputs bound once per chunk)"
+        } else {
+            "plain run calls"
+        }
+    );
     let _ = writeln!(s, "candidates {k}, chosen {}", chunk.chosen);
     if let Some(scores) = &chunk.scores {
         let list: Vec<String> = scores.iter().map(|v| format!("{v:.4}")).collect();
