@@ -204,3 +204,72 @@ fn a_tensorrt_config_section_is_read_and_checked() {
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("fp61"), "{err}");
 }
+
+#[test]
+fn the_packaged_config_parses_and_keeps_engines_on_persistent_storage() {
+    let cfg = repo().join("packaging/mowam.toml");
+    let (code, out, err) = run(mowam_run().arg("--config").arg(&cfg).arg("doctor"));
+    assert_eq!(code, 0, "{err}");
+    assert!(out.contains("engines    /var/lib/mowam/engines"), "{out}");
+    // The service's provider has no library here: the packaged config must say so clearly.
+    let (code, _, err) = run(mowam_run()
+        .arg("--config")
+        .arg(&cfg)
+        .args(["--provider", "tensorrt", "engines", "build", "--model"])
+        .arg(tiny()));
+    assert_eq!(code, 4, "{err}");
+    assert!(err.contains("tensorrt is unavailable"), "{err}");
+}
+
+/// Inpainting edits the candidates on the host every step, so the bound path takes its
+/// per-step branch there: it must match the plain path bit for bit too.
+#[test]
+fn io_binding_with_inpainting_guidance_matches_the_plain_path() {
+    use mowam::{
+        bundle::Bundle,
+        engine::{Engine, EngineConfig, IoBindingMode},
+        policy::{Guidance, Noise, Policy},
+    };
+    let bundle = Bundle::open(tiny()).unwrap();
+    let obs = mowam::npz::read_observation(&sample("mowam-tiny-obs.npz")).unwrap();
+    let lang = bundle.instructions[0].language.clone();
+    let (h, a) = (bundle.dims.horizon, bundle.dims.action_dim);
+    let committed =
+        ndarray::Array2::from_shape_fn((h, a), |(i, j)| 0.01 * (i as f32) - 0.02 * j as f32);
+    let guidance = Guidance::ramp(committed, 3, 8);
+    let chunk = |mode: IoBindingMode| {
+        let engine = Engine::load(EngineConfig {
+            io_binding: mode,
+            ..EngineConfig::default()
+        })
+        .unwrap();
+        let mut policy = Policy::load(bundle.clone(), &engine).unwrap();
+        assert_eq!(policy.uses_io_binding(), mode == IoBindingMode::On);
+        policy
+            .infer_guided(&obs, &lang, 4, &Noise::Seeded(3), Some(&guidance))
+            .unwrap()
+    };
+    let plain = chunk(IoBindingMode::Off);
+    let bound = chunk(IoBindingMode::On);
+    let bits = |x: &ndarray::Array3<f32>| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+    assert_eq!(
+        bits(&plain.candidates_action),
+        bits(&bound.candidates_action)
+    );
+    assert_eq!(
+        plain.motion.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+        bound.motion.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+    );
+    assert_eq!(plain.scores, bound.scores);
+    assert_eq!(plain.chosen, bound.chosen);
+    // The frozen prefix really was held, so guidance was in play.
+    let unguided = {
+        let engine = Engine::load(EngineConfig::default()).unwrap();
+        let mut policy = Policy::load(bundle.clone(), &engine).unwrap();
+        policy.infer(&obs, &lang, 4, &Noise::Seeded(3)).unwrap()
+    };
+    assert_ne!(
+        bits(&unguided.candidates_action),
+        bits(&plain.candidates_action)
+    );
+}

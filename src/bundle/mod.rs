@@ -28,7 +28,7 @@ pub use manifest::{
 };
 pub use onnx::{Dim, ElemType, GraphSignature, TensorSig};
 
-pub(crate) use onnx::identity_model_bytes;
+pub(crate) use onnx::{euler_model_bytes, identity_model_bytes};
 
 /// Highest ONNX IR version the targeted ONNX Runtime (1.31) reads.
 pub const MAX_IR_VERSION: i64 = 13;

@@ -421,6 +421,62 @@ pub(crate) fn identity_model_bytes() -> Vec<u8> {
     model.encode_to_vec()
 }
 
+/// The sampler's Euler update as a graph, `x_next = x + v * dt` for actions and motion, so
+/// the IoBinding path can keep the candidates on the device between denoising steps. Shapes
+/// are left open; `dt` is `[1]`.
+pub(crate) fn euler_model_bytes() -> Vec<u8> {
+    let tensor = |name: &str, shape: Option<TensorShapeProto>| ValueInfoProto {
+        name: name.to_string(),
+        r#type: Some(TypeProto {
+            tensor_type: Some(TensorTypeProto {
+                elem_type: ElemType::F32.onnx_code(),
+                shape,
+            }),
+        }),
+    };
+    let one = Some(TensorShapeProto {
+        dim: vec![DimensionProto {
+            value: Some(DimValue::Fixed(1)),
+        }],
+    });
+    let node = |op: &str, a: &str, b: &str, out: &str| NodeProto {
+        input: vec![a.into(), b.into()],
+        output: vec![out.into()],
+        op_type: op.into(),
+        name: out.into(),
+        ..Default::default()
+    };
+    let model = ModelProto {
+        ir_version: 10,
+        producer_name: "mowam-euler".into(),
+        graph: Some(GraphProto {
+            name: "euler".into(),
+            // Multiply first, then add: the same two roundings as the host's scaled_add.
+            node: vec![
+                node("Mul", "v_action", "dt", "step_action"),
+                node("Add", "x_action", "step_action", "x_action_next"),
+                node("Mul", "v_motion", "dt", "step_motion"),
+                node("Add", "x_motion", "step_motion", "x_motion_next"),
+            ],
+            input: vec![
+                tensor("x_action", None),
+                tensor("v_action", None),
+                tensor("x_motion", None),
+                tensor("v_motion", None),
+                tensor("dt", one),
+            ],
+            output: vec![tensor("x_action_next", None), tensor("x_motion_next", None)],
+            ..Default::default()
+        }),
+        opset_import: vec![OperatorSetIdProto {
+            domain: String::new(),
+            version: 18,
+        }],
+        ..Default::default()
+    };
+    model.encode_to_vec()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

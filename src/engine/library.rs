@@ -1,7 +1,9 @@
 //! Finding and loading the ONNX Runtime shared library.
 //!
-//! Search order: `--ort-lib`, `ORT_DYLIB_PATH`, `lib/` beside the executable, then the project's
-//! local install (`.ort/lib`, written by `scripts/setup.sh`). An explicit choice that does not
+//! Search order: `--ort-lib`, `ORT_DYLIB_PATH`, `lib/` beside the executable, `../lib/mowam/lib`
+//! from the executable's folder (the package layout: `/usr/bin/mowam-run` finds
+//! `/usr/lib/mowam/lib`), then the project's local install (`.ort/lib`, written by
+//! `scripts/setup.sh`). An explicit choice that does not
 //! exist is an error rather than a reason to keep looking: running a different ONNX Runtime than
 //! the one asked for is a silent fallback. The library is loaded once per process; a failed load
 //! is final, because ONNX Runtime cannot be re-initialised in the same process.
@@ -34,6 +36,8 @@ pub enum LibrarySource {
     Environment,
     /// `lib/` beside the running executable.
     BesideExecutable,
+    /// `../lib/mowam/lib` from the executable's folder, where the package puts it.
+    Installed,
     /// The project's local install from `scripts/setup.sh`.
     ProjectLocal,
 }
@@ -44,6 +48,7 @@ impl std::fmt::Display for LibrarySource {
             Self::Explicit => "--ort-lib",
             Self::Environment => "ORT_DYLIB_PATH",
             Self::BesideExecutable => "lib/ beside the executable",
+            Self::Installed => "package (../lib/mowam/lib)",
             Self::ProjectLocal => "project install (.ort/lib)",
         })
     }
@@ -87,6 +92,12 @@ pub fn candidates(explicit: Option<&Path>) -> Vec<(LibrarySource, PathBuf)> {
         .and_then(|e| e.parent().map(Path::to_path_buf))
     {
         out.push((LibrarySource::BesideExecutable, dir.join("lib")));
+        if let Some(prefix) = dir.parent() {
+            out.push((
+                LibrarySource::Installed,
+                prefix.join("lib").join("mowam").join("lib"),
+            ));
+        }
     }
     out.push((LibrarySource::ProjectLocal, project_local_dir()));
     out
@@ -306,6 +317,23 @@ mod tests {
         assert!(version_supported("1.24.4", 24));
         assert!(!version_supported("garbage", 31));
         assert!(!version_supported("", 31));
+    }
+
+    #[test]
+    fn the_package_lib_folder_comes_after_lib_beside_the_executable() {
+        let c = candidates(None);
+        let sources: Vec<&LibrarySource> = c.iter().map(|(s, _)| s).collect();
+        let at = |s: LibrarySource| sources.iter().position(|x| **x == s).unwrap();
+        assert!(at(LibrarySource::BesideExecutable) < at(LibrarySource::Installed));
+        assert!(at(LibrarySource::Installed) < at(LibrarySource::ProjectLocal));
+        let exe_dir = std::env::current_exe()
+            .unwrap()
+            .parent()
+            .unwrap()
+            .to_path_buf();
+        let installed = &c[at(LibrarySource::Installed)].1;
+        // /usr/bin/mowam-run looks in /usr/lib/mowam/lib.
+        assert_eq!(installed, &exe_dir.parent().unwrap().join("lib/mowam/lib"));
     }
 
     #[test]

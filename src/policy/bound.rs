@@ -7,9 +7,16 @@
 //! and `t` are re-bound per step. Outputs are re-bound before every run, because a binding
 //! reuses an output buffer on the next run and the previous result must survive.
 //!
+//! Without inpainting the candidates stay on the device too: the noise goes in once, each
+//! step's velocities feed a small Euler-update graph (`x + v·dt`, run on the same device),
+//! whose outputs are the next step's inputs, and only the last step's result comes back to the
+//! host. With inpainting guidance, which edits the actions on the host every step, the
+//! candidates move per step instead (the update then runs on the host, as in the plain path).
+//! Either way the arithmetic and its order are the plain path's, so on the CPU both paths give
+//! bit-identical chunks.
+//!
 //! Only owned tensors are ever bound: binding a borrowed `TensorRef` takes ONNX Runtime's
-//! global lock twice and deadlocks. The Euler update and inpainting run on the host exactly as
-//! in the plain path, so on the CPU both paths give bit-identical chunks.
+//! global lock twice and deadlocks.
 
 use std::{collections::HashMap, time::Instant};
 
@@ -24,20 +31,31 @@ use super::{
     extract, finite, run_err, ChunkTiming, Guidance, ObsValues, Plan, Policy, PolicyError, Source,
     Stage,
 };
-use crate::engine::Provider;
+use crate::engine::{Engine, GraphSession, Provider};
 
-/// Where bound outputs are placed.
-#[derive(Debug)]
-pub(super) struct Memory {
+/// Where bound outputs are placed, and the device-side Euler update.
+pub(super) struct Bound {
     /// The provider's own memory: encoder outputs stay here for the whole chunk.
     device: MemoryInfo<'static>,
     /// Host memory: outputs the sampler reads (velocities, scores).
     host: MemoryInfo<'static>,
+    /// `x + v·dt` on the graphs' device (CUDA for TensorRT: the graph is too small to engine).
+    euler: GraphSession,
 }
 
-impl Memory {
-    /// Memory for graphs on `provider` (GPU `device_id` for CUDA and TensorRT).
-    pub(super) fn for_provider(provider: Provider, device_id: i32) -> Result<Self, PolicyError> {
+impl Bound {
+    /// Memory and the Euler session for graphs on `provider`.
+    pub(super) fn new(engine: &Engine, provider: Provider) -> Result<Self, PolicyError> {
+        let euler_on = match provider {
+            Provider::Cpu => Provider::Cpu,
+            Provider::Cuda | Provider::Tensorrt => Provider::Cuda,
+        };
+        let euler = engine.session_from_memory(
+            "euler (IoBinding)",
+            euler_on,
+            &crate::bundle::euler_model_bytes(),
+        )?;
+        let device_id = engine.config().device_id;
         let info = |device, id| {
             MemoryInfo::new(device, id, AllocatorType::Device, MemoryType::Default).map_err(|e| {
                 PolicyError::Request(format!("cannot describe memory for IoBinding: {e}"))
@@ -50,6 +68,7 @@ impl Memory {
         Ok(Self {
             device,
             host: info(AllocationDevice::CPU, 0)?,
+            euler,
         })
     }
 }
@@ -130,7 +149,7 @@ pub(super) fn sample(
 ) -> Result<(Array3<f32>, Array4<f32>, Option<Array1<f32>>), PolicyError> {
     let memory = policy
         .binding
-        .as_ref()
+        .as_mut()
         .ok_or_else(|| PolicyError::Request("IoBinding is not set up for this policy".into()))?;
 
     // Encoder, once: its kept outputs are bound to the provider's memory and stay there.
@@ -178,40 +197,54 @@ pub(super) fn sample(
         .map_err(|e| run_err(&label, e))?;
     bind_chunk_inputs(plan, &mut binding, obs, &cache)?;
     let mut t_buf = Array1::<f32>::zeros(k);
-    for (i, step) in policy.steps.iter().enumerate() {
-        t_buf.fill(step.t);
-        let t0 = Instant::now();
-        if let (Some(g), Some(eps)) = (guidance, initial_action) {
-            g.apply(&mut x_action, eps, policy.sigmas[i] as f32);
+    if guidance.is_none() {
+        (x_action, x_motion) = device_steps(
+            &policy.steps,
+            plan,
+            session,
+            &mut binding,
+            memory,
+            (x_action, x_motion),
+            &mut t_buf,
+            timing,
+        )?;
+    } else {
+        let mut t_buf = Array1::<f32>::zeros(k);
+        for (i, step) in policy.steps.iter().enumerate() {
+            t_buf.fill(step.t);
+            let t0 = Instant::now();
+            if let (Some(g), Some(eps)) = (guidance, initial_action) {
+                g.apply(&mut x_action, eps, policy.sigmas[i] as f32);
+            }
+            bind_step_inputs(plan, &mut binding, &x_action, &x_motion, &t_buf)?;
+            // Re-bound every step: the binding would otherwise hand back the same buffers.
+            for name in ["v_action", "v_motion"] {
+                binding
+                    .bind_output_to_device(name, &memory.host)
+                    .map_err(|e| bind_err(&label, name, e))?;
+            }
+            let out = session
+                .session
+                .run_binding(&binding)
+                .map_err(|e| run_err(&label, e))?;
+            let v_action = extract(&label, &out, "v_action", x_action.shape())?;
+            let v_motion = extract(&label, &out, "v_motion", x_motion.shape())?;
+            finite(&label, "v_action", Some(i), v_action.iter())?;
+            finite(&label, "v_motion", Some(i), v_motion.iter())?;
+            x_action.scaled_add(
+                step.dt,
+                &v_action
+                    .into_dimensionality::<ndarray::Ix3>()
+                    .map_err(|e| run_err(&label, e))?,
+            );
+            x_motion.scaled_add(
+                step.dt,
+                &v_motion
+                    .into_dimensionality::<ndarray::Ix4>()
+                    .map_err(|e| run_err(&label, e))?,
+            );
+            timing.steps.push(t0.elapsed());
         }
-        bind_step_inputs(plan, &mut binding, &x_action, &x_motion, &t_buf)?;
-        // Re-bound every step: the binding would otherwise hand back the same buffers.
-        for name in ["v_action", "v_motion"] {
-            binding
-                .bind_output_to_device(name, &memory.host)
-                .map_err(|e| bind_err(&label, name, e))?;
-        }
-        let out = session
-            .session
-            .run_binding(&binding)
-            .map_err(|e| run_err(&label, e))?;
-        let v_action = extract(&label, &out, "v_action", x_action.shape())?;
-        let v_motion = extract(&label, &out, "v_motion", x_motion.shape())?;
-        finite(&label, "v_action", Some(i), v_action.iter())?;
-        finite(&label, "v_motion", Some(i), v_motion.iter())?;
-        x_action.scaled_add(
-            step.dt,
-            &v_action
-                .into_dimensionality::<ndarray::Ix3>()
-                .map_err(|e| run_err(&label, e))?,
-        );
-        x_motion.scaled_add(
-            step.dt,
-            &v_motion
-                .into_dimensionality::<ndarray::Ix4>()
-                .map_err(|e| run_err(&label, e))?,
-        );
-        timing.steps.push(t0.elapsed());
     }
     drop(binding);
     if let (Some(g), Some(eps)) = (guidance, initial_action) {
@@ -245,4 +278,142 @@ pub(super) fn sample(
         _ => None,
     };
     Ok((x_action, x_motion, scores))
+}
+
+/// The denoising steps with the candidates on the device: noise in once, result out once.
+#[allow(clippy::too_many_arguments)]
+fn device_steps(
+    steps: &[super::Step],
+    plan: &Plan,
+    session: &mut GraphSession,
+    binding: &mut IoBinding,
+    bound: &mut Bound,
+    (x_action, x_motion): (Array3<f32>, Array4<f32>),
+    t_buf: &mut Array1<f32>,
+    timing: &mut ChunkTiming,
+) -> Result<(Array3<f32>, Array4<f32>), PolicyError> {
+    let label = plan.label.as_str();
+    let (action_shape, motion_shape) = (x_action.shape().to_vec(), x_motion.shape().to_vec());
+    let owned = |a: ndarray::ArrayD<f32>, what: &str| -> Result<DynValue, PolicyError> {
+        Tensor::from_array(a)
+            .map(|t| t.into_dyn())
+            .map_err(|e| bind_err(label, what, e))
+    };
+    let mut xa = owned(x_action.into_dyn(), "x_action")?;
+    let mut xm = owned(x_motion.into_dyn(), "x_motion")?;
+    let mut euler_binding = bound
+        .euler
+        .session
+        .create_binding()
+        .map_err(|e| run_err("euler", e))?;
+    for (i, step) in steps.iter().enumerate() {
+        let t0 = Instant::now();
+        t_buf.fill(step.t);
+        for (name, source) in &plan.inputs {
+            let r = match source {
+                Source::XAction => binding.bind_input(name, &xa),
+                Source::XMotion | Source::Motion => binding.bind_input(name, &xm),
+                Source::T => {
+                    let t = owned(t_buf.clone().into_dyn(), name)?;
+                    binding.bind_input(name, &t)
+                }
+                _ => continue,
+            };
+            r.map_err(|e| bind_err(label, name, e))?;
+        }
+        for name in ["v_action", "v_motion"] {
+            binding
+                .bind_output_to_device(name, &bound.device)
+                .map_err(|e| bind_err(label, name, e))?;
+        }
+        let (va, vm) = {
+            let mut out = session
+                .session
+                .run_binding(binding)
+                .map_err(|e| run_err(label, e))?;
+            let mut take = |name: &str, want: &[usize]| -> Result<DynValue, PolicyError> {
+                let v = out.remove(name).ok_or_else(|| PolicyError::Output {
+                    graph: label.into(),
+                    output: name.into(),
+                    got: "nothing".into(),
+                    expected: format!("float32 {want:?}"),
+                })?;
+                let shape: Option<Vec<i64>> = v.dtype().tensor_shape().map(|s| s.to_vec());
+                let want_i: Vec<i64> = want.iter().map(|&d| d as i64).collect();
+                if shape.as_deref() != Some(want_i.as_slice()) {
+                    return Err(PolicyError::Output {
+                        graph: label.into(),
+                        output: name.into(),
+                        got: format!("shape {shape:?}"),
+                        expected: format!("float32 {want:?}"),
+                    });
+                }
+                Ok(v)
+            };
+            (
+                take("v_action", &action_shape)?,
+                take("v_motion", &motion_shape)?,
+            )
+        };
+        let last = i + 1 == steps.len();
+        let dt = owned(ndarray::arr1(&[step.dt]).into_dyn(), "dt")?;
+        for (name, value) in [
+            ("x_action", &xa),
+            ("v_action", &va),
+            ("x_motion", &xm),
+            ("v_motion", &vm),
+            ("dt", &dt),
+        ] {
+            euler_binding
+                .bind_input(name, value)
+                .map_err(|e| bind_err("euler", name, e))?;
+        }
+        // The last step's candidates come back to the host; earlier ones stay on the device.
+        let target = if last { &bound.host } else { &bound.device };
+        for name in ["x_action_next", "x_motion_next"] {
+            euler_binding
+                .bind_output_to_device(name, target)
+                .map_err(|e| bind_err("euler", name, e))?;
+        }
+        let mut out = bound
+            .euler
+            .session
+            .run_binding(&euler_binding)
+            .map_err(|e| run_err("euler", e))?;
+        let missing = |name: &str| PolicyError::Output {
+            graph: "euler".into(),
+            output: name.into(),
+            got: "nothing".into(),
+            expected: "the updated candidates".into(),
+        };
+        xa = out
+            .remove("x_action_next")
+            .ok_or_else(|| missing("x_action_next"))?;
+        xm = out
+            .remove("x_motion_next")
+            .ok_or_else(|| missing("x_motion_next"))?;
+        timing.steps.push(t0.elapsed());
+    }
+    let host =
+        |v: &DynValue, name: &str, shape: &[usize]| -> Result<ndarray::ArrayD<f32>, PolicyError> {
+            let a = v
+                .try_extract_array::<f32>()
+                .map_err(|e| PolicyError::Output {
+                    graph: label.into(),
+                    output: name.into(),
+                    got: e.to_string(),
+                    expected: format!("float32 {shape:?} on the host"),
+                })?
+                .to_owned();
+            // Velocities were never read on the host: a NaN anywhere shows in the result.
+            finite(label, name, None, a.iter())?;
+            Ok(a)
+        };
+    let x_action = host(&xa, "x_action", &action_shape)?
+        .into_dimensionality::<ndarray::Ix3>()
+        .map_err(|e| run_err(label, e))?;
+    let x_motion = host(&xm, "x_motion", &motion_shape)?
+        .into_dimensionality::<ndarray::Ix4>()
+        .map_err(|e| run_err(label, e))?;
+    Ok((x_action, x_motion))
 }

@@ -132,7 +132,7 @@ pub struct Policy {
     /// Encoder outputs some later graph consumes.
     kept_outputs: Vec<String>,
     /// Set when graphs exchange tensors through IoBinding ([`bound`]).
-    binding: Option<bound::Memory>,
+    binding: Option<bound::Bound>,
 }
 
 /// How [`Policy::load_with`] builds its sessions.
@@ -218,7 +218,7 @@ impl Policy {
         }
         let on = encoder.session.provider;
         let binding = if engine.config().io_binding.enabled_for(on) {
-            Some(bound::Memory::for_provider(on, engine.config().device_id)?)
+            Some(bound::Bound::new(engine, on)?)
         } else {
             None
         };

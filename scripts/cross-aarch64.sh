@@ -1,0 +1,76 @@
+#!/usr/bin/env bash
+# Cross-builds mowam-run for aarch64-unknown-linux-gnu (Jetson) with a glibc floor of 2.35
+# (JetPack 6 / Ubuntu 22.04), checks the floor, runs what can run under qemu-aarch64, and
+# builds and checks the arm64 .deb.
+#
+#   scripts/cross-aarch64.sh            # everything (what CI runs)
+#   scripts/cross-aarch64.sh build      # only the binary + glibc check
+#   MOWAM_ORT_API=24 scripts/cross-aarch64.sh   # for an ONNX Runtime 1.24 (23: 1.23) on the robot
+#
+# Installs what it needs, pinned: the Rust target, zig (PyPI `ziglang`) and cargo-zigbuild
+# (PyPI `cargo-zigbuild`) into .cross/venv, and Debian's qemu-user and libc6-arm64-cross
+# (for the aarch64 loader and libc that qemu-aarch64 runs programs against).
+# Output: target/aarch64-unknown-linux-gnu/release/mowam-run and target/deb/mowam_*_arm64.deb.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+ZIGLANG_VERSION=0.15.2
+CARGO_ZIGBUILD_VERSION=0.24.1
+GLIBC_FLOOR=2.35
+TARGET=aarch64-unknown-linux-gnu
+what=${1:-all}
+features=()
+if [ -n "${MOWAM_ORT_API:-}" ]; then
+    features=(--no-default-features --features "api-${MOWAM_ORT_API}")
+fi
+
+step() { printf '\n== %s\n' "$*"; }
+
+step "tools (zig ${ZIGLANG_VERSION}, cargo-zigbuild ${CARGO_ZIGBUILD_VERSION}, qemu-user)"
+rustup target add "$TARGET" >/dev/null 2>&1 || rustup target add "$TARGET"
+venv=.cross/venv
+if ! "$venv/bin/python" -c "import ziglang" 2>/dev/null \
+    || [ "$("$venv/bin/cargo-zigbuild" --version 2>/dev/null | awk '{print $2}')" != "$CARGO_ZIGBUILD_VERSION" ]; then
+    python3 -m venv "$venv"
+    "$venv/bin/pip" install -q "ziglang==${ZIGLANG_VERSION}" "cargo-zigbuild==${CARGO_ZIGBUILD_VERSION}"
+fi
+export PATH="$PWD/$venv/bin:$PATH"
+need_apt=()
+command -v qemu-aarch64 >/dev/null || need_apt+=(qemu-user)
+[ -e /usr/aarch64-linux-gnu/lib/ld-linux-aarch64.so.1 ] || need_apt+=(libc6-arm64-cross)
+command -v dpkg-deb >/dev/null || need_apt+=(dpkg)
+command -v readelf >/dev/null || need_apt+=(binutils)
+if [ ${#need_apt[@]} -gt 0 ]; then
+    apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${need_apt[@]}" >/dev/null
+fi
+echo "zig $(python-zig version)  $(cargo-zigbuild --version)  $(qemu-aarch64 --version | head -1)"
+
+step "cross-build mowam-run for ${TARGET} (glibc ${GLIBC_FLOOR})"
+cargo zigbuild --release --locked --target "${TARGET}.${GLIBC_FLOOR}" --bin mowam-run "${features[@]}"
+bin=target/$TARGET/release/mowam-run
+file_info=$(readelf -h "$bin" | awk -F: '/Machine/ {gsub(/^ +/, "", $2); print $2}')
+[ "$file_info" = "AArch64" ] || { echo "FAIL: $bin is for '$file_info', not AArch64"; exit 1; }
+
+step "glibc floor of $bin"
+scripts/check-glibc.sh "$bin" "$GLIBC_FLOOR"
+
+[ "$what" = build ] && exit 0
+
+step "qemu-aarch64: mowam-run --version and inspect"
+qemu=(qemu-aarch64 -L /usr/aarch64-linux-gnu)
+"${qemu[@]}" "$bin" --version
+"${qemu[@]}" "$bin" inspect --model models/mowam-tiny | tee target/qemu-inspect.txt
+grep -q '^K         dynamic' target/qemu-inspect.txt \
+    || { echo "FAIL: inspect under qemu did not describe the bundle"; exit 1; }
+
+step "qemu-aarch64: firmware-bridge and serial link/controller tests (no ONNX Runtime)"
+# The aarch64 ONNX Runtime crashes under qemu-user, so only tests that never load it run here.
+export CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_RUNNER="qemu-aarch64 -L /usr/aarch64-linux-gnu"
+cargo-zigbuild test --locked --target "${TARGET}.${GLIBC_FLOOR}" -p firmware-bridge
+cargo-zigbuild test --locked --target "${TARGET}.${GLIBC_FLOOR}" -p mowam \
+    --test serial_link --test serial_faults
+
+step "arm64 .deb"
+scripts/build-deb.sh "$bin" arm64
+scripts/check-deb.sh target/deb/mowam_*_arm64.deb
