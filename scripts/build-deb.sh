@@ -15,6 +15,12 @@ version=$(awk -F'"' '/^version *=/ {print $2; exit}' Cargo.toml)
 root=target/deb/mowam_${version}_${arch}
 rm -rf "$root"
 install -D -m 0755 "$bin" "$root/usr/bin/mowam-run"
+# The release profile keeps debug info for profiling; the robot needs only the code.
+case "$arch" in
+    arm64) strip=aarch64-linux-gnu-strip ;;
+    *) strip=strip ;;
+esac
+"$strip" --strip-debug "$root/usr/bin/mowam-run"
 install -D -m 0644 packaging/mowam.toml "$root/etc/mowam/mowam.toml"
 install -D -m 0644 packaging/systemd/mowam.service "$root/lib/systemd/system/mowam.service"
 install -D -m 0644 packaging/udev/99-mowam.rules "$root/lib/udev/rules.d/99-mowam.rules"

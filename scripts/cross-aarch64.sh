@@ -9,7 +9,8 @@
 #
 # Installs what it needs, pinned: the Rust target, zig (PyPI `ziglang`) and cargo-zigbuild
 # (PyPI `cargo-zigbuild`) into .cross/venv, and Debian's qemu-user and libc6-arm64-cross
-# (for the aarch64 loader and libc that qemu-aarch64 runs programs against).
+# (for the aarch64 loader and libc that qemu-aarch64 runs programs against), and
+# binutils-aarch64-linux-gnu (strip, for the package).
 # Output: target/aarch64-unknown-linux-gnu/release/mowam-run and target/deb/mowam_*_arm64.deb.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -40,6 +41,7 @@ command -v qemu-aarch64 >/dev/null || need_apt+=(qemu-user)
 [ -e /usr/aarch64-linux-gnu/lib/ld-linux-aarch64.so.1 ] || need_apt+=(libc6-arm64-cross)
 command -v dpkg-deb >/dev/null || need_apt+=(dpkg)
 command -v readelf >/dev/null || need_apt+=(binutils)
+command -v aarch64-linux-gnu-strip >/dev/null || need_apt+=(binutils-aarch64-linux-gnu)
 if [ ${#need_apt[@]} -gt 0 ]; then
     apt-get update -qq
     DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${need_apt[@]}" >/dev/null
@@ -65,12 +67,33 @@ grep -q '^K         dynamic' target/qemu-inspect.txt \
     || { echo "FAIL: inspect under qemu did not describe the bundle"; exit 1; }
 
 step "qemu-aarch64: firmware-bridge and serial link/controller tests (no ONNX Runtime)"
-# The aarch64 ONNX Runtime crashes under qemu-user, so only tests that never load it run here.
+# The aarch64 ONNX Runtime crashes under qemu-user, so only tests that never load it run here:
+# the whole firmware-bridge (wire format, controller state machine, watchdog) and the host
+# link's unit tests (supervision, heartbeats, counters, latency-timer check, emulator faults).
+# The pty round-trip tests (tests/serial_*.rs) cannot run under qemu-user: serialport sets the
+# line up with the TCGETS2 ioctl, which qemu-user (7.2 and 10.0) does not implement (ENOSYS).
 export CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_RUNNER="qemu-aarch64 -L /usr/aarch64-linux-gnu"
 cargo-zigbuild test --locked --target "${TARGET}.${GLIBC_FLOOR}" -p firmware-bridge
-cargo-zigbuild test --locked --target "${TARGET}.${GLIBC_FLOOR}" -p mowam \
-    --test serial_link --test serial_faults
+cargo-zigbuild test --locked --target "${TARGET}.${GLIBC_FLOOR}" -p mowam --lib -- robot::
 
 step "arm64 .deb"
 scripts/build-deb.sh "$bin" arm64
 scripts/check-deb.sh target/deb/mowam_*_arm64.deb
+
+step "qemu-aarch64: the packaged binary, in the package's layout"
+pkg=$(mktemp -d)
+trap 'rm -rf "$pkg"' EXIT
+dpkg-deb -x target/deb/mowam_*_arm64.deb "$pkg"
+"${qemu[@]}" "$pkg/usr/bin/mowam-run" inspect --model "$pkg/usr/share/mowam/models/mowam-tiny" >/dev/null
+# A stand-in that is not ONNX Runtime, where the package puts the library: doctor must pick it
+# up from there (ahead of any other install) and fail cleanly with exit 4, naming it.
+: > "$pkg/usr/lib/mowam/lib/libonnxruntime.so"
+set +e
+doctor=$(env -u ORT_DYLIB_PATH "${qemu[@]}" "$pkg/usr/bin/mowam-run" doctor 2>&1)
+code=$?
+set -e
+echo "$doctor"
+[ $code -eq 4 ] || { echo "FAIL: doctor with a broken library exited $code, expected 4"; exit 1; }
+grep -qF "$pkg/usr/lib/mowam/lib/libonnxruntime.so (package (../lib/mowam/lib))" <<<"$doctor" \
+    || { echo "FAIL: the packaged binary does not look in /usr/lib/mowam/lib first"; exit 1; }
+echo "ok: packaged binary runs, inspects the packaged bundle and finds /usr/lib/mowam/lib"

@@ -148,8 +148,8 @@ pub fn tensorrt_version() -> Option<String> {
     None
 }
 
-/// `getInferLibVersion` packs major*10000 + minor*100 + patch (TensorRT 10; 8 used *1000 for
-/// the major, which the same arithmetic reads correctly for 8.x below 100 minors).
+/// `getInferLibVersion` packs major·10000 + minor·100 + patch since TensorRT 10, and
+/// major·1000 + minor·100 + patch before it.
 fn decode_trt_version(v: i32) -> String {
     if v >= 10_000 {
         format!("{}.{}.{}", v / 10_000, (v / 100) % 100, v % 100)

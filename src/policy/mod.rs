@@ -133,6 +133,8 @@ pub struct Policy {
     kept_outputs: Vec<String>,
     /// Set when graphs exchange tensors through IoBinding ([`bound`]).
     binding: Option<bound::Bound>,
+    /// On TensorRT: the largest K the engines' profiles accept (a larger K would rebuild them).
+    engine_k_max: Option<usize>,
 }
 
 /// How [`Policy::load_with`] builds its sessions.
@@ -216,6 +218,10 @@ impl Policy {
                 plan.mark_built(&bundle)?;
             }
         }
+        let engine_k_max = plan
+            .as_ref()
+            .filter(|_| encoder.session.fallback_reason.is_none())
+            .map(|p| p.config.candidates_max);
         let on = encoder.session.provider;
         let binding = if engine.config().io_binding.enabled_for(on) {
             Some(bound::Bound::new(engine, on)?)
@@ -242,6 +248,7 @@ impl Policy {
             verifier,
             kept_outputs,
             binding,
+            engine_k_max,
         })
     }
 
@@ -318,6 +325,13 @@ impl Policy {
             return Err(PolicyError::Request(format!(
                 "{k} candidates requested, but the bundle has no verifier graph to choose among them; use --candidates 1 or add [graphs] verifier"
             )));
+        }
+        if let Some(k_max) = self.engine_k_max {
+            if k > k_max {
+                return Err(PolicyError::Request(format!(
+                    "{k} candidates requested, but the TensorRT engines accept at most {k_max} ([runtime.tensorrt] candidates_max); a larger K would rebuild them on the control path. Build for it with `mowam-run engines build --candidates-max {k}` and set candidates_max = {k}"
+                )));
+            }
         }
         if let Some((role, tensor, n)) = &self.bundle.routing.fixed_candidates {
             if *n != k as i64 {
