@@ -59,7 +59,7 @@ pub enum EngineError {
     },
     /// TensorRT engines for this bundle and machine were never built, and building them now
     /// would stall start-up for minutes.
-    #[error("no prebuilt TensorRT engines for {bundle} in {} (cache key {key}: bundle checksums, ONNX Runtime {ort}, TensorRT {trt}, GPU {gpu}, precision, candidates_max {k_max}). Build them once with `mowam-run engines build --model {bundle} --candidates-max {k_max}` (same --config and provider settings), or pass --allow-engine-build to build them now", dir.display())]
+    #[error("no prebuilt TensorRT engines for {bundle} in {} (cache key {key}: bundle checksums, {components}, candidates_max {k_max}). Build them once with `mowam-run engines build --model {bundle} --candidates-max {k_max}` (same --config and provider settings), or pass --allow-engine-build to build them now", dir.display())]
     EnginesNotBuilt {
         /// The bundle folder.
         bundle: String,
@@ -67,12 +67,8 @@ pub enum EngineError {
         dir: PathBuf,
         /// Its key.
         key: String,
-        /// ONNX Runtime version in the key.
-        ort: String,
-        /// TensorRT version in the key.
-        trt: String,
-        /// GPU in the key.
-        gpu: String,
+        /// The rest of the key: ONNX Runtime, TensorRT, GPU, precision.
+        components: String,
         /// Largest K in the key.
         k_max: usize,
     },

@@ -135,6 +135,9 @@ fn bind_step_inputs(
     Ok(())
 }
 
+/// Final candidates (actions, motion) and the verifier's scores, if it ran.
+type Sampled = (Array3<f32>, Array4<f32>, Option<Array1<f32>>);
+
 /// Encoder, N denoising steps and the verifier over IoBinding. Same arithmetic, same order as
 /// the plain path in `Policy::infer_guided`; returns the final candidates and the scores.
 #[allow(clippy::too_many_arguments)]
@@ -146,7 +149,7 @@ pub(super) fn sample(
     initial_action: Option<&Array3<f32>>,
     k: usize,
     timing: &mut ChunkTiming,
-) -> Result<(Array3<f32>, Array4<f32>, Option<Array1<f32>>), PolicyError> {
+) -> Result<Sampled, PolicyError> {
     let memory = policy
         .binding
         .as_mut()

@@ -172,9 +172,15 @@ impl Policy {
                     bundle: bundle.dir.display().to_string(),
                     dir: plan.dir.clone(),
                     key: plan.key.clone(),
-                    ort: plan.platform.ort_version.clone(),
-                    trt: plan.platform.tensorrt_version.clone(),
-                    gpu: plan.platform.gpu.clone(),
+                    components: format!(
+                        "ONNX Runtime {}, TensorRT {}, GPU {}, fp16={} bf16={} int8={}",
+                        plan.platform.ort_version,
+                        plan.platform.tensorrt_version,
+                        plan.platform.gpu,
+                        plan.config.fp16,
+                        plan.config.bf16,
+                        plan.config.int8
+                    ),
                     k_max: plan.config.candidates_max,
                 }
                 .into());
