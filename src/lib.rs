@@ -21,6 +21,7 @@ mod error;
 pub mod npz;
 pub mod pipeline;
 pub mod policy;
+pub mod profiling;
 pub mod record;
 pub mod robot;
 pub mod sim;

@@ -270,6 +270,7 @@ impl Policy {
     ) -> Result<Chunk, PolicyError> {
         let started = Instant::now();
         let k = noise.candidates().unwrap_or(k);
+        let _chunk_span = crate::stage_span!("chunk", k).entered();
         self.check_candidates(k)?;
         obs.check(&self.dims)?;
         check_language(lang, &self.dims)?;
@@ -292,6 +293,7 @@ impl Policy {
         let mut timing = ChunkTiming::default();
 
         // Observation-level tensors: built once, batch 1, shared by every graph by reference.
+        let preprocess = crate::stage_span!("preprocess").entered();
         let m = &self.bundle.manifest;
         let state: Array1<f32> = obs
             .state
@@ -306,8 +308,10 @@ impl Policy {
             lang_mask: owned_tensor(lang.mask.view().insert_axis(Axis(0)))?,
             state: owned_tensor(state.view().insert_axis(Axis(0)))?,
         };
+        drop(preprocess);
 
         // Encoder, once. Its outputs stay ONNX Runtime values.
+        let encoder_span = crate::stage_span!("encoder").entered();
         let t0 = Instant::now();
         let no_cache = HashMap::new();
         let Stage { plan, session } = &mut self.encoder;
@@ -329,11 +333,13 @@ impl Policy {
                 .collect::<Result<_, _>>()?
         };
         timing.encoder = t0.elapsed();
+        drop(encoder_span);
 
         // N Euler steps, all K candidates in one call each.
         let mut t_buf = Array1::<f32>::zeros(k);
         for (i, step) in self.steps.iter().enumerate() {
             t_buf.fill(step.t);
+            let _step_span = crate::stage_span!("denoise_step", step = i).entered();
             let t0 = Instant::now();
             if let (Some(g), Some(eps)) = (guidance, &initial_action) {
                 g.apply(&mut x_action, eps, self.sigmas[i] as f32);
@@ -371,6 +377,7 @@ impl Policy {
         // Verifier picks among candidates; with one candidate there is nothing to pick.
         let scores = match (&mut self.verifier, k > 1) {
             (Some(Stage { plan, session }), true) => {
+                let _span = crate::stage_span!("verifier").entered();
                 let t0 = Instant::now();
                 let label = plan.label.as_str();
                 let dynamic = Dynamic::new(&x_action, &x_motion, &t_buf, label)?;
@@ -384,6 +391,7 @@ impl Policy {
             }
             _ => None,
         };
+        let decode_span = crate::stage_span!("decode").entered();
         let chosen = scores.as_ref().map_or(0, first_argmax);
 
         let a = &m.action;
@@ -401,6 +409,7 @@ impl Policy {
             }
         }
         let action = candidates_action.index_axis(Axis(0), chosen).to_owned();
+        drop(decode_span);
         timing.total = started.elapsed();
         Ok(Chunk {
             action,
