@@ -13,6 +13,7 @@ use mowam::{
     },
     config::Config,
     engine::{EngineConfig, Fallback, Provider},
+    profiling::Profiler,
 };
 
 #[derive(Parser)]
@@ -70,6 +71,8 @@ enum Command {
     },
     /// Show the ONNX Runtime library found and which execution providers work here.
     Doctor,
+    /// Measure chunk and per-stage latency, runtime overhead and peak memory for each K.
+    Profile(ProfileArgs),
     /// Emulate the arm's controller (firmware-bridge state machine on the simulated arm) on a
     /// serial device or a new pseudo-terminal, for `run --robot serial:PATH` without hardware.
     EmulateController(EmulateArgs),
@@ -148,6 +151,62 @@ struct RunArgs {
     /// No live progress line.
     #[arg(long)]
     quiet: bool,
+    #[command(flatten)]
+    profiling: ProfilingArgs,
+    /// Use the largest K in 1,2,4,…,32 whose p99 chunk latency fits MS (measured at start-up).
+    #[arg(long, value_name = "MS", conflicts_with = "candidates")]
+    latency_budget: Option<f64>,
+}
+
+#[derive(Args, Default)]
+struct ProfilingArgs {
+    /// Write a Chrome/Perfetto trace of every stage (open in ui.perfetto.dev).
+    #[arg(long, value_name = "FILE.json")]
+    trace: Option<PathBuf>,
+    /// Profile every ONNX Runtime operator; files go to DIR, the top operators are printed.
+    #[arg(long, value_name = "DIR", num_args = 0..=1, default_missing_value = "ort-profile")]
+    ort_profile: Option<PathBuf>,
+}
+
+#[derive(Args)]
+struct ProfileArgs {
+    /// Bundle directory (default: [model] dir, else the committed tiny bundle).
+    #[arg(long, value_name = "DIR")]
+    model: Option<PathBuf>,
+    /// Candidate counts to measure, increasing.
+    #[arg(
+        long,
+        short = 'k',
+        value_name = "LIST",
+        default_value = "1,2,4,8,16,32"
+    )]
+    candidates: String,
+    /// Measured chunks per K.
+    #[arg(long, value_name = "N", default_value_t = 50)]
+    iters: usize,
+    /// Unmeasured chunks per K before those.
+    #[arg(long, value_name = "W", default_value_t = 5)]
+    warmup: usize,
+    /// Instruction text as listed in the bundle (default: its first).
+    #[arg(long)]
+    instruction: Option<String>,
+    /// Seed for noise and the simulated scene.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Write the results as JSON.
+    #[arg(long, value_name = "FILE")]
+    json: Option<PathBuf>,
+    /// Write latency and memory vs K as an SVG figure.
+    #[arg(long, value_name = "FILE.svg")]
+    plot: Option<PathBuf>,
+    /// Report the largest K whose p99 chunk latency fits MS.
+    #[arg(long, value_name = "MS")]
+    latency_budget: Option<f64>,
+    #[command(flatten)]
+    profiling: ProfilingArgs,
+    /// No progress lines.
+    #[arg(long)]
+    quiet: bool,
 }
 
 #[derive(Args)]
@@ -181,13 +240,8 @@ struct InferArgs {
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let filter = std::env::var("RUST_LOG").unwrap_or_else(|_| cli.log.clone());
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_new(&filter).unwrap_or_else(|_| "warn".into()),
-        )
-        .with_writer(std::io::stderr)
-        .init();
-    match run(cli) {
+    let profiler = init_tracing(&filter);
+    match run(cli, &profiler) {
         Ok(report) => {
             print!("{report}");
             ExitCode::SUCCESS
@@ -202,7 +256,25 @@ fn main() -> ExitCode {
     }
 }
 
-fn run(cli: Cli) -> anyhow::Result<String> {
+/// Logging to stderr with the user's filter, and the stage profiler (its own filter: the
+/// stage spans only, whatever the log level).
+fn init_tracing(filter: &str) -> Profiler {
+    use tracing_subscriber::{layer::SubscriberExt, util::SubscriberInitExt, Layer};
+    let profiler = Profiler::new();
+    mowam::profiling::install_global(profiler.clone());
+    let logs = tracing_subscriber::fmt::layer()
+        .with_writer(std::io::stderr)
+        .with_filter(
+            tracing_subscriber::EnvFilter::try_new(filter).unwrap_or_else(|_| "warn".into()),
+        );
+    tracing_subscriber::registry()
+        .with(logs)
+        .with(profiler.layer())
+        .init();
+    profiler
+}
+
+fn run(cli: Cli, profiler: &Profiler) -> anyhow::Result<String> {
     let config = match &cli.runtime.config {
         Some(path) => Config::load(path).map_err(mowam::Error::from)?,
         None => Config::default(),
@@ -236,8 +308,32 @@ fn run(cli: Cli) -> anyhow::Result<String> {
                 seed: a.seed.or(config.model.seed).unwrap_or(0),
                 progress: !a.quiet,
                 config: config.clone(),
+                latency_budget: a.latency_budget,
+                trace: a.profiling.trace,
+                ort_profile: a.profiling.ort_profile,
             };
             Ok(mowam::commands::run::run(&req, engine, stop)?)
+        }
+        Command::Profile(a) => {
+            let req = mowam::commands::profile::ProfileRequest {
+                model: a
+                    .model
+                    .or_else(|| config.model.dir.clone())
+                    .unwrap_or_else(default_bundle),
+                candidates: mowam::profiling::parse_candidates(&a.candidates)
+                    .map_err(mowam::Error::from)?,
+                iters: a.iters,
+                warmup: a.warmup,
+                instruction: a.instruction.or_else(|| config.model.instruction.clone()),
+                seed: a.seed,
+                json: a.json,
+                plot: a.plot,
+                trace: a.profiling.trace,
+                ort_profile: a.profiling.ort_profile,
+                latency_budget: a.latency_budget,
+                progress: !a.quiet,
+            };
+            Ok(mowam::commands::profile::run(&req, engine, profiler)?)
         }
         Command::Inspect { model: m } => {
             let bundle = Bundle::open(model(m)?).map_err(mowam::Error::from)?;

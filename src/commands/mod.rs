@@ -5,6 +5,36 @@ pub mod doctor;
 pub mod emulate;
 pub mod infer;
 pub mod inspect;
+pub mod profile;
 pub mod run;
 #[cfg(unix)]
 pub mod run_serial;
+
+use crate::{
+    bundle::{Bundle, Language},
+    policy::PolicyError,
+};
+
+/// The language embedding and text of `instruction`, or of the bundle's first instruction.
+pub(crate) fn instruction_language(
+    bundle: &Bundle,
+    instruction: Option<&str>,
+) -> Result<(Language, String), PolicyError> {
+    let found = match instruction {
+        Some(t) => bundle.instruction(t).ok_or_else(|| {
+            PolicyError::Request(format!(
+                "instruction {t:?} is not in the bundle; it lists: {}",
+                bundle
+                    .instructions
+                    .iter()
+                    .map(|i| format!("{:?}", i.text))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ))
+        })?,
+        None => bundle.instructions.first().ok_or_else(|| {
+            PolicyError::Request("the bundle lists no instructions; pass --instruction".into())
+        })?,
+    };
+    Ok((found.language.clone(), found.text.clone()))
+}

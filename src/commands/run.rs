@@ -12,7 +12,8 @@ use crate::{
     config::Config,
     engine::{Engine, EngineConfig},
     pipeline::{self, PipelineConfig, PipelineError, Producer, RunReport, Timing, Transition},
-    policy::{Policy, PolicyError},
+    policy::Policy,
+    profiling::{self, ProfilingError},
     record::{RecordOptions, Recorder},
     robot::sim::sim_pair,
     sim::SimConfig,
@@ -45,7 +46,16 @@ pub struct RunRequest {
     pub progress: bool,
     /// Robot, safety, pipeline and record settings from the config file.
     pub config: Config,
+    /// Pick K as the largest of [`BUDGET_CANDIDATES`] whose p99 chunk latency fits (ms).
+    pub latency_budget: Option<f64>,
+    /// Chrome/Perfetto trace of every stage.
+    pub trace: Option<PathBuf>,
+    /// Folder for ONNX Runtime's per-operator profiles.
+    pub ort_profile: Option<PathBuf>,
 }
+
+/// Candidate counts `--latency-budget` chooses among (up to the bundle's limits).
+pub const BUDGET_CANDIDATES: [usize; 6] = [1, 2, 4, 8, 16, 32];
 
 fn config_err(e: impl Into<String>) -> crate::Error {
     PipelineError::Config(e.into()).into()
@@ -54,29 +64,21 @@ fn config_err(e: impl Into<String>) -> crate::Error {
 /// Runs the closed loop; returns the summary. `stop` ends the run early (Ctrl-C).
 pub fn run(
     req: &RunRequest,
-    engine_config: EngineConfig,
+    mut engine_config: EngineConfig,
     stop: Arc<AtomicBool>,
 ) -> Result<String, crate::Error> {
     let bundle = Bundle::open(&req.model)?;
     let m = bundle.manifest.clone();
-    let instruction = match &req.instruction {
-        Some(t) => bundle.instruction(t).ok_or_else(|| {
-            PolicyError::Request(format!(
-                "instruction {t:?} is not in the bundle; it lists: {}",
-                bundle
-                    .instructions
-                    .iter()
-                    .map(|i| format!("{:?}", i.text))
-                    .collect::<Vec<_>>()
-                    .join(", ")
-            ))
-        })?,
-        None => bundle.instructions.first().ok_or_else(|| {
-            PolicyError::Request("the bundle lists no instructions; pass --instruction".into())
-        })?,
-    };
-    let language: Language = instruction.language.clone();
-    let text = instruction.text.clone();
+    let (language, text): (Language, String) =
+        super::instruction_language(&bundle, req.instruction.as_deref())?;
+    let started_at = std::time::SystemTime::now();
+    if let Some(dir) = &req.ort_profile {
+        std::fs::create_dir_all(dir).map_err(|source| ProfilingError::Write {
+            path: dir.clone(),
+            source,
+        })?;
+        engine_config.ort_profile_dir = Some(dir.clone());
+    }
     if req.robot != "sim" {
         return match req.robot.strip_prefix("serial:") {
             #[cfg(unix)]
@@ -129,6 +131,9 @@ pub fn run(
         .map_err(|e| config_err(format!("robot config: {e}")))?;
 
     let engine = Engine::load(engine_config)?;
+    let mut req = req.clone();
+    let budget_line = apply_budget(&mut req, &bundle, &engine, &language, &sim_config)?;
+    let req = &req;
     let record_path = req
         .record
         .clone()
@@ -159,6 +164,9 @@ pub fn run(
         req.duration_s,
         if req.fast { "as fast as possible (virtual time)" } else { "real time" }
     );
+    if let Some(line) = budget_line {
+        let _ = writeln!(out, "{line}");
+    }
     let mut fast_producer: Option<Producer> = None;
     let mut reports: Vec<RunReport> = Vec::new();
     for episode in 0..req.episodes {
@@ -256,10 +264,101 @@ pub fn run(
             stats.dropped
         );
     }
+    drop(fast_producer);
+    out.push_str(&profile_section(req, started_at)?);
     if stop.load(std::sync::atomic::Ordering::Relaxed) {
         let _ = writeln!(out, "stopped    by interrupt; the arm was left holding");
     }
     Ok(out)
+}
+
+/// With `--latency-budget`, measures K on a simulated observation and sets `req.candidates`
+/// to the largest that fits; returns the line for the report.
+pub(crate) fn apply_budget(
+    req: &mut RunRequest,
+    bundle: &Bundle,
+    engine: &Engine,
+    language: &Language,
+    sim_config: &SimConfig,
+) -> Result<Option<String>, crate::Error> {
+    let Some(budget) = req.latency_budget else {
+        return Ok(None);
+    };
+    let profiler = profiling::global().ok_or_else(|| {
+        config_err("--latency-budget needs the stage profiler installed (mowam-run does)")
+    })?;
+    let mut policy = Policy::load(bundle.clone(), engine)?;
+    let (mut arm, mut cameras) =
+        sim_pair(sim_config.clone(), req.seed).map_err(|e| config_err(e.to_string()))?;
+    let obs = first_observation(&mut cameras, &mut arm, bundle.dims)?;
+    let (k, line) = super::profile::calibrate(
+        &mut policy,
+        language,
+        &obs,
+        &BUDGET_CANDIDATES,
+        budget,
+        profiler,
+    )?;
+    req.candidates = k;
+    // The calibration's stage samples are not the run's.
+    profiler.take();
+    Ok(Some(line))
+}
+
+/// The stage table of the whole run, the trace file and ONNX Runtime's operator profile.
+/// Sessions must have ended (their profiles are written when they are dropped).
+pub(crate) fn profile_section(
+    req: &RunRequest,
+    started_at: std::time::SystemTime,
+) -> Result<String, crate::Error> {
+    let mut out = String::new();
+    if let Some(p) = profiling::global() {
+        let samples = p.samples();
+        if !samples.is_empty() {
+            let _ = writeln!(
+                out,
+                "
+stages (all episodes{})
+{}",
+                if p.dropped() > 0 {
+                    format!(", {} samples dropped", p.dropped())
+                } else {
+                    String::new()
+                },
+                profiling::format_table(&profiling::summarize(&samples))
+            );
+        }
+        if let Some(path) = &req.trace {
+            profiling::write_chrome_trace(path, &samples, &p.thread_names(), p.dropped())?;
+            let _ = writeln!(out, "trace      {}", path.display());
+        }
+    } else if req.trace.is_some() {
+        return Err(config_err(
+            "--trace needs the stage profiler installed (mowam-run does)",
+        ));
+    }
+    if let Some(dir) = &req.ort_profile {
+        let per_graph = profiling::ort_profile::collect_dir(dir, started_at)?;
+        let _ = writeln!(
+            out,
+            "
+ONNX Runtime per-operator profile (files in {}), top 10 per graph:
+{}",
+            dir.display(),
+            profiling::ort_profile::format_top(&per_graph, 10)
+        );
+    }
+    Ok(out)
+}
+
+fn first_observation(
+    cameras: &mut crate::robot::sim::SimCameras,
+    arm: &mut crate::robot::sim::SimArmIo,
+    dims: crate::bundle::Dims,
+) -> Result<crate::policy::Observation, crate::Error> {
+    use crate::robot::Arm;
+    let mut images = ndarray::Array4::<u8>::zeros((dims.views, dims.height, dims.width, 3));
+    Ok(pipeline::observe(cameras, &arm.state(), &mut images).map_err(PipelineError::from)?)
 }
 
 /// Measures the inference delay in control steps from two warm-up chunks.

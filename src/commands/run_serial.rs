@@ -85,6 +85,10 @@ pub fn run(
     twin.validate()
         .map_err(|e| config_err(format!("robot config: {e}")))?;
     let engine = Engine::load(engine_config)?;
+    let started_at = std::time::SystemTime::now();
+    let mut req = req.clone();
+    let budget_line = super::run::apply_budget(&mut req, bundle, &engine, &language, &twin)?;
+    let req = &req;
     let record_path = req
         .record
         .clone()
@@ -120,6 +124,9 @@ pub fn run(
         out,
         "cameras    stand-in: the simulator rendered at the measured joints"
     );
+    if let Some(line) = budget_line {
+        let _ = writeln!(out, "{line}");
+    }
     for episode in 0..req.episodes {
         if stop.load(Ordering::Relaxed) {
             break;
@@ -200,6 +207,7 @@ pub fn run(
             stats.dropped
         );
     }
+    out.push_str(&super::run::profile_section(req, started_at)?);
     if stop.load(Ordering::Relaxed) {
         let _ = writeln!(out, "stopped    by interrupt; the controller was disabled");
     }

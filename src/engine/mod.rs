@@ -35,6 +35,10 @@ pub struct EngineConfig {
     pub device_id: i32,
     /// Explicit ONNX Runtime library (`--ort-lib`).
     pub ort_lib: Option<PathBuf>,
+    /// Folder for ONNX Runtime's per-operator profiles (`--ort-profile`); one file per graph,
+    /// written when [`GraphSession::end_profiling`] is called.
+    #[serde(skip)]
+    pub ort_profile_dir: Option<PathBuf>,
 }
 
 impl Default for EngineConfig {
@@ -46,6 +50,7 @@ impl Default for EngineConfig {
             inter_threads: None,
             device_id: 0,
             ort_lib: None,
+            ort_profile_dir: None,
         }
     }
 }
@@ -58,6 +63,22 @@ pub struct GraphSession {
     pub provider: Provider,
     /// Set when the requested provider could not run and the CPU was used instead.
     pub fallback_reason: Option<String>,
+    /// ONNX Runtime profiling is on and not yet ended.
+    profiling: bool,
+}
+
+impl GraphSession {
+    /// Ends ONNX Runtime's profiling of this session and returns the profile file it wrote;
+    /// `None` when profiling was not enabled.
+    pub fn end_profiling(&mut self) -> Option<Result<PathBuf, EngineError>> {
+        self.profiling.then(|| {
+            self.profiling = false;
+            self.session
+                .end_profiling()
+                .map(PathBuf::from)
+                .map_err(|e| EngineError::Config(format!("ending ONNX Runtime profiling: {e}")))
+        })
+    }
 }
 
 /// The loaded ONNX Runtime plus the configuration sessions are built with.
@@ -141,6 +162,7 @@ impl Engine {
                 session,
                 provider,
                 fallback_reason: None,
+                profiling: self.config.ort_profile_dir.is_some(),
             }),
             Err(Failure::Provider(reason)) => match fallback {
                 Some(Fallback::Cpu) if provider != Provider::Cpu => {
@@ -155,6 +177,7 @@ impl Engine {
                         session,
                         provider: Provider::Cpu,
                         fallback_reason: Some(reason),
+                        profiling: self.config.ort_profile_dir.is_some(),
                     })
                 }
                 _ => Err(Failure::Provider(reason).into_error(label, provider)),
@@ -193,6 +216,12 @@ impl Engine {
         if let Some(n) = self.config.inter_threads {
             builder = builder
                 .with_inter_threads(n)
+                .map_err(|e| Failure::Other(e.to_string()))?;
+        }
+        if let Some(dir) = &self.config.ort_profile_dir {
+            let stem = label.trim_end_matches(".onnx");
+            builder = builder
+                .with_profiling(dir.join(format!("ort-{stem}")))
                 .map_err(|e| Failure::Other(e.to_string()))?;
         }
         let mut builder = provider::register(builder, provider, self.config.device_id)

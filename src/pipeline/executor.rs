@@ -20,6 +20,8 @@ pub struct ChunkBuf {
     pub dim: usize,
     /// `[H, A]` row-major, raw units.
     pub actions: Vec<f32>,
+    /// When the worker handed the chunk over (for the hand-off wait in profiles).
+    pub ready_at: Option<std::time::Instant>,
 }
 
 impl ChunkBuf {
@@ -197,6 +199,7 @@ mod tests {
 
     fn chunk(id: u64, obs_step: u64, h: usize, base: f32) -> ChunkBuf {
         ChunkBuf {
+            ready_at: None,
             id,
             obs_step,
             horizon: h,

@@ -313,7 +313,10 @@ pub fn run_fast(
                 config.request_margin,
             )
         {
-            let obs = observe(cameras, &arm.state(), &mut images)?;
+            let obs = {
+                let _span = crate::stage_span!("capture").entered();
+                observe(cameras, &arm.state(), &mut images)?
+            };
             if let Some(rec) = recorder {
                 recording::observation(rec, step, time_ns, &obs, &views);
             }
@@ -333,9 +336,18 @@ pub fn run_fast(
         }
         let play = executor.tick(step, &mut action);
         let state = arm.state();
+        let t0 = std::time::Instant::now();
         let (command, events) =
             command_from(&play, &action, &state, safety_cfg, &mut report.safety);
-        arm.apply(&command)?;
+        crate::profiling::record(
+            crate::profiling::Stage::Safety,
+            t0,
+            std::time::Instant::now(),
+        );
+        {
+            let _io = crate::stage_span!("robot_io").entered();
+            arm.apply(&command)?;
+        }
         if let Some(rec) = recorder {
             recording::tick(rec, step, time_ns, &play, &command, events);
         }

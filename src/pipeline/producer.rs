@@ -114,6 +114,7 @@ impl Producer {
             horizon: h,
             dim: a,
             actions: Vec::with_capacity(h * a),
+            ready_at: None,
         });
         buf.id = id;
         buf.obs_step = obs_step;

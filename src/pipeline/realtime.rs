@@ -6,7 +6,7 @@ use std::{
         Arc, Mutex,
     },
     thread::{self, JoinHandle, Thread},
-    time::Duration,
+    time::{Duration, Instant},
 };
 
 use crossbeam_queue::ArrayQueue;
@@ -17,6 +17,7 @@ use super::{
 };
 use crate::{
     policy::{Observation, PolicyError},
+    profiling::{self, Stage},
     record::RecordSender,
     robot::{Arm, ArmState, Cameras, Command, RobotError},
 };
@@ -93,6 +94,9 @@ impl ControlLoop {
     pub fn tick(&mut self, step: u64) {
         let s = &self.shared;
         while let Some(buf) = s.chunks.pop() {
+            if let Some(ready) = buf.ready_at {
+                profiling::record(Stage::HandoffWait, ready, Instant::now());
+            }
             self.tracker
                 .record(step.saturating_sub(buf.obs_step) as u32);
             self.outstanding = false;
@@ -125,13 +129,16 @@ impl ControlLoop {
         let (command, events) = if s.failed.load(Ordering::Relaxed) {
             (Command::Hold, Default::default())
         } else {
-            command_from(
+            let t0 = Instant::now();
+            let r = command_from(
                 &play,
                 &self.action,
                 &self.state,
                 &self.safety,
                 &mut self.safety_counts,
-            )
+            );
+            profiling::record(Stage::Safety, t0, Instant::now());
+            r
         };
         if let Some(rec) = &self.recorder {
             let time_ns = self.clock.now().as_nanos() as u64;
@@ -237,6 +244,7 @@ impl Pipeline {
                     let _ = rt::pin_current_thread(&other_cores_or_all());
                     while !s.stop.load(Ordering::Relaxed) {
                         while let Some(cmd) = s.commands.pop() {
+                            let _io = crate::stage_span!("robot_io").entered();
                             if let Err(e) = arm.apply(&cmd) {
                                 s.fail(format!("robot: {e}"));
                                 return;
@@ -277,7 +285,11 @@ impl Pipeline {
                             state = st;
                         }
                         let step = timing.step_at(clock.now());
-                        match observe(cameras.as_mut(), &state, &mut images) {
+                        let captured = {
+                            let _span = crate::stage_span!("capture").entered();
+                            observe(cameras.as_mut(), &state, &mut images)
+                        };
+                        match captured {
                             Ok(obs) => {
                                 if let Some(rec) = &rec {
                                     super::recording::observation(
@@ -346,6 +358,7 @@ impl Pipeline {
                             thread::park_timeout(Duration::from_millis(20));
                             continue;
                         };
+                        let waiting = crate::stage_span!("observation_wait").entered();
                         let (obs_step, obs) = loop {
                             if let Some(o) = s.observation.pop() {
                                 latest = Some(o);
@@ -362,8 +375,9 @@ impl Pipeline {
                             }
                             thread::park_timeout(Duration::from_millis(1));
                         };
+                        drop(waiting);
                         match producer.produce(&obs, obs_step, d95, s.recycle.pop()) {
-                            Ok(p) => {
+                            Ok(mut p) => {
                                 latencies.push(p.latency.as_secs_f64() * 1e3);
                                 if let Some(rec) = &rec {
                                     super::recording::chunk(
@@ -373,6 +387,7 @@ impl Pipeline {
                                         &motion_views,
                                     );
                                 }
+                                p.buf.ready_at = Some(Instant::now());
                                 if s.chunks.push(p.buf).is_err() {
                                     s.fail("chunk queue overflow".into());
                                 }
@@ -411,6 +426,9 @@ impl Pipeline {
             return Err(PipelineError::Config(e));
         }
         let rt = rt::make_current_thread_realtime(80, control_core);
+        if let Some(p) = profiling::global() {
+            p.register_current_thread();
+        }
         let control = ControlLoop {
             shared: shared.clone(),
             clock,

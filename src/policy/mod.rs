@@ -225,6 +225,25 @@ impl Policy {
         .collect()
     }
 
+    /// Ends ONNX Runtime's per-operator profiling (`--ort-profile`) and returns each graph's
+    /// profile file; empty when profiling was off.
+    pub fn end_profiling(&mut self) -> Result<Vec<(String, std::path::PathBuf)>, PolicyError> {
+        let mut out = Vec::new();
+        for stage in [
+            Some(&mut self.encoder),
+            Some(&mut self.denoiser),
+            self.verifier.as_mut(),
+        ]
+        .into_iter()
+        .flatten()
+        {
+            if let Some(file) = stage.session.end_profiling() {
+                out.push((stage.plan.label.clone(), file?));
+            }
+        }
+        Ok(out)
+    }
+
     /// Checks that `k` candidates can be served, before any work is done.
     pub fn check_candidates(&self, k: usize) -> Result<(), PolicyError> {
         if k == 0 || k > MAX_CANDIDATES {

@@ -74,6 +74,49 @@ pub fn parse(bytes: &[u8]) -> Result<Vec<NodeEvent>, String> {
         .collect())
 }
 
+/// The profiles ONNX Runtime wrote into `dir` since `since` (one file per session, named
+/// `ort-<graph>_<time>.json` by the engine), merged per graph, sorted by graph name.
+pub fn collect_dir(
+    dir: &Path,
+    since: std::time::SystemTime,
+) -> Result<Vec<(String, Vec<NodeEvent>)>, ProfilingError> {
+    let err = |problem: String| ProfilingError::OrtProfile {
+        path: dir.to_path_buf(),
+        problem,
+    };
+    let mut per_graph: std::collections::BTreeMap<String, Vec<NodeEvent>> = Default::default();
+    for entry in std::fs::read_dir(dir).map_err(|e| err(e.to_string()))? {
+        let entry = entry.map_err(|e| err(e.to_string()))?;
+        let name = entry.file_name().to_string_lossy().into_owned();
+        let Some(graph) = name
+            .strip_prefix("ort-")
+            .and_then(|n| n.strip_suffix(".json"))
+            // ONNX Runtime appends `_<date>_<time>_<ms>` to the prefix.
+            .and_then(|n| n.rsplitn(4, '_').nth(3))
+            .map(|g| format!("{g}.onnx"))
+        else {
+            continue;
+        };
+        let fresh = entry
+            .metadata()
+            .and_then(|m| m.modified())
+            .is_ok_and(|t| t >= since);
+        if fresh {
+            per_graph
+                .entry(graph)
+                .or_default()
+                .extend(read(&entry.path())?);
+        }
+    }
+    if per_graph.is_empty() {
+        return Err(err(
+            "no profile files from this run (ONNX Runtime writes them when its sessions end)"
+                .into(),
+        ));
+    }
+    Ok(per_graph.into_iter().collect())
+}
+
 /// Time per operator type within one graph.
 #[derive(Debug, Clone, PartialEq)]
 pub struct OpTotal {

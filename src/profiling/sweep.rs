@@ -4,7 +4,9 @@
 
 use serde::Serialize;
 
-use super::{memory, summarize, summarize_values, Profiler, ProfilingError, Stage, StageSummary};
+use super::{
+    memory, summarize, summarize_values, Profiler, ProfilingError, Sample, Stage, StageSummary,
+};
 use crate::{
     bundle::Language,
     policy::{Noise, Observation, Policy},
@@ -168,7 +170,8 @@ impl SweepReport {
 
 /// Measures `policy` for each K of `cfg`. `capture` yields one observation per chunk (timed
 /// as the capture stage); `progress(done, total)` is called after every chunk. Stage times come
-/// from `profiler`, whose layer must be installed in the `tracing` subscriber.
+/// from `profiler`, whose layer must be installed in the `tracing` subscriber; the measured
+/// chunks' samples are returned with the results (for a trace).
 pub fn sweep(
     policy: &mut Policy,
     language: &Language,
@@ -176,7 +179,7 @@ pub fn sweep(
     profiler: &Profiler,
     capture: &mut dyn FnMut() -> Result<Observation, crate::Error>,
     progress: &mut dyn FnMut(usize, usize),
-) -> Result<Vec<KResult>, crate::Error> {
+) -> Result<(Vec<KResult>, Vec<Sample>), crate::Error> {
     if cfg.candidates.is_empty() || cfg.iters == 0 {
         return Err(ProfilingError::Request(
             "give at least one candidate count and --iters of at least 1".into(),
@@ -189,6 +192,7 @@ pub fn sweep(
     let total = cfg.candidates.len() * (cfg.iters + cfg.warmup);
     let mut done = 0;
     let mut results = Vec::new();
+    let mut kept = Vec::new();
     let mut one = |policy: &mut Policy, k: usize, i: usize| -> Result<_, crate::Error> {
         let obs = {
             let _span = crate::stage_span!("capture").entered();
@@ -242,8 +246,9 @@ pub fn sweep(
             overhead_pct: 100.0 * mean_overhead / mean_total,
             peak_rss_mib: peak,
         });
+        kept.extend(samples);
     }
-    Ok(results)
+    Ok((results, kept))
 }
 
 /// CPU model and core count, for reports.

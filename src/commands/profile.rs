@@ -1,0 +1,248 @@
+//! `mowam-run profile`: the K-scaling curve of a bundle on this machine and provider — chunk
+//! and per-stage latency, runtime overhead and peak memory per K — with JSON, SVG, a
+//! Chrome trace, ONNX Runtime's per-operator profile and the K a latency budget allows.
+
+use std::{fmt::Write, path::PathBuf, time::Instant};
+
+use crate::{
+    bundle::Bundle,
+    engine::{Engine, EngineConfig},
+    pipeline::{observe, PipelineError},
+    policy::{Policy, PolicyError},
+    profiling::{
+        ort_profile, plot,
+        sweep::{self, SweepReport},
+        write_chrome_trace, Profiler, ProfilingError,
+    },
+    robot::{sim::sim_pair, Arm},
+    sim::SimConfig,
+};
+
+/// Everything `profile` needs beyond the engine settings.
+#[derive(Debug, Clone)]
+pub struct ProfileRequest {
+    /// Bundle directory.
+    pub model: PathBuf,
+    /// Candidate counts to measure, increasing.
+    pub candidates: Vec<usize>,
+    /// Measured chunks per K.
+    pub iters: usize,
+    /// Warm-up chunks per K.
+    pub warmup: usize,
+    /// Instruction text (default: the bundle's first).
+    pub instruction: Option<String>,
+    /// Noise and scene seed.
+    pub seed: u64,
+    /// Machine-readable results.
+    pub json: Option<PathBuf>,
+    /// The scaling figure (.svg).
+    pub plot: Option<PathBuf>,
+    /// Chrome/Perfetto trace of every stage.
+    pub trace: Option<PathBuf>,
+    /// Folder for ONNX Runtime's per-operator profiles.
+    pub ort_profile: Option<PathBuf>,
+    /// Budget for the p99 chunk latency, ms.
+    pub latency_budget: Option<f64>,
+    /// Progress lines on stderr.
+    pub progress: bool,
+}
+
+/// Runs the sweep; returns the report. Stage times come from `profiler`, whose layer the
+/// caller installed in the `tracing` subscriber.
+pub fn run(
+    req: &ProfileRequest,
+    mut engine_config: EngineConfig,
+    profiler: &Profiler,
+) -> Result<String, crate::Error> {
+    let bundle = Bundle::open(&req.model)?;
+    // Every request problem is reported before ONNX Runtime is loaded.
+    if let Some(p) = &req.plot {
+        if !p
+            .extension()
+            .and_then(|e| e.to_str())
+            .is_some_and(|e| e.eq_ignore_ascii_case("svg"))
+        {
+            return Err(ProfilingError::Request(format!(
+                "--plot {}: the plot is written as SVG; give a file name ending in .svg",
+                p.display()
+            ))
+            .into());
+        }
+    }
+    if req.iters == 0 {
+        return Err(ProfilingError::Request("--iters must be at least 1".into()).into());
+    }
+    let (language, text) = super::instruction_language(&bundle, req.instruction.as_deref())?;
+    let m = bundle.manifest.clone();
+    let sim_config = SimConfig {
+        views: m.observation.views.clone(),
+        height: m.observation.height,
+        width: m.observation.width,
+        rate_hz: m.control.rate_hz,
+        seed: req.seed,
+        ..SimConfig::default()
+    };
+    sim_config
+        .validate()
+        .map_err(|e| PipelineError::Config(format!("simulated cameras: {e}")))?;
+    if let Some(dir) = &req.ort_profile {
+        std::fs::create_dir_all(dir).map_err(|source| ProfilingError::Write {
+            path: dir.clone(),
+            source,
+        })?;
+        engine_config.ort_profile_dir = Some(dir.clone());
+    }
+
+    let engine = Engine::load(engine_config)?;
+    let mut policy = Policy::load(bundle.clone(), &engine)?;
+    for &k in &req.candidates {
+        policy.check_candidates(k)?;
+    }
+    let (arm, mut cameras) =
+        sim_pair(sim_config, req.seed).map_err(|e| PipelineError::Config(e.to_string()))?;
+    let dims = bundle.dims;
+    let mut images = ndarray::Array4::<u8>::zeros((dims.views, dims.height, dims.width, 3));
+    let mut capture = || -> Result<_, crate::Error> {
+        observe(&mut cameras, &arm.state(), &mut images)
+            .map_err(|e| crate::Error::from(PipelineError::from(e)))
+    };
+    let started = Instant::now();
+    let mut last_print = Instant::now();
+    let mut progress = |done: usize, total: usize| {
+        if req.progress && (last_print.elapsed().as_secs_f64() >= 1.0 || done == total) {
+            last_print = Instant::now();
+            eprintln!(
+                "profile: {done}/{total} chunks, {:.1} s",
+                started.elapsed().as_secs_f64()
+            );
+        }
+    };
+    let cfg = sweep::SweepConfig {
+        candidates: req.candidates.clone(),
+        iters: req.iters,
+        warmup: req.warmup,
+        seed: req.seed,
+    };
+    let (results, all_samples) = sweep::sweep(
+        &mut policy,
+        &language,
+        &cfg,
+        profiler,
+        &mut capture,
+        &mut progress,
+    )?;
+
+    let mut report = SweepReport {
+        bundle: format!("{} ({}), \"{text}\"", m.name, req.model.display()),
+        providers: policy
+            .providers()
+            .into_iter()
+            .map(|(g, p, fb)| (g, p.to_string(), fb))
+            .collect(),
+        machine: sweep::machine_description(),
+        onnxruntime: engine.library().version.clone(),
+        iters: req.iters,
+        warmup: req.warmup,
+        results,
+        budget: None,
+    };
+    if let Some(b) = req.latency_budget {
+        // A budget nothing fits is reported, not an error: the measurements are still wanted.
+        if let Err(e) = report.choose(b) {
+            if !matches!(e, ProfilingError::NothingFits { .. }) {
+                return Err(e.into());
+            }
+        }
+    }
+    let mut out = report.render();
+    if req.ort_profile.is_some() {
+        let files = policy.end_profiling()?;
+        let mut per_graph = Vec::new();
+        for (graph, file) in &files {
+            per_graph.push((graph.clone(), ort_profile::read(file)?));
+        }
+        let _ = writeln!(
+            out,
+            "\nONNX Runtime per-operator profile (all K, warm-up included), top 10 per graph:"
+        );
+        out.push_str(&ort_profile::format_top(&per_graph, 10));
+        for (graph, file) in &files {
+            let _ = writeln!(out, "ort profile {graph}: {}", file.display());
+        }
+    }
+    if let Some(path) = &req.json {
+        let text = serde_json::to_string_pretty(&report)
+            .map_err(|e| ProfilingError::Request(format!("cannot encode the report: {e}")))?;
+        std::fs::write(path, text).map_err(|source| ProfilingError::Write {
+            path: path.clone(),
+            source,
+        })?;
+        let _ = writeln!(out, "json       {}", path.display());
+    }
+    if let Some(path) = &req.plot {
+        plot::write_plot(
+            path,
+            &format!("{} — {}", m.name, report.machine),
+            &report.results,
+        )?;
+        let _ = writeln!(out, "plot       {}", path.display());
+    }
+    if let Some(path) = &req.trace {
+        write_chrome_trace(
+            path,
+            &all_samples,
+            &profiler.thread_names(),
+            profiler.dropped(),
+        )?;
+        let _ = writeln!(out, "trace      {}", path.display());
+    }
+    Ok(out)
+}
+
+/// Quick calibration for `run --latency-budget`: measures each K of `candidates` on one
+/// simulated observation and returns the largest whose p99 fits, with a report line.
+pub fn calibrate(
+    policy: &mut Policy,
+    language: &crate::bundle::Language,
+    obs: &crate::policy::Observation,
+    candidates: &[usize],
+    budget_ms: f64,
+    profiler: &Profiler,
+) -> Result<(usize, String), crate::Error> {
+    let cfg = sweep::SweepConfig {
+        candidates: candidates
+            .iter()
+            .copied()
+            .filter(|&k| policy.check_candidates(k).is_ok())
+            .collect(),
+        iters: 10,
+        warmup: 2,
+        seed: 0,
+    };
+    if cfg.candidates.is_empty() {
+        return Err(PolicyError::Request(format!(
+            "--latency-budget: none of the candidate counts {candidates:?} can be served by this bundle"
+        ))
+        .into());
+    }
+    let mut capture = || Ok(obs.clone());
+    let (results, _) = sweep::sweep(
+        policy,
+        language,
+        &cfg,
+        profiler,
+        &mut capture,
+        &mut |_, _| {},
+    )?;
+    let measured: Vec<(usize, f64)> = results.iter().map(|r| (r.k, r.chunk.p99_ms)).collect();
+    let k = crate::profiling::pick_candidates(&measured, budget_ms)?;
+    let line = format!(
+        "budget     {budget_ms} ms for the p99 chunk latency: K = {k} ({})",
+        measured
+            .iter()
+            .map(|(k, p)| format!("K={k} p99 {p:.1} ms"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    Ok((k, line))
+}
