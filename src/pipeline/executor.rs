@@ -287,6 +287,7 @@ mod tests {
                 horizon: 2,
                 dim: 3,
                 actions: vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0],
+                ready_at: None,
             },
             0,
         );
