@@ -1,9 +1,12 @@
 //! Per-chunk latency of the MoWAM sampler through ONNX Runtime, K = 1..32, on the committed
 //! tiny bundle and on a medium bundle (hidden 512, 8 layers per branch) exported at bench time.
 //!
-//! Besides criterion's own report, the same run times the same chunks through the Python
-//! reference sampler (onnxruntime + numpy) and prints mowam / Python as a ratio, with the
-//! runtime overhead (chunk wall time minus time inside ONNX Runtime's `run`) and the machine.
+//! Besides criterion's own report, the same run times the same chunks — same bundle,
+//! observation, instruction and noise file — through the Python reference sampler
+//! (onnxruntime + numpy) and, where the exporter env with torch exists, the PyTorch eager
+//! reference model (K in MOWAM_BENCH_TORCH_K, default 1 and 8), and prints mowam / each as a
+//! ratio, with the runtime overhead (chunk wall time minus time inside ONNX Runtime's `run`)
+//! and the machine.
 //!
 //!     cargo bench --bench chunk_latency                 # everything
 //!     MOWAM_BENCH_K=1,8 cargo bench --bench chunk_latency
@@ -80,35 +83,75 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
     sorted[i]
 }
 
-/// Python reference: per-chunk (p50, min) in ms over `iters` chunks.
-fn python_times(dir: &Path, k: usize, iters: usize, obs: &Path) -> Option<(f64, f64)> {
-    let py = repo().join(".venv/bin/python");
-    let json = tempfile_path(&format!("ref-{k}.json"));
-    let out = Command::new(py)
-        .current_dir(repo().join("models"))
-        .args(["-m", "mowam_ref.reference_sampler", "--model"])
+/// Python onnxruntime reference: per-chunk (p50, min) in ms over `iters` chunks.
+fn python_times(dir: &Path, iters: usize, obs: &Path, noise: &Path) -> Option<(f64, f64)> {
+    let json = tempfile_path("ref.json");
+    let mut cmd = Command::new(repo().join(".venv/bin/python"));
+    cmd.args(["-m", "mowam_ref.reference_sampler", "--model"])
         .arg(dir)
+        .args(["--time", &iters.to_string()]);
+    reference_times(cmd, obs, noise, &json, "python reference")
+}
+
+/// PyTorch eager reference model (rebuilt from the export preset and seed): (p50, min) ms.
+fn torch_times(
+    dir: &Path,
+    preset: &str,
+    iters: usize,
+    obs: &Path,
+    noise: &Path,
+) -> Option<(f64, f64)> {
+    let py = repo().join(".venv-export/bin/python");
+    if !py.exists() {
+        return None;
+    }
+    let json = tempfile_path("eager.json");
+    let mut cmd = Command::new(py);
+    cmd.args([
+        "-m",
+        "mowam_ref.eager_sampler",
+        "--preset",
+        preset,
+        "--seed",
+        "0",
+        "--model",
+    ])
+    .arg(dir)
+    .args(["--time", &iters.to_string()]);
+    reference_times(cmd, obs, noise, &json, "torch eager reference")
+}
+
+fn reference_times(
+    mut cmd: Command,
+    obs: &Path,
+    noise: &Path,
+    json: &Path,
+    what: &str,
+) -> Option<(f64, f64)> {
+    let out = cmd
+        .current_dir(repo().join("models"))
         .arg("--obs")
         .arg(obs)
-        .args([
-            "--instruction",
-            "pick up the red cube",
-            "--candidates",
-            &k.to_string(),
-        ])
-        .args(["--time", &iters.to_string(), "--warmup", "2", "--json"])
-        .arg(&json)
+        .args(["--instruction", "pick up the red cube", "--noise"])
+        .arg(noise)
+        .args(["--warmup", "2", "--json"])
+        .arg(json)
         .output()
         .ok()?;
     if !out.status.success() {
-        eprintln!(
-            "python reference failed: {}",
-            String::from_utf8_lossy(&out.stderr)
-        );
+        eprintln!("{what} failed: {}", String::from_utf8_lossy(&out.stderr));
         return None;
     }
-    let text = std::fs::read_to_string(&json).ok()?;
+    let text = std::fs::read_to_string(json).ok()?;
     Some((json_number(&text, "p50_ms")?, json_number(&text, "min_ms")?))
+}
+
+/// The noise all three implementations start from, as a NOISE.npz.
+fn write_noise(path: &Path, action: &ndarray::Array3<f32>, motion: &ndarray::Array4<f32>) {
+    let mut w = ndarray_npy::NpzWriter::new(std::fs::File::create(path).unwrap());
+    w.add_array("action", action).unwrap();
+    w.add_array("motion", motion).unwrap();
+    w.finish().unwrap();
 }
 
 fn json_number(text: &str, key: &str) -> Option<f64> {
@@ -146,6 +189,7 @@ fn main() {
         .measurement_time(Duration::from_secs(5))
         .configure_from_args();
     let ks: Vec<usize> = list_env("MOWAM_BENCH_K", &[1, 4, 8, 16, 32]);
+    let torch_ks: Vec<usize> = list_env("MOWAM_BENCH_TORCH_K", &[1, 8]);
     let which: Vec<String> = list_env(
         "MOWAM_BENCH_BUNDLES",
         &["tiny".to_string(), "medium".to_string()],
@@ -177,6 +221,7 @@ fn main() {
             .unwrap()
             .language
             .clone();
+        let dims = bundle.dims;
         let mut policy = Policy::load(bundle, &engine).unwrap();
         let mut group = criterion.benchmark_group(format!("chunk/{}", case.name));
         for &k in &ks {
@@ -191,13 +236,17 @@ fn main() {
         // Same chunks, own stopwatch, for the side-by-side ratio and the overhead split.
         for &k in &ks {
             let iters = if case.name == "tiny" { 20 } else { 5 };
-            let _ = policy.infer(&obs, &lang, k, &Noise::Seeded(1)).unwrap();
+            let (action, motion) = Noise::Seeded(1).draw(k, &dims).unwrap();
+            let noise_path = tempfile_path(&format!("noise-{}-k{k}.npz", case.name));
+            write_noise(&noise_path, &action, &motion);
+            let noise = Noise::Given { action, motion };
+            for _ in 0..2 {
+                let _ = policy.infer(&obs, &lang, k, &noise).unwrap();
+            }
             let mut total = vec![];
             let mut overhead = vec![];
-            for i in 0..iters {
-                let chunk = policy
-                    .infer(&obs, &lang, k, &Noise::Seeded(i as u64))
-                    .unwrap();
+            for _ in 0..iters {
+                let chunk = policy.infer(&obs, &lang, k, &noise).unwrap();
                 total.push(chunk.timing.total.as_secs_f64() * 1e3);
                 overhead.push(chunk.timing.overhead().as_secs_f64() * 1e3);
             }
@@ -205,8 +254,13 @@ fn main() {
             overhead.sort_by(f64::total_cmp);
             let ours = (percentile(&total, 0.5), total[0]);
             let ovh = percentile(&overhead, 0.5);
-            let theirs = python_times(&case.dir, k, iters, &obs_path);
-            table.push((case.name, k, ours, ovh, theirs));
+            let theirs = python_times(&case.dir, iters, &obs_path, &noise_path);
+            let eager = if torch_ks.contains(&k) {
+                torch_times(&case.dir, case.name, iters, &obs_path, &noise_path)
+            } else {
+                None
+            };
+            table.push((case.name, k, ours, ovh, theirs, eager));
         }
     }
     criterion.final_summary();
@@ -216,27 +270,34 @@ fn main() {
             machine()
         );
         println!(
-            "{:<7} {:>3} {:>10} {:>10} {:>10} {:>10} {:>9} {:>9} {:>16}",
+            "{:<7} {:>3} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10} {:>8} {:>8} {:>8} {:>8} {:>16}",
             "bundle",
             "K",
             "mowam p50",
-            "python p50",
+            "ort-py p50",
+            "torch p50",
             "mowam min",
-            "python min",
-            "p50 ratio",
-            "min ratio",
+            "ort-py min",
+            "torch min",
+            "/py p50",
+            "/py min",
+            "/pt p50",
+            "/pt min",
             "overhead ms (%)"
         );
-        for (name, k, (p50, min), ovh, theirs) in table {
+        for (name, k, (p50, min), ovh, theirs, eager) in table {
             let (pp50, pmin) = theirs.unwrap_or((f64::NAN, f64::NAN));
+            let (tp50, tmin) = eager.unwrap_or((f64::NAN, f64::NAN));
             println!(
-                "{name:<7} {k:>3} {p50:>10.2} {pp50:>10.2} {min:>10.2} {pmin:>10.2} {:>9.3} {:>9.3} {:>9.3} ({:.2}%)",
+                "{name:<7} {k:>3} {p50:>10.2} {pp50:>10.2} {tp50:>10.2} {min:>10.2} {pmin:>10.2} {tmin:>10.2} {:>8.3} {:>8.3} {:>8.3} {:>8.3} {:>9.3} ({:.2}%)",
                 p50 / pp50,
                 min / pmin,
+                p50 / tp50,
+                min / tmin,
                 ovh,
                 100.0 * ovh / p50
             );
         }
-        println!("ratio = mowam / python reference (below 1: mowam is faster); overhead = chunk time outside ONNX Runtime's run calls");
+        println!("/py = mowam / Python onnxruntime reference sampler, /pt = mowam / PyTorch eager reference model (below 1: mowam is faster; NaN: not run); overhead = chunk time outside ONNX Runtime's run calls");
     }
 }

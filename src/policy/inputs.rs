@@ -78,11 +78,7 @@ impl Noise {
     }
 
     /// Produces the starting point `(x_action, x_motion)` for `k` candidates.
-    pub(crate) fn draw(
-        &self,
-        k: usize,
-        dims: &Dims,
-    ) -> Result<(Array3<f32>, Array4<f32>), PolicyError> {
+    pub fn draw(&self, k: usize, dims: &Dims) -> Result<(Array3<f32>, Array4<f32>), PolicyError> {
         let a_shape = (k, dims.horizon, dims.action_dim);
         let m_shape = (k, dims.horizon, dims.motion_views, MOTION_COMPONENTS);
         match self {
