@@ -1,6 +1,7 @@
 //! The control thread must not allocate in steady state: a counting global allocator counts
 //! allocations made on this test's thread while it runs the real pipeline's control ticks
-//! (inference worker, observation and robot threads running, recording on).
+//! (inference worker, observation and robot threads running, recording on, the stage
+//! profiler installed as `mowam-run` installs it).
 
 mod common;
 
@@ -15,6 +16,7 @@ use mowam::{
         Transition,
     },
     policy::Policy,
+    profiling::{self, Profiler, Stage},
     record::{RecordOptions, Recorder},
     robot::sim::sim_pair,
     sim::SimConfig,
@@ -24,9 +26,23 @@ use mowam::{
 mod counting_alloc;
 use counting_alloc::{allocations, frees};
 
+/// The process's profiler and its `tracing` layer, as the binary sets them up.
+fn profiler() -> &'static Profiler {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        use tracing_subscriber::layer::SubscriberExt;
+        let p = Profiler::new();
+        assert!(profiling::install_global(p.clone()));
+        tracing::subscriber::set_global_default(tracing_subscriber::registry().with(p.layer()))
+            .unwrap();
+    });
+    profiling::global().unwrap()
+}
+
 fn pipeline(
     transition: Transition,
 ) -> (Pipeline, ManualClock, Timing, Recorder, tempfile::TempDir) {
+    profiler();
     let engine = Engine::load(EngineConfig::default()).expect("ONNX Runtime (scripts/setup.sh)");
     let bundle = Bundle::open(tiny()).unwrap();
     let m = bundle.manifest.clone();
@@ -88,16 +104,29 @@ fn steady_state_allocations(transition: Transition) -> (u64, u64) {
         assert!(step < 100_000, "no chunk arrived");
     }
     let chunks_before = p.progress.read().1;
+    profiler().take();
     let before = allocations() + frees();
-    for _ in 0..250 {
+    // At least 250 ticks and 10 hand-overs, however slow inference is on this machine.
+    let mut ticks = 0;
+    while ticks < 250 || (p.progress.read().1 - chunks_before < 10 && ticks < 20_000) {
         clock.set(timing.deadline(step));
         p.control.tick(step);
         std::thread::sleep(Duration::from_millis(5));
         step += 1;
+        ticks += 1;
     }
     let made = allocations() + frees() - before;
+    // The control thread's stages were recorded while it was counted.
+    let samples = profiler().take();
+    for stage in [Stage::Safety, Stage::HandoffWait] {
+        assert!(
+            samples.iter().any(|s| s.stage == stage),
+            "{transition}: no {} samples",
+            stage.name()
+        );
+    }
     let chunks = p.progress.read().1 - chunks_before;
-    let report = p.finish(250, Duration::ZERO).unwrap();
+    let report = p.finish(ticks, Duration::ZERO).unwrap();
     recorder.finish().unwrap();
     assert!(report.executor.ticks > 250);
     (made, chunks)
@@ -113,7 +142,7 @@ fn control_ticks_do_not_allocate_in_steady_state() {
         );
         assert_eq!(
             allocations, 0,
-            "{transition}: {allocations} allocations on the control thread over 250 ticks"
+            "{transition}: {allocations} allocations on the control thread in steady state"
         );
     }
 }
