@@ -47,6 +47,10 @@ pub struct EngineConfig {
     pub allow_engine_build: bool,
     /// `[runtime.tensorrt]`: precision, caches, largest K.
     pub tensorrt: TensorrtConfig,
+    /// Folder for ONNX Runtime's per-operator profiles (`--ort-profile`); one file per graph,
+    /// written when [`GraphSession::end_profiling`] is called.
+    #[serde(skip)]
+    pub ort_profile_dir: Option<PathBuf>,
 }
 
 impl Default for EngineConfig {
@@ -62,6 +66,7 @@ impl Default for EngineConfig {
             cuda_graph: false,
             allow_engine_build: false,
             tensorrt: TensorrtConfig::default(),
+            ort_profile_dir: None,
         }
     }
 }
@@ -74,6 +79,22 @@ pub struct GraphSession {
     pub provider: Provider,
     /// Set when the requested provider could not run and the CPU was used instead.
     pub fallback_reason: Option<String>,
+    /// ONNX Runtime profiling is on and not yet ended.
+    profiling: bool,
+}
+
+impl GraphSession {
+    /// Ends ONNX Runtime's profiling of this session and returns the profile file it wrote;
+    /// `None` when profiling was not enabled.
+    pub fn end_profiling(&mut self) -> Option<Result<PathBuf, EngineError>> {
+        self.profiling.then(|| {
+            self.profiling = false;
+            self.session
+                .end_profiling()
+                .map(PathBuf::from)
+                .map_err(|e| EngineError::Config(format!("ending ONNX Runtime profiling: {e}")))
+        })
+    }
 }
 
 /// The loaded ONNX Runtime plus the configuration sessions are built with.
@@ -211,6 +232,8 @@ impl Engine {
                 session,
                 provider,
                 fallback_reason: None,
+                profiling: options.profile_prefix.is_some()
+                    || self.config.ort_profile_dir.is_some(),
             }),
             Err(Failure::Provider(reason)) => match fallback {
                 Some(Fallback::Cpu) if provider != Provider::Cpu => {
@@ -225,6 +248,8 @@ impl Engine {
                         session,
                         provider: Provider::Cpu,
                         fallback_reason: Some(reason),
+                        profiling: options.profile_prefix.is_some()
+                            || self.config.ort_profile_dir.is_some(),
                     })
                 }
                 _ => Err(Failure::Provider(reason).into_error(label, provider)),
@@ -266,7 +291,13 @@ impl Engine {
                 .with_inter_threads(n)
                 .map_err(|e| Failure::Other(e.to_string()))?;
         }
-        if let Some(prefix) = &options.profile_prefix {
+        let profile_prefix = options.profile_prefix.clone().or_else(|| {
+            self.config
+                .ort_profile_dir
+                .as_ref()
+                .map(|dir| dir.join(format!("ort-{}", label.trim_end_matches(".onnx"))))
+        });
+        if let Some(prefix) = &profile_prefix {
             builder = builder
                 .with_profiling(prefix)
                 .map_err(|e| Failure::Other(e.to_string()))?;

@@ -16,33 +16,16 @@ pub struct Placement {
 }
 
 impl Placement {
-    /// Reads the node events of an ONNX Runtime profile (JSON array of trace events).
+    /// Counts the kernel events of an ONNX Runtime profile (read with
+    /// [`crate::profiling::ort_profile::parse`]) by provider, each node once.
     pub fn from_profile_json(text: &str) -> Result<Self, String> {
-        let events: Vec<serde_json::Value> = serde_json::from_str(text)
-            .map_err(|e| format!("the ONNX Runtime profile is not a JSON event list: {e}"))?;
+        let events = crate::profiling::ort_profile::parse(text.as_bytes())?;
         let mut seen = std::collections::BTreeSet::new();
         let mut out = Placement::default();
-        for e in &events {
-            if e.get("cat").and_then(|c| c.as_str()) != Some("Node") {
-                continue;
-            }
-            let Some(provider) = e
-                .get("args")
-                .and_then(|a| a.get("provider"))
-                .and_then(|p| p.as_str())
-            else {
-                continue;
-            };
-            let name = e.get("name").and_then(|n| n.as_str()).unwrap_or_default();
-            // One node gives several events per run (kernel time, fences) and one per run.
-            let node = name
-                .trim_end_matches("_kernel_time")
-                .trim_end_matches("_fence_before")
-                .trim_end_matches("_fence_after");
-            if seen.insert((node.to_string(), provider.to_string())) {
-                *out.nodes_by_provider
-                    .entry(provider.to_string())
-                    .or_default() += 1;
+        // A node runs once per `run`; count it once per provider.
+        for e in events {
+            if seen.insert((e.node, e.provider.clone())) {
+                *out.nodes_by_provider.entry(e.provider).or_default() += 1;
             }
         }
         Ok(out)
@@ -114,11 +97,11 @@ mod tests {
 
     const PROFILE: &str = r#"[
       {"cat":"Session","name":"session_initialization","args":{}},
-      {"cat":"Node","name":"TRTKernel_graph_main_0_kernel_time","args":{"provider":"TensorrtExecutionProvider"}},
-      {"cat":"Node","name":"TRTKernel_graph_main_0_kernel_time","args":{"provider":"TensorrtExecutionProvider"}},
+      {"cat":"Node","name":"TRTKernel_graph_main_0_kernel_time","args":{"op_name":"TRTKernel_graph_main_0","provider":"TensorrtExecutionProvider"}},
+      {"cat":"Node","name":"TRTKernel_graph_main_0_kernel_time","args":{"op_name":"TRTKernel_graph_main_0","provider":"TensorrtExecutionProvider"}},
       {"cat":"Node","name":"Memcpy_fence_before","args":{"provider":"CUDAExecutionProvider"}},
-      {"cat":"Node","name":"Memcpy_kernel_time","args":{"provider":"CUDAExecutionProvider"}},
-      {"cat":"Node","name":"Shape_3_kernel_time","args":{"provider":"CPUExecutionProvider"}}
+      {"cat":"Node","name":"Memcpy_kernel_time","args":{"op_name":"MemcpyFromHost","provider":"CUDAExecutionProvider"}},
+      {"cat":"Node","name":"Shape_3_kernel_time","args":{"op_name":"Shape","provider":"CPUExecutionProvider"}}
     ]"#;
 
     #[test]
@@ -136,7 +119,7 @@ mod tests {
     #[test]
     fn all_nodes_on_the_requested_provider_pass() {
         let p = Placement::from_profile_json(
-            r#"[{"cat":"Node","name":"a_kernel_time","args":{"provider":"CPUExecutionProvider"}}]"#,
+            r#"[{"cat":"Node","name":"a_kernel_time","args":{"op_name":"Add","provider":"CPUExecutionProvider"}}]"#,
         )
         .unwrap();
         assert!(p.verify(Provider::Cpu).is_ok());

@@ -263,27 +263,6 @@ impl Policy {
         self.binding.is_some()
     }
 
-    /// Ends profiling on every session and returns each graph's profile file.
-    pub fn end_profiling(&mut self) -> Result<Vec<(String, std::path::PathBuf)>, PolicyError> {
-        let mut out = Vec::new();
-        for stage in [
-            Some(&mut self.encoder),
-            Some(&mut self.denoiser),
-            self.verifier.as_mut(),
-        ]
-        .into_iter()
-        .flatten()
-        {
-            let file = stage
-                .session
-                .session
-                .end_profiling()
-                .map_err(|e| run_err(&stage.plan.label, e))?;
-            out.push((stage.plan.label.clone(), std::path::PathBuf::from(file)));
-        }
-        Ok(out)
-    }
-
     /// The bundle this policy runs.
     pub fn bundle(&self) -> &Bundle {
         &self.bundle
@@ -318,6 +297,25 @@ impl Policy {
             )
         })
         .collect()
+    }
+
+    /// Ends ONNX Runtime's per-operator profiling (`--ort-profile`) and returns each graph's
+    /// profile file; empty when profiling was off.
+    pub fn end_profiling(&mut self) -> Result<Vec<(String, std::path::PathBuf)>, PolicyError> {
+        let mut out = Vec::new();
+        for stage in [
+            Some(&mut self.encoder),
+            Some(&mut self.denoiser),
+            self.verifier.as_mut(),
+        ]
+        .into_iter()
+        .flatten()
+        {
+            if let Some(file) = stage.session.end_profiling() {
+                out.push((stage.plan.label.clone(), file?));
+            }
+        }
+        Ok(out)
     }
 
     /// Checks that `k` candidates can be served, before any work is done.
@@ -372,6 +370,7 @@ impl Policy {
     ) -> Result<Chunk, PolicyError> {
         let started = Instant::now();
         let k = noise.candidates().unwrap_or(k);
+        let _chunk_span = crate::stage_span!("chunk", k).entered();
         self.check_candidates(k)?;
         obs.check(&self.dims)?;
         check_language(lang, &self.dims)?;
@@ -394,6 +393,7 @@ impl Policy {
         let mut timing = ChunkTiming::default();
 
         // Observation-level tensors: built once, batch 1, shared by every graph by reference.
+        let preprocess = crate::stage_span!("preprocess").entered();
         let m = &self.bundle.manifest;
         let state: Array1<f32> = obs
             .state
@@ -408,6 +408,7 @@ impl Policy {
             lang_mask: owned_tensor(lang.mask.view().insert_axis(Axis(0)))?,
             state: owned_tensor(state.view().insert_axis(Axis(0)))?,
         };
+        drop(preprocess);
 
         if self.binding.is_some() {
             let (x_action, x_motion, scores) = bound::sample(
@@ -423,6 +424,7 @@ impl Policy {
         }
 
         // Encoder, once. Its outputs stay ONNX Runtime values.
+        let encoder_span = crate::stage_span!("encoder").entered();
         let t0 = Instant::now();
         let no_cache = HashMap::new();
         let Stage { plan, session } = &mut self.encoder;
@@ -444,11 +446,13 @@ impl Policy {
                 .collect::<Result<_, _>>()?
         };
         timing.encoder = t0.elapsed();
+        drop(encoder_span);
 
         // N Euler steps, all K candidates in one call each.
         let mut t_buf = Array1::<f32>::zeros(k);
         for (i, step) in self.steps.iter().enumerate() {
             t_buf.fill(step.t);
+            let _step_span = crate::stage_span!("denoise_step", step = i).entered();
             let t0 = Instant::now();
             if let (Some(g), Some(eps)) = (guidance, &initial_action) {
                 g.apply(&mut x_action, eps, self.sigmas[i] as f32);
@@ -486,6 +490,7 @@ impl Policy {
         // Verifier picks among candidates; with one candidate there is nothing to pick.
         let scores = match (&mut self.verifier, k > 1) {
             (Some(Stage { plan, session }), true) => {
+                let _span = crate::stage_span!("verifier").entered();
                 let t0 = Instant::now();
                 let label = plan.label.as_str();
                 let dynamic = Dynamic::new(&x_action, &x_motion, &t_buf, label)?;
@@ -511,6 +516,7 @@ impl Policy {
         mut timing: ChunkTiming,
         started: Instant,
     ) -> Chunk {
+        let decode_span = crate::stage_span!("decode").entered();
         let chosen = scores.as_ref().map_or(0, first_argmax);
         let m = &self.bundle.manifest;
         let a = &m.action;
@@ -528,6 +534,7 @@ impl Policy {
             }
         }
         let action = candidates_action.index_axis(Axis(0), chosen).to_owned();
+        drop(decode_span);
         timing.total = started.elapsed();
         Chunk {
             action,
