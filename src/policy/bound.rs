@@ -156,6 +156,7 @@ pub(super) fn sample(
         .ok_or_else(|| PolicyError::Request("IoBinding is not set up for this policy".into()))?;
 
     // Encoder, once: its kept outputs are bound to the provider's memory and stay there.
+    let encoder_span = crate::stage_span!("encoder").entered();
     let t0 = Instant::now();
     let Stage { plan, session } = &mut policy.encoder;
     let label = plan.label.as_str();
@@ -190,6 +191,7 @@ pub(super) fn sample(
             .collect::<Result<_, _>>()?
     };
     timing.encoder = t0.elapsed();
+    drop(encoder_span);
 
     // Denoiser: one binding for all steps; the cache is bound once.
     let Stage { plan, session } = &mut policy.denoiser;
@@ -214,6 +216,7 @@ pub(super) fn sample(
     } else {
         let mut t_buf = Array1::<f32>::zeros(k);
         for (i, step) in policy.steps.iter().enumerate() {
+            let _step_span = crate::stage_span!("denoise_step", step = i).entered();
             t_buf.fill(step.t);
             let t0 = Instant::now();
             if let (Some(g), Some(eps)) = (guidance, initial_action) {
@@ -257,6 +260,7 @@ pub(super) fn sample(
     // Verifier: reads the same device-resident cache.
     let scores = match (&mut policy.verifier, k > 1) {
         (Some(Stage { plan, session }), true) => {
+            let _span = crate::stage_span!("verifier").entered();
             let t0 = Instant::now();
             let label = plan.label.as_str();
             let mut binding = session
@@ -310,6 +314,7 @@ fn device_steps(
         .create_binding()
         .map_err(|e| run_err("euler", e))?;
     for (i, step) in steps.iter().enumerate() {
+        let _step_span = crate::stage_span!("denoise_step", step = i).entered();
         let t0 = Instant::now();
         t_buf.fill(step.t);
         for (name, source) in &plan.inputs {
