@@ -81,17 +81,33 @@ fn fallback_cpu_runs_and_says_so_with_the_placement_of_every_graph() {
 }
 
 #[test]
-fn the_placement_check_reports_cpu_nodes_on_a_plain_run() {
+fn a_plain_cpu_run_says_why_it_skips_the_placement_check() {
     let (code, out, err) =
         run(mowam_run().args(["run", "--fast", "--duration", "0.5", "--quiet", "-k", "2"]));
     assert_eq!(code, 0, "{err}");
     let lines: Vec<&str> = out.lines().filter(|l| l.starts_with("placement")).collect();
-    assert_eq!(lines.len(), 3, "{out}");
-    for l in lines {
-        assert!(
-            l.contains("on CPUExecutionProvider") && !l.contains("FALLBACK"),
-            "{l}"
-        );
+    assert_eq!(lines.len(), 1, "{out}");
+    assert!(lines[0].contains("cpu requested"), "{}", lines[0]);
+}
+
+/// The check itself on real graphs, through the library: every node of every graph, counted.
+#[test]
+fn the_placement_check_counts_every_node_of_every_graph() {
+    use mowam::{
+        bundle::Bundle,
+        engine::{Engine, EngineConfig, Provider},
+    };
+    let bundle = Bundle::open(tiny()).unwrap();
+    let engine = Engine::load(EngineConfig::default()).unwrap();
+    let rows = mowam::commands::placement::check(&bundle, &engine, 1).unwrap();
+    let graphs: Vec<&str> = rows.iter().map(|r| r.graph.as_str()).collect();
+    // K = 1 is raised to 2 for the check so the verifier runs too.
+    assert_eq!(graphs, ["encoder.onnx", "denoiser.onnx", "verifier.onnx"]);
+    for r in &rows {
+        assert_eq!(r.provider, Provider::Cpu);
+        assert!(r.placement.total() > 10, "{r:?}");
+        assert_eq!(r.placement.foreign(Provider::Cpu), vec![], "{r:?}");
+        assert!(r.placement.verify(Provider::Cuda).is_err());
     }
 }
 

@@ -27,6 +27,19 @@ pub struct GraphPlacement {
     pub placement: Placement,
 }
 
+/// The check `run` makes at start-up, rendered for its report. On the CPU provider there is
+/// nothing to fall back from, so the extra profiled chunk is skipped (start-up stays short);
+/// on cuda and tensorrt, also after an allowed fallback, every graph is checked.
+pub fn startup_check(bundle: &Bundle, engine: &Engine, k: usize) -> Result<String, crate::Error> {
+    if engine.config().provider == Provider::Cpu {
+        return Ok(
+            "placement  cpu requested: every graph runs on ONNX Runtime's CPU kernels (nothing to fall back from)\n"
+                .into(),
+        );
+    }
+    Ok(render(&check(bundle, engine, k)?))
+}
+
 /// Loads `bundle` with profiling, runs one chunk of `k` candidates on a blank observation and
 /// checks every node's provider. An error names the graph and where its nodes ran.
 pub fn check(

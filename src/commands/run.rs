@@ -131,7 +131,7 @@ pub fn run(
         .map_err(|e| config_err(format!("robot config: {e}")))?;
 
     let engine = Engine::load(engine_config)?;
-    let placement = super::placement::check(&bundle, &engine, req.candidates)?;
+    let placement = super::placement::startup_check(&bundle, &engine, req.candidates)?;
     let mut req = req.clone();
     let budget_line = apply_budget(&mut req, &bundle, &engine, &language, &sim_config)?;
     let req = &req;
@@ -165,7 +165,7 @@ pub fn run(
         req.duration_s,
         if req.fast { "as fast as possible (virtual time)" } else { "real time" }
     );
-    out.push_str(&super::placement::render(&placement));
+    out.push_str(&placement);
     if let Some(line) = budget_line {
         let _ = writeln!(out, "{line}");
     }

@@ -85,7 +85,7 @@ pub fn run(
     twin.validate()
         .map_err(|e| config_err(format!("robot config: {e}")))?;
     let engine = Engine::load(engine_config)?;
-    let placement = super::placement::check(bundle, &engine, req.candidates)?;
+    let placement = super::placement::startup_check(bundle, &engine, req.candidates)?;
     let started_at = std::time::SystemTime::now();
     let mut req = req.clone();
     let budget_line = super::run::apply_budget(&mut req, bundle, &engine, &language, &twin)?;
@@ -110,7 +110,7 @@ pub fn run(
     let sender = recorder.as_ref().map(Recorder::sender);
 
     let mut out = String::new();
-    out.push_str(&super::placement::render(&placement));
+    out.push_str(&placement);
     let _ = writeln!(
         out,
         "run        {} on the controller at {} ({} baud), {} candidates, \"{text}\", {} transition, {rate} Hz, {} episode(s) x {:.1} s, real time",
