@@ -22,6 +22,9 @@ pub enum Error {
     /// The closed loop could not run or stopped on a fault.
     #[error(transparent)]
     Pipeline(#[from] crate::pipeline::PipelineError),
+    /// A task, demonstration or evaluation request is wrong, or its files cannot be written.
+    #[error(transparent)]
+    Task(#[from] crate::tasks::TaskError),
 }
 
 impl Error {
@@ -30,7 +33,7 @@ impl Error {
     pub fn exit_code(&self) -> i32 {
         use crate::policy::PolicyError as P;
         match self {
-            Error::Npz(_) | Error::Config(_) => 2,
+            Error::Npz(_) | Error::Config(_) | Error::Task(_) => 2,
             Error::Bundle(_) => 3,
             Error::Engine(_) => 4,
             Error::Policy(p) | Error::Pipeline(crate::pipeline::PipelineError::Policy(p)) => {

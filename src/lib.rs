@@ -24,5 +24,6 @@ pub mod policy;
 pub mod record;
 pub mod robot;
 pub mod sim;
+pub mod tasks;
 
 pub use error::Error;

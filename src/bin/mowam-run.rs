@@ -73,6 +73,71 @@ enum Command {
     /// Emulate the arm's controller (firmware-bridge state machine on the simulated arm) on a
     /// serial device or a new pseudo-terminal, for `run --robot serial:PATH` without hardware.
     EmulateController(EmulateArgs),
+    /// Record scripted-expert demonstrations on the simulated arm (schema: docs/dataset.md).
+    Collect(CollectArgs),
+    /// Success rates per task for several K, in and out of distribution, and motion ADE, on
+    /// the simulated arm in virtual time.
+    Eval(EvalArgs),
+}
+
+#[derive(Args)]
+struct EvalArgs {
+    /// Bundle directory (default: [model] dir, else the committed mini bundle).
+    #[arg(long, value_name = "DIR")]
+    model: Option<PathBuf>,
+    /// Task (instruction text or short name); repeat for several, or `all`.
+    #[arg(long, required = true)]
+    task: Vec<String>,
+    /// Episodes per task, K and scene set.
+    #[arg(long, default_value_t = 50)]
+    episodes: u32,
+    /// Candidate counts to compare, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "1,4,8")]
+    candidates: Vec<usize>,
+    /// Also evaluate perturbed scenes (camera shift, lighting, colours).
+    #[arg(long)]
+    ood: bool,
+    /// Scene seed of the first episode.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Inference delay assumed in virtual time, in control steps.
+    #[arg(long, value_name = "STEPS", default_value_t = 2)]
+    delay_steps: u32,
+    /// Also write the results as JSON.
+    #[arg(long, value_name = "FILE")]
+    json: Option<PathBuf>,
+}
+
+#[derive(Args)]
+struct CollectArgs {
+    /// Task (instruction text or short name such as reach-red-cube); repeat for several, or `all`.
+    #[arg(long, required = true)]
+    task: Vec<String>,
+    /// Episodes per task.
+    #[arg(long, default_value_t = 10)]
+    episodes: u32,
+    /// Seed of the first episode.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Output directory (new or empty).
+    #[arg(long, value_name = "DIR")]
+    out: PathBuf,
+    /// Image side in pixels.
+    #[arg(long, default_value_t = 64)]
+    size: usize,
+}
+
+/// Tasks named on the command line (`all` expands to every task).
+fn parse_tasks(names: &[String]) -> anyhow::Result<Vec<mowam::tasks::Task>> {
+    let mut tasks = Vec::new();
+    for n in names {
+        if n == "all" {
+            tasks.extend(mowam::tasks::Task::ALL);
+        } else {
+            tasks.push(mowam::tasks::Task::parse(n).map_err(mowam::Error::from)?);
+        }
+    }
+    Ok(tasks)
 }
 
 #[derive(Args)]
@@ -115,7 +180,7 @@ struct EmulateArgs {
 
 #[derive(Args, Default)]
 struct RunArgs {
-    /// Bundle directory (default: [model] dir, else the committed tiny bundle).
+    /// Bundle directory (default: [model] dir, else the committed mini bundle).
     #[arg(long, value_name = "DIR")]
     model: Option<PathBuf>,
     /// `sim`, or `serial:/dev/PATH` for a controller on a serial line.
@@ -244,6 +309,32 @@ fn run(cli: Cli) -> anyhow::Result<String> {
             Ok(inspect::render(&bundle))
         }
         Command::Doctor => Ok(doctor::run(engine).map_err(mowam::Error::from)?),
+        Command::Eval(a) => {
+            let req = mowam::commands::eval::EvalRequest {
+                model: a
+                    .model
+                    .or_else(|| config.model.dir.clone())
+                    .unwrap_or_else(default_bundle),
+                tasks: parse_tasks(&a.task)?,
+                episodes: a.episodes,
+                candidates: a.candidates,
+                ood: a.ood,
+                seed: a.seed,
+                delay_steps: a.delay_steps,
+                json: a.json,
+            };
+            Ok(mowam::commands::eval::run(&req, engine)?)
+        }
+        Command::Collect(a) => {
+            let req = mowam::commands::collect::CollectRequest {
+                tasks: parse_tasks(&a.task)?,
+                episodes: a.episodes,
+                seed: a.seed,
+                out: a.out,
+                size: a.size,
+            };
+            Ok(mowam::commands::collect::run(&req).map_err(mowam::Error::from)?)
+        }
         Command::EmulateController(a) => {
             anyhow::ensure!(
                 a.delay_ms.is_finite() && a.delay_ms >= 0.0,
@@ -296,9 +387,10 @@ fn run(cli: Cli) -> anyhow::Result<String> {
     }
 }
 
-/// The committed tiny bundle, so a bare `mowam-run` in a checkout does something real.
+/// The committed mini bundle (trained on the simulated arm), so a bare `mowam-run` in a
+/// checkout does a real job.
 fn default_bundle() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("models/mowam-tiny")
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("models/mowam-mini")
 }
 
 fn engine_config(flags: &RuntimeArgs, mut from_file: EngineConfig) -> EngineConfig {

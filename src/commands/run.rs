@@ -14,8 +14,9 @@ use crate::{
     pipeline::{self, PipelineConfig, PipelineError, Producer, RunReport, Timing, Transition},
     policy::{Policy, PolicyError},
     record::{RecordOptions, Recorder},
-    robot::sim::sim_pair,
+    robot::{sim::sim_pair, Arm},
     sim::SimConfig,
+    tasks::{done_tick, Task, WatchedArm},
 };
 
 /// Everything `run` needs beyond the engine settings.
@@ -159,6 +160,8 @@ pub fn run(
         req.duration_s,
         if req.fast { "as fast as possible (virtual time)" } else { "real time" }
     );
+    let task = Task::parse(&text).ok();
+    let mut successes = 0u32;
     let mut fast_producer: Option<Producer> = None;
     let mut reports: Vec<RunReport> = Vec::new();
     for episode in 0..req.episodes {
@@ -166,8 +169,16 @@ pub fn run(
             break;
         }
         let ep_seed = req.seed.wrapping_add(episode as u64);
-        let (mut arm, mut cameras) =
+        let (io, mut cameras) =
             sim_pair(sim_config.clone(), ep_seed).map_err(|e| config_err(e.to_string()))?;
+        // An instruction that is one of the sim's tasks gets its success test run.
+        let (mut arm, done): (Box<dyn Arm>, _) = match task {
+            Some(t) => {
+                let (arm, done) = WatchedArm::new(io, t)?;
+                (Box::new(arm), Some(done))
+            }
+            None => (Box::new(io), None),
+        };
         let report = if req.fast {
             let producer = match fast_producer.as_mut() {
                 Some(p) => p,
@@ -184,11 +195,11 @@ pub fn run(
             };
             let delay = match pcfg.simulated_delay_steps {
                 Some(d) => d,
-                None => measured_delay(producer, &mut cameras, &arm, timing)?,
+                None => measured_delay(producer, &mut cameras, &*arm, timing)?,
             };
             pipeline::run_fast(
                 producer,
-                &mut arm,
+                &mut *arm,
                 &mut cameras,
                 &pcfg,
                 &req.config.safety,
@@ -209,7 +220,7 @@ pub fn run(
             let started = std::time::Instant::now();
             let mut p = pipeline::Pipeline::start(
                 make,
-                Box::new(arm),
+                arm,
                 Box::new(cameras),
                 clock,
                 timing,
@@ -241,7 +252,24 @@ pub fn run(
             "\nepisode {episode} (seed {ep_seed})\n{}",
             indent(&report.render(rate))
         );
+        if let (Some(t), Some(done)) = (task, &done) {
+            let line = match done_tick(done) {
+                Some(tick) => {
+                    successes += 1;
+                    format!("SUCCESS at step {tick} ({:.1} s)", tick as f64 / rate)
+                }
+                None => format!("not done in {:.1} s", report.steps as f64 / rate),
+            };
+            let _ = writeln!(out, "  task             {t}: {line}");
+        }
         reports.push(report);
+    }
+    if let Some(t) = task {
+        let _ = writeln!(
+            out,
+            "\nsuccess    {successes}/{} episodes of \"{t}\"",
+            reports.len()
+        );
     }
     if let Some(rec) = recorder {
         let stats = rec.finish().map_err(|e| config_err(e.to_string()))?;
@@ -266,10 +294,9 @@ pub fn run(
 fn measured_delay(
     producer: &mut Producer,
     cameras: &mut crate::robot::sim::SimCameras,
-    arm: &crate::robot::sim::SimArmIo,
+    arm: &dyn Arm,
     timing: Timing,
 ) -> Result<u32, crate::Error> {
-    use crate::robot::Arm;
     let dims = producer.policy().bundle().dims;
     let mut images = ndarray::Array4::<u8>::zeros((dims.views, dims.height, dims.width, 3));
     let obs = pipeline::observe(cameras, &arm.state(), &mut images).map_err(PipelineError::from)?;

@@ -275,7 +275,38 @@ pub fn run_fast(
     delay: u32,
     steps: u64,
     recorder: Option<&crate::record::RecordSender>,
+    on_step: impl FnMut(u64, &Play, &Command, &ArmState),
+) -> Result<RunReport, PipelineError> {
+    run_fast_until(
+        producer,
+        arm,
+        cameras,
+        config,
+        safety_cfg,
+        timing,
+        delay,
+        steps,
+        recorder,
+        on_step,
+        || false,
+    )
+}
+
+/// [`run_fast`] that ends early, before the first step at which `stop()` is true (an
+/// evaluation whose task is done); the report counts the steps that ran.
+#[allow(clippy::too_many_arguments)]
+pub fn run_fast_until(
+    producer: &mut Producer,
+    arm: &mut dyn Arm,
+    cameras: &mut dyn Cameras,
+    config: &PipelineConfig,
+    safety_cfg: &SafetyConfig,
+    timing: Timing,
+    delay: u32,
+    steps: u64,
+    recorder: Option<&crate::record::RecordSender>,
     mut on_step: impl FnMut(u64, &Play, &Command, &ArmState),
+    mut stop: impl FnMut() -> bool,
 ) -> Result<RunReport, PipelineError> {
     schedule::check_horizons(delay as usize, timing.execute, timing.horizon)
         .map_err(PipelineError::Config)?;
@@ -291,7 +322,12 @@ pub fn run_fast(
     let manifest = &producer.policy().bundle().manifest;
     let views = manifest.observation.views.clone();
     let motion_views = manifest.motion.views.clone();
+    let mut ran = 0;
     for step in 0..steps {
+        if stop() {
+            break;
+        }
+        ran = step + 1;
         let time_ns = timing.deadline(step).as_nanos() as u64;
         if let Some((buf, arrive)) = pending.take() {
             if arrive <= step {
@@ -341,7 +377,7 @@ pub fn run_fast(
         }
         on_step(step, &play, &command, &state);
     }
-    report.steps = steps;
+    report.steps = ran;
     report.executor = executor.counters();
     report.delay_p95_steps = tracker.p95().unwrap_or(delay);
     report.wall = started.elapsed();

@@ -1,0 +1,153 @@
+"""Train the reference MoWAM on demonstrations from `mowam-run collect` (docs/dataset.md).
+
+    python -m mowam_ref.train --config configs/mini.toml --data DIR --out RUN_DIR
+
+The losses are the paper's (Sec. III, models/mowam_ref/losses.py): future-frame flow
+matching in the video branch, flow matching of action + motion in the action-motion branch
+with separate m_dyn and m_str terms, and the verifier's pairwise ranking loss against the
+three perturbed negatives. Normalisers (state, action, motion) are fitted to the data and
+saved with the checkpoint; the exporter writes them into the bundle manifest.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+import tomllib
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .config import PRESETS
+from .dataset import Demonstrations
+from .language import HashingEmbedder
+from .losses import LossWeights, MotionNormalizer, training_losses
+from .model import MoWAM, param_count
+
+def load_config(path: Path) -> dict:
+    with open(path, "rb") as f:
+        return tomllib.load(f)
+
+
+def model_config(cfg: dict):
+    base = PRESETS[cfg["model"]["preset"]]
+    overrides = {k: v for k, v in cfg["model"].items() if k != "preset"}
+    return replace(base, **overrides)
+
+
+def make_batch(data: Demonstrations, frames: np.ndarray, norm: dict, lang: dict, cfg) -> dict[str, torch.Tensor]:
+    action, motion, future = data.chunks(frames)
+    so, ss = np.array(norm["state_offset"]), np.array(norm["state_scale"])
+    ao, as_ = np.array(norm["action_offset"]), np.array(norm["action_scale"])
+    mo, ms = np.array(norm["motion_offset"]), np.array(norm["motion_scale"])
+    texts = [data.texts[e] for e in data.frame_episode[frames]]
+    return {
+        "images": torch.from_numpy(data.images[frames]),
+        "future_images": torch.from_numpy(data.images[future][:, None]),
+        "state": torch.from_numpy(((data.state[frames] - so) / ss).astype(np.float32)),
+        "lang": torch.from_numpy(np.stack([lang[t][0] for t in texts])),
+        "lang_mask": torch.from_numpy(np.stack([lang[t][1] for t in texts])),
+        "action": torch.from_numpy(((action - ao) / as_).astype(np.float32)),
+        "motion": torch.from_numpy(((motion - mo) / ms).astype(np.float32))[:, :, None],
+    }
+
+
+def learning_rate(step: int, total: int, peak: float, warmup: int) -> float:
+    if step < warmup:
+        return peak * (step + 1) / warmup
+    progress = (step - warmup) / max(total - warmup, 1)
+    return peak * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * progress)))
+
+
+def train(cfg: dict, data_dir: Path, out: Path, max_minutes: float | None, log=print) -> Path:
+    t_cfg = cfg["train"]
+    torch.set_num_threads(int(t_cfg.get("threads", 2)))
+    torch.manual_seed(int(t_cfg["seed"]))
+    rng = np.random.default_rng(int(t_cfg["seed"]))
+    mcfg = model_config(cfg)
+    data = Demonstrations(data_dir, mcfg.horizon, motion_view=0, future_offset=int(t_cfg["future_offset"]))
+    log(f"data: {len(data.starts)} episodes, {len(data)} frames ({data.skipped} skipped), tasks {data.instructions}")
+    norm = data.fit_normalisers()
+    embedder = HashingEmbedder(mcfg.lang_tokens, mcfg.lang_dim)
+    lang = {t: embedder.embed(t, fill=False) for t in data.instructions}
+    model = MoWAM(mcfg)
+    log(f"model: {param_count(model.video)} + {param_count(model.action_motion)} + {param_count(model.verifier)} parameters")
+    opt = torch.optim.AdamW(model.parameters(), lr=float(t_cfg["lr"]), weight_decay=float(t_cfg["weight_decay"]))
+    weights = LossWeights(**cfg.get("loss_weights", {}))
+    normalizer = MotionNormalizer(norm["motion_offset"], norm["motion_scale"])
+    steps, batch, warmup = int(t_cfg["steps"]), int(t_cfg["batch"]), int(t_cfg["warmup"])
+    gen = torch.Generator().manual_seed(int(t_cfg["seed"]))
+    out.mkdir(parents=True, exist_ok=True)
+    history = []
+    started = time.perf_counter()
+    running: dict[str, float] = {}
+    step = 0
+    for step in range(steps):
+        for g in opt.param_groups:
+            g["lr"] = learning_rate(step, steps, float(t_cfg["lr"]), warmup)
+        frames = rng.integers(0, len(data), batch)
+        b = make_batch(data, frames, norm, lang, mcfg)
+        model.train()
+        losses = training_losses(model, b, normalizer, weights, shift=float(cfg["sampler"]["shift"]), margin=float(t_cfg["margin"]), generator=gen)
+        opt.zero_grad(set_to_none=True)
+        losses["total"].backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), float(t_cfg["clip"]))
+        opt.step()
+        for k, v in losses.items():
+            running[k] = running.get(k, 0.0) + float(v.detach())
+        every = int(t_cfg["log_every"])
+        if (step + 1) % every == 0:
+            elapsed = time.perf_counter() - started
+            row = {"step": step + 1, "elapsed_s": round(elapsed, 1), **{k: round(v / every, 5) for k, v in running.items()}}
+            history.append(row)
+            running = {}
+            log(json.dumps(row))
+            if (step + 1) % (every * 10) == 0:
+                save(out / "checkpoint.pt", model, mcfg, norm, cfg, history, step + 1, data)
+            if max_minutes is not None and elapsed > 60 * max_minutes:
+                log(f"stopping at step {step + 1}: --max-minutes {max_minutes} reached")
+                break
+    path = save(out / "checkpoint.pt", model, mcfg, norm, cfg, history, step + 1, data)
+    log(f"trained {step + 1} steps in {time.perf_counter() - started:.0f} s; checkpoint {path}")
+    return path
+
+
+def save(path: Path, model: MoWAM, mcfg, norm, cfg, history, steps, data: Demonstrations) -> Path:
+    torch.save(
+        {
+            "model": model.state_dict(),
+            "model_config": mcfg.__dict__,
+            "normalisers": norm,
+            "config": cfg,
+            "history": history,
+            "steps": steps,
+            "instructions": data.instructions,
+            "data": {"episodes": int(len(data.starts)), "frames": int(len(data)), "skipped": int(data.skipped)},
+        },
+        path,
+    )
+    return path
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m mowam_ref.train", description=__doc__.splitlines()[0])
+    parser.add_argument("--config", type=Path, required=True)
+    parser.add_argument("--data", type=Path, required=True, help="directory written by mowam-run collect")
+    parser.add_argument("--out", type=Path, required=True, help="run directory (checkpoint.pt, log)")
+    parser.add_argument("--steps", type=int, help="override [train] steps")
+    parser.add_argument("--max-minutes", type=float, help="stop early after this much wall time")
+    args = parser.parse_args(argv)
+    cfg = load_config(args.config)
+    if args.steps:
+        cfg["train"]["steps"] = args.steps
+    train(cfg, args.data, args.out, args.max_minutes, log=lambda s: print(s, flush=True))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

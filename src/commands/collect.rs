@@ -1,0 +1,239 @@
+//! `mowam-run collect`: scripted-expert demonstrations on the simulated arm, one `.npz` per
+//! episode plus `meta.json` (schema: docs/dataset.md).
+
+use std::{fmt::Write, fs::File, path::PathBuf};
+
+use ndarray::{Array2, Array3, Array4, Array5};
+use ndarray_npy::NpzWriter;
+
+use crate::{
+    sim::{motion, SimArm, SimConfig, ViewKeypoints},
+    tasks::{Expert, Task, TaskError, TaskMonitor},
+};
+
+/// Format version of the dataset written here (meta.json `format`).
+pub const DATASET_FORMAT: u32 = 1;
+
+/// What to collect.
+#[derive(Debug, Clone)]
+pub struct CollectRequest {
+    /// Tasks; `episodes` of each.
+    pub tasks: Vec<Task>,
+    /// Episodes per task.
+    pub episodes: u32,
+    /// Seed of the first episode of the first task; episode i of task j uses
+    /// `seed + j * episodes + i`, so tasks never share a scene.
+    pub seed: u64,
+    /// Output directory (created; must be empty or absent).
+    pub out: PathBuf,
+    /// Image side (pixels) of both views.
+    pub size: usize,
+}
+
+/// One recorded episode, in memory.
+#[derive(Debug, Clone)]
+pub struct Episode {
+    /// uint8 `[T, V, h, w, 3]`, the observation before each action.
+    pub images: Array5<u8>,
+    /// `[T, 8]` raw state before each action.
+    pub state: Array2<f32>,
+    /// `[T, 7]` executed action.
+    pub action: Array2<f32>,
+    /// `[T + 1, V, 3, 2]` left fingertip, right fingertip, palm pixels; index t is before
+    /// action t, index T after the last.
+    pub keypoints: Array4<f32>,
+    /// `[T, V, 10]`: motion of step t + 1 (keypoints t to t + 1), the spec's layout.
+    pub motion: Array3<f32>,
+    /// `[T + 1, N, 3]` object centres (m, base frame).
+    pub objects: Array3<f32>,
+    /// First tick at which the success test held.
+    pub success_tick: Option<u64>,
+}
+
+/// The simulator settings demonstrations and evaluation use (the bundle's views).
+pub fn sim_config(size: usize, seed: u64) -> SimConfig {
+    SimConfig {
+        views: vec!["agentview".into(), "wrist".into()],
+        height: size,
+        width: size,
+        seed,
+        ..SimConfig::default()
+    }
+}
+
+fn keypoints_row(kp: &[ViewKeypoints]) -> Vec<f32> {
+    kp.iter()
+        .flat_map(|k| [k.left, k.right, k.palm])
+        .flatten()
+        .collect()
+}
+
+/// Runs the expert for one episode of `task` from the scene of `seed`.
+pub fn record_episode(task: Task, config: &SimConfig, seed: u64) -> Result<Episode, TaskError> {
+    let mut sim = SimArm::new(config.clone())?;
+    sim.reset(seed);
+    let mut expert = Expert::new(task, &sim, seed)?;
+    let mut monitor = TaskMonitor::new(task, &sim)?;
+    let steps = task.episode_steps() as usize;
+    let views = config.views.len();
+    let (h, w) = (config.height, config.width);
+    let n_obj = sim.objects().len();
+    let mut images = Array5::<u8>::zeros((steps, views, h, w, 3));
+    let mut state = Array2::<f32>::zeros((steps, crate::sim::STATE_DIM));
+    let mut action = Array2::<f32>::zeros((steps, crate::sim::ACTION_DIM));
+    let mut keypoints = Vec::with_capacity((steps + 1) * views * 6);
+    let mut objects = Vec::with_capacity((steps + 1) * n_obj * 3);
+    let push_objects = |sim: &SimArm, out: &mut Vec<f32>| {
+        for o in sim.objects() {
+            let c = o.pose.translation.vector;
+            out.extend([c.x as f32, c.y as f32, c.z as f32]);
+        }
+    };
+    let mut kps: Vec<Vec<ViewKeypoints>> = Vec::with_capacity(steps + 1);
+    for t in 0..steps {
+        let frame = images
+            .index_axis_mut(ndarray::Axis(0), t)
+            .into_slice()
+            .ok_or_else(|| TaskError::Request("image buffer not contiguous".into()))?;
+        sim.render(frame)?;
+        state.row_mut(t).assign(&ndarray::arr1(&sim.state()));
+        let kp = sim.keypoints();
+        if kp.iter().any(|k| !k.valid) {
+            return Err(TaskError::Request(format!(
+                "episode seed {seed}: a keypoint left a camera's view at tick {t}; the camera settings cannot be used for demonstrations"
+            )));
+        }
+        keypoints.extend(keypoints_row(&kp));
+        kps.push(kp);
+        push_objects(&sim, &mut objects);
+        let a = expert.act(&sim);
+        action.row_mut(t).assign(&ndarray::arr1(&a));
+        sim.apply_action(&a)?;
+        monitor.update(&sim);
+    }
+    let kp = sim.keypoints();
+    keypoints.extend(keypoints_row(&kp));
+    kps.push(kp);
+    push_objects(&sim, &mut objects);
+    let mut motions = Array3::<f32>::zeros((steps, views, 10));
+    for t in 0..steps {
+        for v in 0..views {
+            let m = motion(&kps[t][v], &kps[t + 1][v]);
+            motions
+                .slice_mut(ndarray::s![t, v, ..])
+                .assign(&ndarray::arr1(&m));
+        }
+    }
+    let shape_err = |e: ndarray::ShapeError| TaskError::Request(e.to_string());
+    Ok(Episode {
+        images,
+        state,
+        action,
+        keypoints: Array4::from_shape_vec((steps + 1, views, 3, 2), keypoints)
+            .map_err(shape_err)?,
+        motion: motions,
+        objects: Array3::from_shape_vec((steps + 1, n_obj, 3), objects).map_err(shape_err)?,
+        success_tick: monitor.done_at(),
+    })
+}
+
+fn write_episode(path: &std::path::Path, e: &Episode) -> Result<(), TaskError> {
+    let io = |m: &dyn std::fmt::Display| TaskError::Io {
+        path: path.to_path_buf(),
+        message: format!("cannot write: {m}"),
+    };
+    let file = File::create(path).map_err(|e| io(&e))?;
+    let mut npz = NpzWriter::new(file);
+    npz.add_array("images", &e.images).map_err(|e| io(&e))?;
+    npz.add_array("state", &e.state).map_err(|e| io(&e))?;
+    npz.add_array("action", &e.action).map_err(|e| io(&e))?;
+    npz.add_array("keypoints", &e.keypoints)
+        .map_err(|e| io(&e))?;
+    npz.add_array("motion", &e.motion).map_err(|e| io(&e))?;
+    npz.add_array("objects", &e.objects).map_err(|e| io(&e))?;
+    npz.finish().map_err(|e| io(&e))?;
+    Ok(())
+}
+
+/// Collects the demonstrations; returns a summary.
+pub fn run(req: &CollectRequest) -> Result<String, TaskError> {
+    if req.tasks.is_empty() || req.episodes == 0 {
+        return Err(TaskError::Request(
+            "collect needs at least one --task and --episodes of at least 1".into(),
+        ));
+    }
+    if !(8..=crate::sim::MAX_IMAGE_SIDE).contains(&req.size) {
+        return Err(TaskError::Request(format!(
+            "--size {} is out of range; use 8..=4096 pixels (the bundles use 64)",
+            req.size
+        )));
+    }
+    if req.out.exists()
+        && std::fs::read_dir(&req.out)
+            .map(|mut d| d.next().is_some())
+            .unwrap_or(true)
+    {
+        return Err(TaskError::Request(format!(
+            "{} exists and is not empty; choose a new --out directory",
+            req.out.display()
+        )));
+    }
+    std::fs::create_dir_all(&req.out).map_err(|e| TaskError::Io {
+        path: req.out.clone(),
+        message: format!("cannot create: {e}"),
+    })?;
+    let config = sim_config(req.size, req.seed);
+    let mut entries = Vec::new();
+    let mut out = String::new();
+    let mut index = 0usize;
+    for (j, &task) in req.tasks.iter().enumerate() {
+        let mut successes = 0;
+        for i in 0..req.episodes {
+            let seed = req.seed + (j as u64) * u64::from(req.episodes) + u64::from(i);
+            let e = record_episode(task, &config, seed)?;
+            let file = format!("episode_{index:05}.npz");
+            write_episode(&req.out.join(&file), &e)?;
+            successes += u32::from(e.success_tick.is_some());
+            entries.push(serde_json::json!({
+                "file": file,
+                "task": task.text(),
+                "seed": seed,
+                "steps": e.action.nrows(),
+                "success": e.success_tick.is_some(),
+                "success_tick": e.success_tick,
+            }));
+            index += 1;
+        }
+        let _ = writeln!(
+            out,
+            "{:<34} {} episodes, expert succeeded in {successes} ({:.0} %)",
+            task.text(),
+            req.episodes,
+            100.0 * f64::from(successes) / f64::from(req.episodes)
+        );
+    }
+    let meta = serde_json::json!({
+        "format": DATASET_FORMAT,
+        "writer": "mowam-run collect",
+        "views": config.views,
+        "height": config.height,
+        "width": config.width,
+        "rate_hz": config.rate_hz,
+        "state": "tcp xyz (m, base frame), tcp axis-angle (rad), left finger +w/2, right finger -w/2 (m)",
+        "action": "delta tcp xyz (m), delta axis-angle (rad, base frame), gripper (-1 open, 1 closed)",
+        "motion": "per view, keypoints t -> t+1: [dc_x, dc_y, ds_x, ds_y, dr_x, dr_y, s_x, s_y, r_x, r_y] (pixels)",
+        "objects": config.objects.iter().map(|o| o.name.clone()).collect::<Vec<_>>(),
+        "episodes": entries,
+    });
+    let meta_path = req.out.join("meta.json");
+    std::fs::write(
+        &meta_path,
+        serde_json::to_string_pretty(&meta).unwrap_or_default(),
+    )
+    .map_err(|e| TaskError::Io {
+        path: meta_path.clone(),
+        message: format!("cannot write: {e}"),
+    })?;
+    let _ = writeln!(out, "wrote {index} episodes to {}", req.out.display());
+    Ok(out)
+}

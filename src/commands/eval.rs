@@ -1,0 +1,375 @@
+//! `mowam-run eval`: success rates per task for several candidate counts K, in and out of
+//! distribution, and motion accuracy (ADE), through the same closed loop as `run --fast`
+//! (virtual time, a fixed inference delay, fixed seeds: the same request gives the same
+//! numbers on any machine).
+
+use std::{fmt::Write, path::PathBuf, time::Duration};
+
+use crate::{
+    bundle::{Bundle, Language},
+    engine::{Engine, EngineConfig},
+    pipeline::{self, PipelineConfig, PipelineError, Producer, SafetyConfig, Timing},
+    policy::{Noise, Observation, Policy},
+    robot::sim::sim_pair,
+    sim::{Perturbation, SimArm, SimConfig},
+    tasks::{accuracy, done_tick, Expert, Task, TaskError, WatchedArm},
+};
+
+/// The out-of-distribution scene changes: camera shift, light direction and brightness,
+/// object colours (each drawn uniformly in ± this at every reset).
+pub const OOD: Perturbation = Perturbation {
+    camera_position_m: 0.04,
+    light_angle_rad: 0.6,
+    brightness: 0.3,
+    object_colour: 0.25,
+};
+
+/// Expert steps before the second motion probe of an episode (a state mid-way to the goal).
+const PROBE_LATE_STEP: u64 = 20;
+
+/// What to evaluate.
+#[derive(Debug, Clone)]
+pub struct EvalRequest {
+    /// Bundle directory.
+    pub model: PathBuf,
+    /// Tasks (each must be one of the bundle's instructions).
+    pub tasks: Vec<Task>,
+    /// Episodes per task, K and scene set.
+    pub episodes: u32,
+    /// Candidate counts to compare.
+    pub candidates: Vec<usize>,
+    /// Also run the perturbed (out-of-distribution) scenes.
+    pub ood: bool,
+    /// Episode i uses scene seed `seed + i` (the same scenes for every K).
+    pub seed: u64,
+    /// Inference delay assumed in virtual time (control steps).
+    pub delay_steps: u32,
+    /// Write the results as JSON here.
+    pub json: Option<PathBuf>,
+}
+
+/// Results for one task, scene set and K.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct EvalRow {
+    /// Instruction.
+    pub task: String,
+    /// `id` or `ood`.
+    pub set: &'static str,
+    /// Candidates per chunk.
+    pub candidates: usize,
+    /// Episodes run.
+    pub episodes: u32,
+    /// Episodes whose success test held at some tick.
+    pub successes: u32,
+    /// successes / episodes.
+    pub success_rate: f64,
+    /// Mean tick of first success over successful episodes.
+    pub mean_success_tick: Option<f64>,
+    /// ADE (px) of the predicted motion vs the executed keypoints, mean over probes.
+    pub motion_ade_px: f64,
+    /// ADE (px) of the actions projected through the camera vs the executed keypoints.
+    pub action_proj_ade_px: f64,
+    /// Motion probes averaged (two per episode).
+    pub probes: u32,
+}
+
+fn observe(sim: &mut SimArm) -> Result<Observation, TaskError> {
+    let mut images = ndarray::Array4::<u8>::zeros((
+        sim.config().views.len(),
+        sim.config().height,
+        sim.config().width,
+        3,
+    ));
+    let buf = images
+        .as_slice_mut()
+        .ok_or_else(|| TaskError::Request("image buffer not contiguous".into()))?;
+    sim.render(buf)?;
+    Ok(Observation {
+        images,
+        state: ndarray::Array1::from(sim.state().to_vec()),
+    })
+}
+
+/// One chunk from `sim`'s current state, executed open loop on a copy of the sim: ADE of
+/// the predicted motion and of the projected actions against the executed keypoints.
+fn probe(
+    policy: &mut Policy,
+    lang: &Language,
+    k: usize,
+    seed: u64,
+    sim: &SimArm,
+    view: usize,
+) -> Result<(f64, f64), crate::Error> {
+    let mut sim = sim.clone();
+    let obs = observe(&mut sim)?;
+    let chunk = policy.infer(&obs, lang, k, &Noise::Seeded(seed))?;
+    let now = sim.keypoints()[view];
+    let camera = sim
+        .camera(view)
+        .ok_or_else(|| TaskError::Request(format!("the sim has no view {view}")))?;
+    let (tcp, width) = (sim.tcp_pose(), sim.gripper_width());
+    let motion: Vec<[f32; 10]> = (0..chunk.motion.shape()[0])
+        .map(|t| std::array::from_fn(|c| chunk.motion[[t, 0, c]]))
+        .collect();
+    let actions: Vec<[f32; 7]> = chunk
+        .action
+        .rows()
+        .into_iter()
+        .map(|r| std::array::from_fn(|c| r[c]))
+        .collect();
+    let mut executed = Vec::with_capacity(actions.len());
+    for a in &actions {
+        sim.apply_action(a).map_err(TaskError::from)?;
+        executed.push(accuracy::as_triple(&sim.keypoints()[view]));
+    }
+    let predicted = accuracy::keypoints_from_motion(&now, &motion);
+    let projected = accuracy::keypoints_from_actions(&tcp, width, &actions, sim.dt(), &camera);
+    Ok((
+        accuracy::ade(&predicted, &executed),
+        accuracy::ade(&projected, &executed),
+    ))
+}
+
+/// Runs the evaluation; returns the table (and writes the JSON when asked).
+pub fn run(req: &EvalRequest, engine_config: EngineConfig) -> Result<String, crate::Error> {
+    let bad = |m: String| crate::Error::from(TaskError::Request(m));
+    if req.tasks.is_empty() || req.episodes == 0 || req.candidates.is_empty() {
+        return Err(bad(
+            "eval needs at least one --task, --episodes of at least 1 and at least one K in --candidates".into(),
+        ));
+    }
+    let bundle = Bundle::open(&req.model)?;
+    let m = bundle.manifest.clone();
+    let motion_view = m
+        .motion
+        .views
+        .first()
+        .and_then(|v| m.observation.views.iter().position(|o| o == v))
+        .ok_or_else(|| {
+            bad("the bundle's first motion view is not one of its observation views".into())
+        })?;
+    if m.motion.views.first().map(String::as_str) != Some("agentview") {
+        return Err(bad(format!(
+            "motion accuracy needs a fixed camera as the first motion view; this bundle's is {:?}",
+            m.motion.views.first()
+        )));
+    }
+    let mut languages = Vec::new();
+    for task in &req.tasks {
+        let ins = bundle.instruction(task.text()).ok_or_else(|| {
+            bad(format!(
+                "task {:?} is not an instruction of {}; it lists: {}",
+                task.text(),
+                m.name,
+                bundle
+                    .instructions
+                    .iter()
+                    .map(|i| format!("{:?}", i.text))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ))
+        })?;
+        languages.push(ins.language.clone());
+    }
+    for &k in &req.candidates {
+        if k == 0 || (k > 1 && m.graphs.verifier.is_none()) {
+            return Err(bad(format!(
+                "K = {k} cannot run: K must be at least 1, and K > 1 needs a verifier graph"
+            )));
+        }
+    }
+    let timing = Timing {
+        period: Duration::from_secs_f64(1.0 / m.control.rate_hz),
+        execute: m.control.execute,
+        horizon: m.action.horizon,
+    };
+    pipeline::schedule::check_horizons(req.delay_steps as usize, timing.execute, timing.horizon)
+        .map_err(|e| crate::Error::from(PipelineError::Config(e)))?;
+    let pcfg = PipelineConfig {
+        simulated_delay_steps: Some(req.delay_steps),
+        ..PipelineConfig::default()
+    };
+    let safety = SafetyConfig::default();
+    let engine = Engine::load(engine_config)?;
+    let mut probe_policy = Policy::load(bundle.clone(), &engine)?;
+    let sets: Vec<(&'static str, Perturbation)> = if req.ood {
+        vec![("id", Perturbation::default()), ("ood", OOD)]
+    } else {
+        vec![("id", Perturbation::default())]
+    };
+    let started = std::time::Instant::now();
+    let mut rows = Vec::new();
+    for (task, lang) in req.tasks.iter().zip(&languages) {
+        for &(set, perturbation) in &sets {
+            let config = SimConfig {
+                views: m.observation.views.clone(),
+                height: m.observation.height,
+                width: m.observation.width,
+                rate_hz: m.control.rate_hz,
+                perturbation,
+                ..SimConfig::default()
+            };
+            for &k in &req.candidates {
+                rows.push(evaluate(
+                    req,
+                    &bundle,
+                    &engine,
+                    &mut probe_policy,
+                    *task,
+                    lang,
+                    set,
+                    &config,
+                    k,
+                    (&pcfg, &safety, timing),
+                    motion_view,
+                )?);
+            }
+        }
+    }
+    let mut out = render(req, &m.name, &rows);
+    let _ = writeln!(
+        out,
+        "\n{} episodes in {:.0} s wall (virtual time, inference delay fixed at {} steps)",
+        rows.iter().map(|r| r.episodes).sum::<u32>(),
+        started.elapsed().as_secs_f64(),
+        req.delay_steps
+    );
+    if let Some(path) = &req.json {
+        let doc = serde_json::json!({
+            "model": m.name,
+            "episodes": req.episodes,
+            "seed": req.seed,
+            "delay_steps": req.delay_steps,
+            "transition": pcfg.transition.to_string(),
+            "ood_perturbation": {
+                "camera_position_m": OOD.camera_position_m,
+                "light_angle_rad": OOD.light_angle_rad,
+                "brightness": OOD.brightness,
+                "object_colour": OOD.object_colour,
+            },
+            "rows": rows,
+        });
+        std::fs::write(path, serde_json::to_string_pretty(&doc).unwrap_or_default()).map_err(
+            |e| TaskError::Io {
+                path: path.clone(),
+                message: format!("cannot write: {e}"),
+            },
+        )?;
+        let _ = writeln!(out, "wrote {}", path.display());
+    }
+    Ok(out)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn evaluate(
+    req: &EvalRequest,
+    bundle: &Bundle,
+    engine: &Engine,
+    probe_policy: &mut Policy,
+    task: Task,
+    lang: &Language,
+    set: &'static str,
+    config: &SimConfig,
+    k: usize,
+    (pcfg, safety, timing): (&PipelineConfig, &SafetyConfig, Timing),
+    motion_view: usize,
+) -> Result<EvalRow, crate::Error> {
+    let mut successes = 0u32;
+    let mut ticks = Vec::new();
+    let (mut motion_ade, mut proj_ade, mut probes) = (0.0, 0.0, 0u32);
+    for i in 0..req.episodes {
+        let seed = req.seed + u64::from(i);
+        // A fresh producer per episode: no inpainting from the previous episode's chunk,
+        // and the same noise for episode i whatever ran before it.
+        let policy = Policy::load(bundle.clone(), engine)?;
+        let mut producer = Producer::new(policy, lang.clone(), k, pcfg.transition, seed)?;
+        let (io, mut cameras) = sim_pair(config.clone(), seed).map_err(TaskError::from)?;
+
+        // Motion probes: at the reset state, and after some expert steps.
+        let mut probe_sim = io.sim().clone();
+        let mut expert = Expert::new(task, &probe_sim, seed)?;
+        for step in 0..=PROBE_LATE_STEP {
+            if step == 0 || step == PROBE_LATE_STEP {
+                let (a, b) = probe(probe_policy, lang, k, seed ^ step, &probe_sim, motion_view)?;
+                if a.is_finite() && b.is_finite() {
+                    motion_ade += a;
+                    proj_ade += b;
+                    probes += 1;
+                }
+            }
+            let action = expert.act(&probe_sim);
+            probe_sim.apply_action(&action).map_err(TaskError::from)?;
+        }
+
+        let (mut arm, done) = WatchedArm::new(io, task)?;
+        // The episode ends at success: the rest would not change the result.
+        pipeline::run_fast_until(
+            &mut producer,
+            &mut arm,
+            &mut cameras,
+            pcfg,
+            safety,
+            timing,
+            req.delay_steps,
+            task.episode_steps(),
+            None,
+            |_, _, _, _| {},
+            || done_tick(&done).is_some(),
+        )
+        .map_err(|e| match e {
+            PipelineError::Policy(p) => crate::Error::from(p),
+            other => crate::Error::from(other),
+        })?;
+        if let Some(t) = done_tick(&done) {
+            successes += 1;
+            ticks.push(t as f64);
+        }
+    }
+    let n = f64::from(probes.max(1));
+    Ok(EvalRow {
+        task: task.text().to_string(),
+        set,
+        candidates: k,
+        episodes: req.episodes,
+        successes,
+        success_rate: f64::from(successes) / f64::from(req.episodes),
+        mean_success_tick: (!ticks.is_empty())
+            .then(|| ticks.iter().sum::<f64>() / ticks.len() as f64),
+        motion_ade_px: if probes > 0 { motion_ade / n } else { f64::NAN },
+        action_proj_ade_px: if probes > 0 { proj_ade / n } else { f64::NAN },
+        probes,
+    })
+}
+
+fn render(req: &EvalRequest, name: &str, rows: &[EvalRow]) -> String {
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "eval       {name}, {} episodes per row, scene seeds {}..{}",
+        req.episodes,
+        req.seed,
+        req.seed + u64::from(req.episodes) - 1
+    );
+    let _ = writeln!(
+        s,
+        "\n| task | scenes | K | success | mean steps to success | motion ADE (px) | Action-Proj. ADE (px) |"
+    );
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|");
+    for r in rows {
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {}/{} ({:.0} %) | {} | {:.2} | {:.2} |",
+            r.task,
+            r.set.to_uppercase(),
+            r.candidates,
+            r.successes,
+            r.episodes,
+            100.0 * r.success_rate,
+            r.mean_success_tick
+                .map_or("-".to_string(), |t| format!("{t:.0}")),
+            r.motion_ade_px,
+            r.action_proj_ade_px
+        );
+    }
+    s
+}

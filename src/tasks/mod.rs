@@ -1,0 +1,227 @@
+//! Language-conditioned tasks on the simulated arm: what each instruction asks, when it is
+//! done (a success test on the scene), and a scripted expert that does it.
+//!
+//! ```text
+//!  instruction text ─► Task ─► TaskMonitor (scene at reset) ─► success after every tick
+//!                         └──► Expert (true object poses) ─► end-effector delta actions
+//! ```
+//!
+//! Object positions are drawn at every reset, and every scene holds all three objects, so
+//! a policy needs the images to know where to go and the instruction to know which object.
+//! "Left" is the robot's left: +y of the base frame (the right of the agentview image,
+//! which looks back at the arm).
+
+pub mod accuracy;
+mod expert;
+mod watch;
+
+pub use expert::Expert;
+pub use watch::{done_tick, WatchedArm, NOT_DONE};
+
+use crate::sim::{SimArm, SimError};
+
+/// Distance (m) from the reach point within which a reach task counts as done.
+pub const REACH_TOLERANCE: f64 = 0.03;
+/// Height (m) of the reach point above the object's top.
+pub const REACH_HEIGHT: f64 = 0.03;
+/// How far (m) toward +y the block must move for the push task.
+pub const PUSH_DISTANCE: f64 = 0.06;
+
+/// A task and its instruction.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Task {
+    /// Bring the gripper centre just above the red cube.
+    ReachRedCube,
+    /// Bring the gripper centre just above the green ball.
+    ReachGreenBall,
+    /// Push the blue block at least [`PUSH_DISTANCE`] toward the robot's left (+y).
+    PushBlueBlockLeft,
+}
+
+/// A task-level failure: an unknown task, or a scene without the task's object.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum TaskError {
+    /// The text names no known task.
+    #[error("unknown task {given:?}; known tasks: {}", known_list())]
+    Unknown {
+        /// What was asked for.
+        given: String,
+    },
+    /// The scene has no object of that name.
+    #[error("the scene has no {name:?}, which task {task:?} needs; use the default objects")]
+    MissingObject {
+        /// Object name.
+        name: &'static str,
+        /// Task text.
+        task: &'static str,
+    },
+    /// The simulator refused something.
+    #[error("simulator: {0}")]
+    Sim(#[from] SimError),
+    /// A request that cannot work (counts, paths, options).
+    #[error("{0}")]
+    Request(String),
+    /// A file could not be written or read.
+    #[error("{path}: {message}")]
+    Io {
+        /// The file.
+        path: std::path::PathBuf,
+        /// What went wrong.
+        message: String,
+    },
+}
+
+fn known_list() -> String {
+    Task::ALL
+        .iter()
+        .map(|t| format!("{:?}", t.text()))
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
+impl Task {
+    /// Every task, in a fixed order.
+    pub const ALL: [Task; 3] = [
+        Task::ReachRedCube,
+        Task::PushBlueBlockLeft,
+        Task::ReachGreenBall,
+    ];
+
+    /// The instruction text (as listed in the bundle).
+    pub fn text(self) -> &'static str {
+        match self {
+            Task::ReachRedCube => "reach the red cube",
+            Task::ReachGreenBall => "reach the green ball",
+            Task::PushBlueBlockLeft => "push the blue block to the left",
+        }
+    }
+
+    /// The task for an instruction text or a short name (`reach-red-cube`...).
+    pub fn parse(text: &str) -> Result<Task, TaskError> {
+        let norm = text.trim().to_lowercase().replace(['-', '_'], " ");
+        Task::ALL
+            .into_iter()
+            .find(|t| t.text() == norm || t.text().replace("the ", "") == norm)
+            .ok_or_else(|| TaskError::Unknown {
+                given: text.to_string(),
+            })
+    }
+
+    /// Name of the object the task is about.
+    pub fn object(self) -> &'static str {
+        match self {
+            Task::ReachRedCube => "red cube",
+            Task::ReachGreenBall => "green ball",
+            Task::PushBlueBlockLeft => "blue block",
+        }
+    }
+
+    /// Control steps an episode of this task gets (at 20 Hz), in collection and evaluation.
+    pub fn episode_steps(self) -> u64 {
+        match self {
+            Task::ReachRedCube | Task::ReachGreenBall => 100,
+            Task::PushBlueBlockLeft => 140,
+        }
+    }
+
+    /// Index of the task's object in the sim's scene.
+    pub fn object_index(self, sim: &SimArm) -> Result<usize, TaskError> {
+        sim.objects()
+            .iter()
+            .position(|o| o.name == self.object())
+            .ok_or(TaskError::MissingObject {
+                name: self.object(),
+                task: self.text(),
+            })
+    }
+}
+
+impl std::fmt::Display for Task {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.text())
+    }
+}
+
+/// The point (base frame) a reach task brings the TCP to: above the object's top.
+pub fn reach_point(sim: &SimArm, object: usize) -> [f64; 3] {
+    let o = &sim.objects()[object];
+    let top = o.shape.support(&o.pose.rotation, &nalgebra::Vector3::z());
+    let c = o.pose.translation.vector;
+    [c.x, c.y, c.z + top + REACH_HEIGHT]
+}
+
+/// Watches one episode: remembers the scene at reset and says whether the task is done.
+/// Success is latched: once done, the episode counts as a success.
+#[derive(Debug, Clone)]
+pub struct TaskMonitor {
+    task: Task,
+    object: usize,
+    start_y: f64,
+    done_at: Option<u64>,
+}
+
+impl TaskMonitor {
+    /// Starts watching `sim` (just reset) for `task`.
+    pub fn new(task: Task, sim: &SimArm) -> Result<Self, TaskError> {
+        let object = task.object_index(sim)?;
+        Ok(Self {
+            task,
+            object,
+            start_y: sim.objects()[object].pose.translation.y,
+            done_at: None,
+        })
+    }
+
+    /// Whether the scene now meets the task's success test.
+    pub fn is_done_now(&self, sim: &SimArm) -> bool {
+        match self.task {
+            Task::ReachRedCube | Task::ReachGreenBall => {
+                let p = reach_point(sim, self.object);
+                let tcp = sim.tcp_pose().translation.vector;
+                let d = (tcp - nalgebra::Vector3::from(p)).norm();
+                d < REACH_TOLERANCE
+            }
+            Task::PushBlueBlockLeft => {
+                let o = &sim.objects()[self.object];
+                !o.grasped && o.pose.translation.y - self.start_y >= PUSH_DISTANCE
+            }
+        }
+    }
+
+    /// Checks the scene after a tick; returns whether the episode has succeeded so far.
+    pub fn update(&mut self, sim: &SimArm) -> bool {
+        if self.done_at.is_none() && self.is_done_now(sim) {
+            self.done_at = Some(sim.tick());
+        }
+        self.done_at.is_some()
+    }
+
+    /// The tick at which the task was first done, if it was.
+    pub fn done_at(&self) -> Option<u64> {
+        self.done_at
+    }
+
+    /// The task.
+    pub fn task(&self) -> Task {
+        self.task
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn parses_texts_and_short_names() {
+        for t in Task::ALL {
+            assert_eq!(Task::parse(t.text()).unwrap(), t);
+        }
+        assert_eq!(Task::parse("reach-red-cube").unwrap(), Task::ReachRedCube);
+        let e = Task::parse("fly away").unwrap_err().to_string();
+        assert!(
+            e.contains("fly away") && e.contains("reach the red cube"),
+            "{e}"
+        );
+    }
+}

@@ -1,0 +1,165 @@
+//! `mowam-run collect` and `mowam-run eval` through the real binary, the simulator and ONNX
+//! Runtime (small episode counts; behaviour, not timing).
+
+mod common;
+
+use common::{mowam_run, repo, run, tiny};
+use ndarray::{Array2, Array3, Array5};
+use ndarray_npy::NpzReader;
+
+fn mini() -> std::path::PathBuf {
+    repo().join("models/mowam-mini")
+}
+
+#[test]
+fn collect_writes_the_documented_dataset() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("demos");
+    let (code, stdout, stderr) = run(mowam_run()
+        .args([
+            "collect",
+            "--task",
+            "reach-red-cube",
+            "--task",
+            "push the blue block to the left",
+        ])
+        .args(["--episodes", "2", "--seed", "7", "--out"])
+        .arg(&out));
+    assert_eq!(code, 0, "{stderr}");
+    assert!(stdout.contains("wrote 4 episodes"), "{stdout}");
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("meta.json")).unwrap()).unwrap();
+    assert_eq!(meta["format"], 1);
+    assert_eq!(meta["views"], serde_json::json!(["agentview", "wrist"]));
+    let episodes = meta["episodes"].as_array().unwrap();
+    assert_eq!(episodes.len(), 4);
+    let seeds: Vec<u64> = episodes
+        .iter()
+        .map(|e| e["seed"].as_u64().unwrap())
+        .collect();
+    assert_eq!(seeds, [7, 8, 9, 10], "tasks must not share scenes");
+    for e in episodes {
+        assert_eq!(e["success"], true, "{e}");
+        let steps = e["steps"].as_u64().unwrap() as usize;
+        let mut npz =
+            NpzReader::new(std::fs::File::open(out.join(e["file"].as_str().unwrap())).unwrap())
+                .unwrap();
+        let images: Array5<u8> = npz.by_name("images").unwrap();
+        let state: Array2<f32> = npz.by_name("state").unwrap();
+        let action: Array2<f32> = npz.by_name("action").unwrap();
+        let motion: Array3<f32> = npz.by_name("motion").unwrap();
+        let objects: Array3<f32> = npz.by_name("objects").unwrap();
+        assert_eq!(images.shape(), &[steps, 2, 64, 64, 3]);
+        assert_eq!(state.shape(), &[steps, 8]);
+        assert_eq!(action.shape(), &[steps, 7]);
+        assert_eq!(motion.shape(), &[steps, 2, 10]);
+        assert_eq!(objects.shape(), &[steps + 1, 3, 3]);
+        let gripper = if e["task"] == "reach the red cube" {
+            -1.0
+        } else {
+            1.0
+        };
+        assert!(action.column(6).iter().all(|&g| g == gripper));
+    }
+    // The same request again is refused: the directory is not empty.
+    let (code, _, stderr) = run(mowam_run()
+        .args(["collect", "--task", "all", "--episodes", "1", "--out"])
+        .arg(&out));
+    assert_eq!(code, 2);
+    assert!(stderr.contains("not empty"), "{stderr}");
+}
+
+#[test]
+fn collect_names_the_known_tasks() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (code, _, stderr) = run(mowam_run()
+        .args(["collect", "--task", "stack the cups", "--out"])
+        .arg(tmp.path().join("x")));
+    assert_eq!(code, 2);
+    assert!(
+        stderr.contains("stack the cups") && stderr.contains("reach the green ball"),
+        "{stderr}"
+    );
+}
+
+fn eval_json(args: &[&str], json: &std::path::Path) -> serde_json::Value {
+    let (code, stdout, stderr) = run(mowam_run()
+        .arg("--intra-threads")
+        .arg("1")
+        .arg("eval")
+        .arg("--model")
+        .arg(mini())
+        .args(args)
+        .arg("--json")
+        .arg(json));
+    assert_eq!(code, 0, "{stderr}");
+    assert!(stdout.contains("| task | scenes | K |"), "{stdout}");
+    serde_json::from_str(&std::fs::read_to_string(json).unwrap()).unwrap()
+}
+
+#[test]
+fn eval_reports_every_k_and_scene_set_and_is_reproducible() {
+    let tmp = tempfile::tempdir().unwrap();
+    let args = [
+        "--task",
+        "reach-red-cube",
+        "--episodes",
+        "2",
+        "--candidates",
+        "1,2",
+        "--ood",
+        "--seed",
+        "100",
+    ];
+    let a = eval_json(&args, &tmp.path().join("a.json"));
+    let rows = a["rows"].as_array().unwrap();
+    let keys: Vec<(String, u64)> = rows
+        .iter()
+        .map(|r| {
+            (
+                r["set"].as_str().unwrap().to_string(),
+                r["candidates"].as_u64().unwrap(),
+            )
+        })
+        .collect();
+    assert_eq!(
+        keys,
+        [
+            ("id".into(), 1),
+            ("id".into(), 2),
+            ("ood".into(), 1),
+            ("ood".into(), 2)
+        ]
+    );
+    for r in rows {
+        let rate = r["success_rate"].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&rate));
+        assert_eq!(r["episodes"], 2);
+        assert_eq!(r["probes"], 4);
+        let ade = r["motion_ade_px"].as_f64().unwrap();
+        assert!(ade.is_finite() && ade >= 0.0, "{r}");
+        assert!(r["action_proj_ade_px"].as_f64().unwrap().is_finite());
+    }
+    // Virtual time, a fixed delay and fixed seeds: the same numbers again.
+    let b = eval_json(&args, &tmp.path().join("b.json"));
+    assert_eq!(a["rows"], b["rows"]);
+}
+
+#[test]
+fn eval_refuses_a_task_the_bundle_was_not_trained_for() {
+    let (code, _, stderr) = run(mowam_run()
+        .args([
+            "eval",
+            "--task",
+            "reach-red-cube",
+            "--episodes",
+            "1",
+            "--model",
+        ])
+        .arg(tiny()));
+    assert_eq!(code, 2);
+    assert!(
+        stderr.contains("reach the red cube") && stderr.contains("pick up the red cube"),
+        "{stderr}"
+    );
+}
