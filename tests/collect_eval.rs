@@ -163,3 +163,40 @@ fn eval_refuses_a_task_the_bundle_was_not_trained_for() {
         "{stderr}"
     );
 }
+
+#[test]
+fn run_on_a_sim_task_prints_its_success_test() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = tmp.path().join("robot.toml");
+    // A fixed delay makes --fast independent of how loaded the machine is.
+    std::fs::write(&cfg, "[pipeline]\nsimulated_delay_steps = 2\n").unwrap();
+    let (code, out, err) = run(mowam_run().arg("--config").arg(&cfg).args([
+        "run",
+        "--fast",
+        "--quiet",
+        "--duration",
+        "5",
+        "--episodes",
+        "2",
+    ]));
+    assert_eq!(code, 0, "{err}");
+    assert!(out.contains("mowam-mini on the simulated arm"), "{out}");
+    assert_eq!(
+        out.matches("  task             reach the red cube: ")
+            .count(),
+        2,
+        "{out}"
+    );
+    assert!(
+        out.contains("/2 episodes of \"reach the red cube\""),
+        "{out}"
+    );
+    // An instruction that is not a sim task runs without a success test.
+    let (code, out, err) = run(mowam_run()
+        .arg("--config")
+        .arg(&cfg)
+        .args(["run", "--fast", "--quiet", "--duration", "1", "--model"])
+        .arg(tiny()));
+    assert_eq!(code, 0, "{err}");
+    assert!(!out.contains("success    "), "{out}");
+}

@@ -82,7 +82,7 @@ fn expert_solves_every_task_and_the_records_are_consistent() {
     let config = sim_config(64, 0);
     for task in Task::ALL {
         for seed in [11u64, 12, 13] {
-            let e = record_episode(task, &config, seed).unwrap();
+            let e = record_episode(task, &config, seed, 0.5).unwrap();
             let t = e.action.nrows();
             assert_eq!(t as u64, task.episode_steps());
             assert!(e.success_tick.is_some(), "{task} failed, seed {seed}");
@@ -130,7 +130,7 @@ fn expert_solves_every_task_and_the_records_are_consistent() {
 fn the_push_moves_the_block_and_the_reaches_leave_objects_alone() {
     let config = sim_config(64, 0);
     for task in Task::ALL {
-        let e = record_episode(task, &config, 21).unwrap();
+        let e = record_episode(task, &config, 21, 1.0).unwrap();
         let s = sim(21);
         let i = task.object_index(&s).unwrap();
         let last = e.objects.shape()[0] - 1;

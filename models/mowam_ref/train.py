@@ -72,10 +72,21 @@ def train(cfg: dict, data_dir: Path, out: Path, max_minutes: float | None, log=p
     mcfg = model_config(cfg)
     data = Demonstrations(data_dir, mcfg.horizon, motion_view=0, future_offset=int(t_cfg["future_offset"]))
     log(f"data: {len(data.starts)} episodes, {len(data)} frames ({data.skipped} skipped), tasks {data.instructions}")
-    norm = data.fit_normalisers()
+    resumed = None
+    if t_cfg.get("resume"):
+        resumed = torch.load(t_cfg["resume"], map_location="cpu", weights_only=False)
+        if resumed["model_config"] != mcfg.__dict__:
+            raise SystemExit(f"{t_cfg['resume']}: its model config differs from this config's")
+        # Keep the normalisers the weights were trained with.
+        norm = resumed["normalisers"]
+        log(f"resuming from {t_cfg['resume']} (step {resumed['steps']})")
+    else:
+        norm = data.fit_normalisers()
     embedder = HashingEmbedder(mcfg.lang_tokens, mcfg.lang_dim)
     lang = {t: embedder.embed(t, fill=False) for t in data.instructions}
     model = MoWAM(mcfg)
+    if resumed is not None:
+        model.load_state_dict(resumed["model"])
     log(f"model: {param_count(model.video)} + {param_count(model.action_motion)} + {param_count(model.verifier)} parameters")
     opt = torch.optim.AdamW(model.parameters(), lr=float(t_cfg["lr"]), weight_decay=float(t_cfg["weight_decay"]))
     weights = LossWeights(**cfg.get("loss_weights", {}))
@@ -83,7 +94,8 @@ def train(cfg: dict, data_dir: Path, out: Path, max_minutes: float | None, log=p
     steps, batch, warmup = int(t_cfg["steps"]), int(t_cfg["batch"]), int(t_cfg["warmup"])
     gen = torch.Generator().manual_seed(int(t_cfg["seed"]))
     out.mkdir(parents=True, exist_ok=True)
-    history = []
+    history = list(resumed["history"]) if resumed is not None else []
+    offset = int(resumed["steps"]) if resumed is not None else 0
     started = time.perf_counter()
     running: dict[str, float] = {}
     step = 0
@@ -103,16 +115,16 @@ def train(cfg: dict, data_dir: Path, out: Path, max_minutes: float | None, log=p
         every = int(t_cfg["log_every"])
         if (step + 1) % every == 0:
             elapsed = time.perf_counter() - started
-            row = {"step": step + 1, "elapsed_s": round(elapsed, 1), **{k: round(v / every, 5) for k, v in running.items()}}
+            row = {"step": offset + step + 1, "elapsed_s": round(elapsed, 1), **{k: round(v / every, 5) for k, v in running.items()}}
             history.append(row)
             running = {}
             log(json.dumps(row))
             if (step + 1) % (every * 10) == 0:
-                save(out / "checkpoint.pt", model, mcfg, norm, cfg, history, step + 1, data)
+                save(out / "checkpoint.pt", model, mcfg, norm, cfg, history, offset + step + 1, data)
             if max_minutes is not None and elapsed > 60 * max_minutes:
                 log(f"stopping at step {step + 1}: --max-minutes {max_minutes} reached")
                 break
-    path = save(out / "checkpoint.pt", model, mcfg, norm, cfg, history, step + 1, data)
+    path = save(out / "checkpoint.pt", model, mcfg, norm, cfg, history, offset + step + 1, data)
     log(f"trained {step + 1} steps in {time.perf_counter() - started:.0f} s; checkpoint {path}")
     return path
 
@@ -141,10 +153,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, required=True, help="run directory (checkpoint.pt, log)")
     parser.add_argument("--steps", type=int, help="override [train] steps")
     parser.add_argument("--max-minutes", type=float, help="stop early after this much wall time")
+    parser.add_argument("--resume", type=Path, help="start from this checkpoint's weights and normalisers")
     args = parser.parse_args(argv)
     cfg = load_config(args.config)
     if args.steps:
         cfg["train"]["steps"] = args.steps
+    if args.resume:
+        cfg["train"]["resume"] = str(args.resume)
     train(cfg, args.data, args.out, args.max_minutes, log=lambda s: print(s, flush=True))
     return 0
 

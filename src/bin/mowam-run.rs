@@ -125,6 +125,9 @@ struct CollectArgs {
     /// Image side in pixels.
     #[arg(long, default_value_t = 64)]
     size: usize,
+    /// Fraction of episodes starting from a random arm position instead of home.
+    #[arg(long, value_name = "P", default_value_t = 0.0)]
+    random_start: f64,
 }
 
 /// Tasks named on the command line (`all` expands to every task).
@@ -332,6 +335,7 @@ fn run(cli: Cli) -> anyhow::Result<String> {
                 seed: a.seed,
                 out: a.out,
                 size: a.size,
+                random_start: a.random_start,
             };
             Ok(mowam::commands::collect::run(&req).map_err(mowam::Error::from)?)
         }

@@ -28,6 +28,39 @@ pub struct CollectRequest {
     pub out: PathBuf,
     /// Image side (pixels) of both views.
     pub size: usize,
+    /// Fraction of episodes that start from a random TCP position instead of home.
+    pub random_start: f64,
+}
+
+/// Box (base frame, m) that random start positions are drawn from: above the objects.
+pub const START_MIN: [f64; 3] = [0.3, -0.22, 0.15];
+/// Upper corner of the random start box.
+pub const START_MAX: [f64; 3] = [0.62, 0.22, 0.45];
+
+/// Moves the arm (by IK, unrecorded) to a random TCP position in the start box with the
+/// home orientation, with probability `p` drawn from `seed`. Starting away from home keeps
+/// the arm's position from giving away where the demonstration goes: a policy must look.
+pub fn random_start(sim: &mut SimArm, seed: u64, p: f64) -> Result<bool, TaskError> {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x57a2_7000);
+    if rng.random::<f64>() >= p {
+        return Ok(false);
+    }
+    let t: [f64; 3] = std::array::from_fn(|i| rng.random_range(START_MIN[i]..=START_MAX[i]));
+    let target = nalgebra::Isometry3::from_parts(
+        nalgebra::Translation3::from(nalgebra::Vector3::from(t)),
+        sim.tcp_pose().rotation,
+    );
+    let ik = crate::sim::kinematics::solve_ik(
+        &sim.joints(),
+        &target,
+        &crate::sim::kinematics::IkOptions::default(),
+    );
+    if !ik.converged {
+        return Ok(false);
+    }
+    sim.set_joints(ik.q)?;
+    Ok(true)
 }
 
 /// One recorded episode, in memory.
@@ -69,9 +102,15 @@ fn keypoints_row(kp: &[ViewKeypoints]) -> Vec<f32> {
 }
 
 /// Runs the expert for one episode of `task` from the scene of `seed`.
-pub fn record_episode(task: Task, config: &SimConfig, seed: u64) -> Result<Episode, TaskError> {
+pub fn record_episode(
+    task: Task,
+    config: &SimConfig,
+    seed: u64,
+    start_away: f64,
+) -> Result<Episode, TaskError> {
     let mut sim = SimArm::new(config.clone())?;
     sim.reset(seed);
+    random_start(&mut sim, seed, start_away)?;
     let mut expert = Expert::new(task, &sim, seed)?;
     let mut monitor = TaskMonitor::new(task, &sim)?;
     let steps = task.episode_steps() as usize;
@@ -116,12 +155,11 @@ pub fn record_episode(task: Task, config: &SimConfig, seed: u64) -> Result<Episo
     kps.push(kp);
     push_objects(&sim, &mut objects);
     let mut motions = Array3::<f32>::zeros((steps, views, 10));
-    for t in 0..steps {
-        for v in 0..views {
-            let m = motion(&kps[t][v], &kps[t + 1][v]);
+    for (t, pair) in kps.windows(2).enumerate() {
+        for (v, (prev, next)) in pair[0].iter().zip(&pair[1]).enumerate() {
             motions
                 .slice_mut(ndarray::s![t, v, ..])
-                .assign(&ndarray::arr1(&m));
+                .assign(&ndarray::arr1(&motion(prev, next)));
         }
     }
     let shape_err = |e: ndarray::ShapeError| TaskError::Request(e.to_string());
@@ -162,6 +200,12 @@ pub fn run(req: &CollectRequest) -> Result<String, TaskError> {
             "collect needs at least one --task and --episodes of at least 1".into(),
         ));
     }
+    if !(0.0..=1.0).contains(&req.random_start) {
+        return Err(TaskError::Request(format!(
+            "--random-start {} must be a fraction in 0..=1",
+            req.random_start
+        )));
+    }
     if !(8..=crate::sim::MAX_IMAGE_SIDE).contains(&req.size) {
         return Err(TaskError::Request(format!(
             "--size {} is out of range; use 8..=4096 pixels (the bundles use 64)",
@@ -190,7 +234,7 @@ pub fn run(req: &CollectRequest) -> Result<String, TaskError> {
         let mut successes = 0;
         for i in 0..req.episodes {
             let seed = req.seed + (j as u64) * u64::from(req.episodes) + u64::from(i);
-            let e = record_episode(task, &config, seed)?;
+            let e = record_episode(task, &config, seed, req.random_start)?;
             let file = format!("episode_{index:05}.npz");
             write_episode(&req.out.join(&file), &e)?;
             successes += u32::from(e.success_tick.is_some());
@@ -219,6 +263,7 @@ pub fn run(req: &CollectRequest) -> Result<String, TaskError> {
         "height": config.height,
         "width": config.width,
         "rate_hz": config.rate_hz,
+        "random_start": req.random_start,
         "state": "tcp xyz (m, base frame), tcp axis-angle (rad), left finger +w/2, right finger -w/2 (m)",
         "action": "delta tcp xyz (m), delta axis-angle (rad, base frame), gripper (-1 open, 1 closed)",
         "motion": "per view, keypoints t -> t+1: [dc_x, dc_y, ds_x, ds_y, dr_x, dr_y, s_x, s_y, r_x, r_y] (pixels)",

@@ -12,7 +12,7 @@ use crate::{
     policy::{Noise, Observation, Policy},
     robot::sim::sim_pair,
     sim::{Perturbation, SimArm, SimConfig},
-    tasks::{accuracy, done_tick, Expert, Task, TaskError, WatchedArm},
+    tasks::{accuracy, Expert, Task, TaskError, WatchedArm},
 };
 
 /// The out-of-distribution scene changes: camera shift, light direction and brightness,
@@ -63,6 +63,9 @@ pub struct EvalRow {
     pub successes: u32,
     /// successes / episodes.
     pub success_rate: f64,
+    /// Median over episodes of the best progress: closest approach to the reach point, or
+    /// furthest push toward +y (m).
+    pub median_best_progress_m: f64,
     /// Mean tick of first success over successful episodes.
     pub mean_success_tick: Option<f64>,
     /// ADE (px) of the predicted motion vs the executed keypoints, mean over probes.
@@ -276,6 +279,7 @@ fn evaluate(
 ) -> Result<EvalRow, crate::Error> {
     let mut successes = 0u32;
     let mut ticks = Vec::new();
+    let mut best = Vec::new();
     let (mut motion_ade, mut proj_ade, mut probes) = (0.0, 0.0, 0u32);
     for i in 0..req.episodes {
         let seed = req.seed + u64::from(i);
@@ -314,16 +318,17 @@ fn evaluate(
             task.episode_steps(),
             None,
             |_, _, _, _| {},
-            || done_tick(&done).is_some(),
+            || done.done_tick().is_some(),
         )
         .map_err(|e| match e {
             PipelineError::Policy(p) => crate::Error::from(p),
             other => crate::Error::from(other),
         })?;
-        if let Some(t) = done_tick(&done) {
+        if let Some(t) = done.done_tick() {
             successes += 1;
             ticks.push(t as f64);
         }
+        best.push(done.best_progress());
     }
     let n = f64::from(probes.max(1));
     Ok(EvalRow {
@@ -333,12 +338,18 @@ fn evaluate(
         episodes: req.episodes,
         successes,
         success_rate: f64::from(successes) / f64::from(req.episodes),
+        median_best_progress_m: median(&mut best),
         mean_success_tick: (!ticks.is_empty())
             .then(|| ticks.iter().sum::<f64>() / ticks.len() as f64),
         motion_ade_px: if probes > 0 { motion_ade / n } else { f64::NAN },
         action_proj_ade_px: if probes > 0 { proj_ade / n } else { f64::NAN },
         probes,
     })
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
 }
 
 fn render(req: &EvalRequest, name: &str, rows: &[EvalRow]) -> String {
@@ -352,13 +363,13 @@ fn render(req: &EvalRequest, name: &str, rows: &[EvalRow]) -> String {
     );
     let _ = writeln!(
         s,
-        "\n| task | scenes | K | success | mean steps to success | motion ADE (px) | Action-Proj. ADE (px) |"
+        "\n| task | scenes | K | success | mean steps to success | median best (m) | motion ADE (px) | Action-Proj. ADE (px) |"
     );
-    let _ = writeln!(s, "|---|---|---|---|---|---|---|");
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|");
     for r in rows {
         let _ = writeln!(
             s,
-            "| {} | {} | {} | {}/{} ({:.0} %) | {} | {:.2} | {:.2} |",
+            "| {} | {} | {} | {}/{} ({:.0} %) | {} | {:.3} | {:.2} | {:.2} |",
             r.task,
             r.set.to_uppercase(),
             r.candidates,
@@ -367,6 +378,7 @@ fn render(req: &EvalRequest, name: &str, rows: &[EvalRow]) -> String {
             100.0 * r.success_rate,
             r.mean_success_tick
                 .map_or("-".to_string(), |t| format!("{t:.0}")),
+            r.median_best_progress_m,
             r.motion_ade_px,
             r.action_proj_ade_px
         );

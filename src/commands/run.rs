@@ -16,7 +16,7 @@ use crate::{
     record::{RecordOptions, Recorder},
     robot::{sim::sim_pair, Arm},
     sim::SimConfig,
-    tasks::{done_tick, Task, WatchedArm},
+    tasks::{Task, WatchedArm},
 };
 
 /// Everything `run` needs beyond the engine settings.
@@ -253,12 +253,16 @@ pub fn run(
             indent(&report.render(rate))
         );
         if let (Some(t), Some(done)) = (task, &done) {
-            let line = match done_tick(done) {
+            let line = match done.done_tick() {
                 Some(tick) => {
                     successes += 1;
                     format!("SUCCESS at step {tick} ({:.1} s)", tick as f64 / rate)
                 }
-                None => format!("not done in {:.1} s", report.steps as f64 / rate),
+                None => format!(
+                    "not done in {:.1} s (best: {:.3} m)",
+                    report.steps as f64 / rate,
+                    done.best_progress()
+                ),
             };
             let _ = writeln!(out, "  task             {t}: {line}");
         }

@@ -49,7 +49,7 @@ impl Expert {
     /// An expert for `task` on `sim` (just reset), with its randomness drawn from `seed`.
     pub fn new(task: Task, sim: &SimArm, seed: u64) -> Result<Self, TaskError> {
         let object = task.object_index(sim)?;
-        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed_e4be_27u64);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x005e_ede4_be27_u64);
         let o = &sim.objects()[object];
         let c = o.pose.translation.vector;
         let half_y = o.shape.support(&o.pose.rotation, &Vector3::y());

@@ -16,7 +16,7 @@ mod expert;
 mod watch;
 
 pub use expert::Expert;
-pub use watch::{done_tick, WatchedArm, NOT_DONE};
+pub use watch::{Watch, WatchedArm, NOT_DONE};
 
 use crate::sim::{SimArm, SimError};
 
@@ -159,6 +159,7 @@ pub struct TaskMonitor {
     object: usize,
     start_y: f64,
     done_at: Option<u64>,
+    best: f64,
 }
 
 impl TaskMonitor {
@@ -170,31 +171,54 @@ impl TaskMonitor {
             object,
             start_y: sim.objects()[object].pose.translation.y,
             done_at: None,
+            best: f64::NAN,
         })
     }
 
-    /// Whether the scene now meets the task's success test.
-    pub fn is_done_now(&self, sim: &SimArm) -> bool {
+    /// How far the task is now: the TCP's distance to the reach point (reach tasks), or
+    /// how far the block has moved toward +y (push), in metres.
+    pub fn progress(&self, sim: &SimArm) -> f64 {
         match self.task {
             Task::ReachRedCube | Task::ReachGreenBall => {
                 let p = reach_point(sim, self.object);
                 let tcp = sim.tcp_pose().translation.vector;
-                let d = (tcp - nalgebra::Vector3::from(p)).norm();
-                d < REACH_TOLERANCE
+                (tcp - nalgebra::Vector3::from(p)).norm()
             }
+            Task::PushBlueBlockLeft => sim.objects()[self.object].pose.translation.y - self.start_y,
+        }
+    }
+
+    /// Whether the scene now meets the task's success test.
+    pub fn is_done_now(&self, sim: &SimArm) -> bool {
+        let progress = self.progress(sim);
+        match self.task {
+            Task::ReachRedCube | Task::ReachGreenBall => progress < REACH_TOLERANCE,
             Task::PushBlueBlockLeft => {
-                let o = &sim.objects()[self.object];
-                !o.grasped && o.pose.translation.y - self.start_y >= PUSH_DISTANCE
+                !sim.objects()[self.object].grasped && progress >= PUSH_DISTANCE
             }
         }
     }
 
     /// Checks the scene after a tick; returns whether the episode has succeeded so far.
     pub fn update(&mut self, sim: &SimArm) -> bool {
+        let progress = self.progress(sim);
+        let better = match self.task {
+            Task::PushBlueBlockLeft => progress > self.best,
+            _ => progress < self.best,
+        };
+        if better || self.best.is_nan() {
+            self.best = progress;
+        }
         if self.done_at.is_none() && self.is_done_now(sim) {
             self.done_at = Some(sim.tick());
         }
         self.done_at.is_some()
+    }
+
+    /// The best [`progress`](Self::progress) seen by [`update`](Self::update): the
+    /// closest approach (reach) or the furthest push (m); NaN before the first update.
+    pub fn best_progress(&self) -> f64 {
+        self.best
     }
 
     /// The tick at which the task was first done, if it was.

@@ -18,27 +18,50 @@ pub struct WatchedArm {
     io: SimArmIo,
     monitor: TaskMonitor,
     done_tick: Arc<AtomicU64>,
+    best: Arc<AtomicU64>,
+}
+
+/// What a [`WatchedArm`] publishes: the first successful tick ([`NOT_DONE`] while not
+/// done) and the best progress so far (f64 bits; see [`TaskMonitor::best_progress`]).
+#[derive(Debug, Clone)]
+pub struct Watch {
+    done_tick: Arc<AtomicU64>,
+    best: Arc<AtomicU64>,
+}
+
+impl Watch {
+    /// The first successful tick, if any.
+    pub fn done_tick(&self) -> Option<u64> {
+        done_tick(&self.done_tick)
+    }
+
+    /// The best progress so far (m).
+    pub fn best_progress(&self) -> f64 {
+        f64::from_bits(self.best.load(Ordering::Acquire))
+    }
 }
 
 impl WatchedArm {
-    /// Watches `io` (just reset) for `task`; the returned atomic holds the first successful
-    /// tick, or [`NOT_DONE`].
-    pub fn new(io: SimArmIo, task: Task) -> Result<(Self, Arc<AtomicU64>), TaskError> {
+    /// Watches `io` (just reset) for `task`.
+    pub fn new(io: SimArmIo, task: Task) -> Result<(Self, Watch), TaskError> {
         let monitor = TaskMonitor::new(task, io.sim())?;
-        let done_tick = Arc::new(AtomicU64::new(NOT_DONE));
+        let watch = Watch {
+            done_tick: Arc::new(AtomicU64::new(NOT_DONE)),
+            best: Arc::new(AtomicU64::new(f64::NAN.to_bits())),
+        };
         Ok((
             Self {
                 io,
                 monitor,
-                done_tick: done_tick.clone(),
+                done_tick: watch.done_tick.clone(),
+                best: watch.best.clone(),
             },
-            done_tick,
+            watch,
         ))
     }
 }
 
-/// The first successful tick in `done`, if any.
-pub fn done_tick(done: &AtomicU64) -> Option<u64> {
+fn done_tick(done: &AtomicU64) -> Option<u64> {
     Some(done.load(Ordering::Acquire)).filter(|&t| t != NOT_DONE)
 }
 
@@ -50,6 +73,8 @@ impl Arm for WatchedArm {
                 self.done_tick.store(t, Ordering::Release);
             }
         }
+        self.best
+            .store(self.monitor.best_progress().to_bits(), Ordering::Release);
         Ok(())
     }
 
