@@ -26,7 +26,7 @@ import torch
 from .config import PRESETS
 from .dataset import Demonstrations
 from .language import HashingEmbedder
-from .losses import LossWeights, MotionNormalizer, training_losses
+from .losses import LossWeights, MotionNormalizer, flow_matching_losses, verifier_loss
 from .model import MoWAM, param_count
 
 def load_config(path: Path) -> dict:
@@ -57,6 +57,40 @@ def make_batch(data: Demonstrations, frames: np.ndarray, norm: dict, lang: dict,
     }
 
 
+class GoalHead(torch.nn.Module):
+    """Training aid, not in the paper and not exported: regresses the instructed object's
+    table position from the observation pass's pooled features. On a 2-core CPU budget it
+    makes the video branch find the (few-pixel) objects far sooner than the action loss
+    alone does; the exported graphs are unchanged."""
+
+    def __init__(self, hidden: int):
+        super().__init__()
+        self.net = torch.nn.Sequential(torch.nn.Linear(hidden, hidden), torch.nn.GELU(), torch.nn.Linear(hidden, 2))
+
+    def forward(self, pooled: torch.Tensor) -> torch.Tensor:
+        return self.net(pooled)
+
+
+GOAL_CENTRE = np.array([0.51, 0.0], np.float32)  # middle of the placement area (m)
+GOAL_SCALE = 0.1
+
+
+def losses_with_goal(model, head, batch, goal, normalizer, weights, goal_weight, shift, margin, gen):
+    """The paper's losses (losses.training_losses) plus the goal-localisation term."""
+    losses, pooled = flow_matching_losses(model, batch, shift, 1000.0, gen)
+    motion_pixels = normalizer.denormalize(batch["motion"])
+    losses["rank"] = verifier_loss(model, pooled, batch["lang"], batch["lang_mask"], motion_pixels, normalizer, margin, gen)
+    total = sum(getattr(weights, name) * value for name, value in losses.items())
+    if goal_weight > 0:
+        valid = torch.isfinite(goal).all(dim=1)
+        target = (goal - torch.from_numpy(GOAL_CENTRE)) / GOAL_SCALE
+        err = (head(pooled) - torch.nan_to_num(target)).pow(2).sum(dim=1)
+        losses["goal"] = (err * valid).sum() / valid.sum().clamp(min=1)
+        total = total + goal_weight * losses["goal"]
+    losses["total"] = total
+    return losses
+
+
 def learning_rate(step: int, total: int, peak: float, warmup: int) -> float:
     if step < warmup:
         return peak * (step + 1) / warmup
@@ -64,7 +98,7 @@ def learning_rate(step: int, total: int, peak: float, warmup: int) -> float:
     return peak * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * progress)))
 
 
-def train(cfg: dict, data_dir: Path, out: Path, max_minutes: float | None, log=print) -> Path:
+def train(cfg: dict, data_dir: Path, out: Path, max_minutes: float | None, log=print, stop_after: int | None = None) -> Path:
     t_cfg = cfg["train"]
     torch.set_num_threads(int(t_cfg.get("threads", 2)))
     torch.manual_seed(int(t_cfg["seed"]))
@@ -88,7 +122,10 @@ def train(cfg: dict, data_dir: Path, out: Path, max_minutes: float | None, log=p
     if resumed is not None:
         model.load_state_dict(resumed["model"])
     log(f"model: {param_count(model.video)} + {param_count(model.action_motion)} + {param_count(model.verifier)} parameters")
-    opt = torch.optim.AdamW(model.parameters(), lr=float(t_cfg["lr"]), weight_decay=float(t_cfg["weight_decay"]))
+    head = GoalHead(mcfg.hidden_video)
+    goal_weight = float(t_cfg.get("goal_weight", 0.0))
+    params = list(model.parameters()) + (list(head.parameters()) if goal_weight > 0 else [])
+    opt = torch.optim.AdamW(params, lr=float(t_cfg["lr"]), weight_decay=float(t_cfg["weight_decay"]))
     weights = LossWeights(**cfg.get("loss_weights", {}))
     normalizer = MotionNormalizer(norm["motion_offset"], norm["motion_scale"])
     steps, batch, warmup = int(t_cfg["steps"]), int(t_cfg["batch"]), int(t_cfg["warmup"])
@@ -105,10 +142,11 @@ def train(cfg: dict, data_dir: Path, out: Path, max_minutes: float | None, log=p
         frames = rng.integers(0, len(data), batch)
         b = make_batch(data, frames, norm, lang, mcfg)
         model.train()
-        losses = training_losses(model, b, normalizer, weights, shift=float(cfg["sampler"]["shift"]), margin=float(t_cfg["margin"]), generator=gen)
+        goal = torch.from_numpy(data.goal[frames])
+        losses = losses_with_goal(model, head, b, goal, normalizer, weights, goal_weight, float(cfg["sampler"]["shift"]), float(t_cfg["margin"]), gen)
         opt.zero_grad(set_to_none=True)
         losses["total"].backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), float(t_cfg["clip"]))
+        torch.nn.utils.clip_grad_norm_(params, float(t_cfg["clip"]))
         opt.step()
         for k, v in losses.items():
             running[k] = running.get(k, 0.0) + float(v.detach())
@@ -121,6 +159,9 @@ def train(cfg: dict, data_dir: Path, out: Path, max_minutes: float | None, log=p
             log(json.dumps(row))
             if (step + 1) % (every * 10) == 0:
                 save(out / "checkpoint.pt", model, mcfg, norm, cfg, history, offset + step + 1, data)
+            if stop_after is not None and step + 1 >= stop_after:
+                log(f"stopping at step {offset + step + 1}: --stop-after {stop_after} reached")
+                break
             if max_minutes is not None and elapsed > 60 * max_minutes:
                 log(f"stopping at step {step + 1}: --max-minutes {max_minutes} reached")
                 break
@@ -154,13 +195,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, help="override [train] steps")
     parser.add_argument("--max-minutes", type=float, help="stop early after this much wall time")
     parser.add_argument("--resume", type=Path, help="start from this checkpoint's weights and normalisers")
+    parser.add_argument("--stop-after", type=int, help="stop after this many steps (a multiple of log_every), keeping the schedule of --steps")
+    parser.add_argument("--goal-weight", type=float, help="override [train] goal_weight")
     args = parser.parse_args(argv)
     cfg = load_config(args.config)
     if args.steps:
         cfg["train"]["steps"] = args.steps
     if args.resume:
         cfg["train"]["resume"] = str(args.resume)
-    train(cfg, args.data, args.out, args.max_minutes, log=lambda s: print(s, flush=True))
+    if args.goal_weight is not None:
+        cfg["train"]["goal_weight"] = args.goal_weight
+    train(cfg, args.data, args.out, args.max_minutes, log=lambda s: print(s, flush=True), stop_after=args.stop_after)
     return 0
 
 
