@@ -29,6 +29,8 @@ class Demonstrations:
         self.horizon = horizon
         self.future_offset = future_offset
         images, state, action, motion, starts, lengths, texts = [], [], [], [], [], [], []
+        goals = []
+        names = meta.get("objects", [])
         skipped = 0
         offset = 0
         for e in meta["episodes"]:
@@ -40,6 +42,13 @@ class Demonstrations:
                 state.append(d["state"])
                 action.append(d["action"])
                 motion.append(d["motion"][:, motion_view])
+                # The instructed object's centre (x, y) at each step, for the goal loss.
+                named = [i for i, n in enumerate(names) if n in e["task"]]
+                objects = d["objects"][:-1] if "objects" in d.files else None
+                if named and objects is not None:
+                    goals.append(objects[:, named[0], :2])
+                else:
+                    goals.append(np.full((len(d["state"]), 2), np.nan, np.float32))
             t = len(state[-1])
             starts.append(offset)
             lengths.append(t)
@@ -51,6 +60,7 @@ class Demonstrations:
         self.state = np.concatenate(state).astype(np.float32)
         self.action = np.concatenate(action).astype(np.float32)
         self.motion = np.concatenate(motion).astype(np.float32)
+        self.goal = np.concatenate(goals).astype(np.float32)
         self.starts = np.array(starts)
         self.lengths = np.array(lengths)
         self.texts = texts
