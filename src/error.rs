@@ -25,6 +25,9 @@ pub enum Error {
     /// Profiling could not measure or write its output.
     #[error(transparent)]
     Profiling(#[from] crate::profiling::ProfilingError),
+    /// A task, demonstration or evaluation request is wrong, or its files cannot be written.
+    #[error(transparent)]
+    Task(#[from] crate::tasks::TaskError),
 }
 
 impl Error {
@@ -33,7 +36,7 @@ impl Error {
     pub fn exit_code(&self) -> i32 {
         use crate::policy::PolicyError as P;
         match self {
-            Error::Npz(_) | Error::Config(_) | Error::Profiling(_) => 2,
+            Error::Npz(_) | Error::Config(_) | Error::Profiling(_) | Error::Task(_) => 2,
             Error::Bundle(_) => 3,
             Error::Engine(_) => 4,
             Error::Policy(p) | Error::Pipeline(crate::pipeline::PipelineError::Policy(p)) => {

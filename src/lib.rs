@@ -25,5 +25,6 @@ pub mod profiling;
 pub mod record;
 pub mod robot;
 pub mod sim;
+pub mod tasks;
 
 pub use error::Error;
