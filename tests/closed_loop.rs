@@ -215,6 +215,12 @@ fn serial_robots_and_bad_settings_are_clear_errors() {
     let (code, _, err) = run(mowam_run().args(["run", "--duration", "0", "--quiet"]));
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("--duration"), "{err}");
+    let (code, _, err) = run(mowam_run().args(["run", "--fast", "--duration", "forever"]));
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("virtual time"), "{err}");
+    let (code, _, err) = run(mowam_run().args(["run", "--duration", "soon"]));
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("`forever`"), "{err}");
     let tmp = tempfile::tempdir().unwrap();
     let cfg = tmp.path().join("robot.toml");
     std::fs::write(&cfg, "[cameras]\nagentview_fovy_deg = 500.0\n").unwrap();
@@ -231,7 +237,7 @@ fn ctrl_c_stops_the_run_holding_and_keeps_the_recording() {
     let tmp = tempfile::tempdir().unwrap();
     let rec = tmp.path().join("interrupted.mcap");
     let child = mowam_run()
-        .args(["run", "--quiet", "--duration", "60", "--record"])
+        .args(["run", "--quiet", "--duration", "forever", "--record"])
         .arg(&rec)
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::piped())

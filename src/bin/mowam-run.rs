@@ -157,6 +157,17 @@ struct CollectArgs {
     random_start: f64,
 }
 
+/// Seconds, or `forever`.
+fn parse_duration(s: &str) -> Result<f64, String> {
+    if s == "forever" {
+        return Ok(f64::INFINITY);
+    }
+    s.parse::<f64>()
+        .ok()
+        .filter(|d| d.is_finite())
+        .ok_or_else(|| format!("{s:?} is not a number of seconds or `forever`"))
+}
+
 /// Tasks named on the command line (`all` expands to every task).
 fn parse_tasks(names: &[String]) -> anyhow::Result<Vec<mowam::tasks::Task>> {
     let mut tasks = Vec::new();
@@ -238,8 +249,8 @@ struct RunArgs {
     /// Episodes (the simulated scene is reset with a new seed for each).
     #[arg(long)]
     episodes: Option<u32>,
-    /// Seconds of control per episode.
-    #[arg(long, value_name = "S")]
+    /// Seconds of control per episode, or `forever` (until Ctrl-C / SIGINT / SIGTERM).
+    #[arg(long, value_name = "S", value_parser = parse_duration)]
     duration: Option<f64>,
     /// Chunk hand-over: switch, blend or inpaint.
     #[arg(long, value_enum)]

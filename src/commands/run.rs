@@ -105,17 +105,12 @@ pub fn run(
             "robot.rate_hz is {rate}, must be positive"
         )));
     }
-    if !(req.duration_s.is_finite() && req.duration_s > 0.0) || req.episodes == 0 {
-        return Err(config_err(
-            "--duration must be positive and --episodes at least 1",
-        ));
-    }
     let timing = Timing {
         period: Duration::from_secs_f64(1.0 / rate),
         execute: m.control.execute,
         horizon: m.action.horizon,
     };
-    let steps = (req.duration_s * rate).round() as u64;
+    let steps = control_steps(req, rate)?;
     let sim_config = SimConfig {
         views: m.observation.views.clone(),
         height: m.observation.height,
@@ -306,6 +301,29 @@ pub fn run(
     Ok(out)
 }
 
+/// Control steps per episode; `--duration forever` (infinite) runs until stopped.
+pub(crate) fn control_steps(req: &RunRequest, rate: f64) -> Result<u64, crate::Error> {
+    if req.duration_s.is_nan() || req.duration_s <= 0.0 || req.episodes == 0 {
+        return Err(config_err(
+            "--duration must be positive (or `forever`) and --episodes at least 1",
+        ));
+    }
+    if req.duration_s.is_infinite() {
+        if req.fast {
+            return Err(config_err(
+                "--duration forever needs real time: in virtual time (--fast) the run would never end; give seconds",
+            ));
+        }
+        if req.episodes > 1 {
+            return Err(config_err(
+                "--duration forever runs one episode until stopped; drop --episodes",
+            ));
+        }
+        return Ok(u64::MAX);
+    }
+    Ok((req.duration_s * rate).round() as u64)
+}
+
 /// With `--latency-budget`, measures K on a simulated observation and sets `req.candidates`
 /// to the largest that fits; returns the line for the report.
 pub(crate) fn apply_budget(
@@ -435,7 +453,12 @@ fn spawn_progress(
         {
             std::thread::sleep(every);
             let (step, chunks, holds) = progress.read();
-            let line = format!("step {step:>6}/{steps}  chunks {chunks:>4}  holds {holds:>4}");
+            let total = if steps == u64::MAX {
+                "until stopped".to_string()
+            } else {
+                steps.to_string()
+            };
+            let line = format!("step {step:>6}/{total}  chunks {chunks:>4}  holds {holds:>4}");
             if tty {
                 eprint!("\r{line}");
             } else {

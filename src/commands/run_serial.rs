@@ -59,17 +59,12 @@ pub fn run(
             "robot.rate_hz is {rate}, must be positive"
         )));
     }
-    if !(req.duration_s.is_finite() && req.duration_s > 0.0) || req.episodes == 0 {
-        return Err(config_err(
-            "--duration must be positive and --episodes at least 1",
-        ));
-    }
     let timing = Timing {
         period: Duration::from_secs_f64(1.0 / rate),
         execute: m.control.execute,
         horizon: m.action.horizon,
     };
-    let steps = (req.duration_s * rate).round() as u64;
+    let steps = super::run::control_steps(req, rate)?;
     let twin = SimConfig {
         views: m.observation.views.clone(),
         height: m.observation.height,
