@@ -57,17 +57,7 @@ pub fn run(
     let bundle = Bundle::open(&req.model)?;
     // Every request problem is reported before ONNX Runtime is loaded.
     if let Some(p) = &req.plot {
-        if !p
-            .extension()
-            .and_then(|e| e.to_str())
-            .is_some_and(|e| e.eq_ignore_ascii_case("svg"))
-        {
-            return Err(ProfilingError::Request(format!(
-                "--plot {}: the plot is written as SVG; give a file name ending in .svg",
-                p.display()
-            ))
-            .into());
-        }
+        plot::check_path(p)?;
     }
     if req.iters == 0 {
         return Err(ProfilingError::Request("--iters must be at least 1".into()).into());

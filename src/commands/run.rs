@@ -127,28 +127,10 @@ pub fn run(
         .map_err(|e| config_err(format!("robot config: {e}")))?;
 
     let engine = Engine::load(engine_config)?;
-    let placement = super::placement::startup_check(&bundle, &engine, req.candidates)?;
-    let mut req = req.clone();
-    let budget_line = apply_budget(&mut req, &bundle, &engine, &language, &sim_config)?;
+    let (req, placement, budget_line) = start_up(req, &bundle, &engine, &language, &sim_config)?;
     let req = &req;
-    let record_path = req
-        .record
-        .clone()
-        .or_else(|| req.config.record.path.clone());
-    let recorder = match &record_path {
-        Some(p) => Some(
-            Recorder::create(
-                p,
-                RecordOptions {
-                    image_every: req.config.record.image_every.unwrap_or(10),
-                    ..RecordOptions::default()
-                },
-            )
-            .map_err(|e| config_err(e.to_string()))?,
-        ),
-        None => None,
-    };
-    let sender = recorder.as_ref().map(Recorder::sender);
+    let recording = Recording::open(req)?;
+    let sender = recording.as_ref().map(|r| r.recorder.sender());
 
     let mut out = String::new();
     let _ = writeln!(
@@ -280,18 +262,8 @@ pub fn run(
             reports.len()
         );
     }
-    if let Some(rec) = recorder {
-        let stats = rec.finish().map_err(|e| config_err(e.to_string()))?;
-        let _ = writeln!(
-            out,
-            "recorded   {} ({} messages, {} dropped)",
-            record_path
-                .as_ref()
-                .map(|p| p.display().to_string())
-                .unwrap_or_default(),
-            stats.messages_per_topic.values().sum::<u64>(),
-            stats.dropped
-        );
+    if let Some(r) = recording {
+        out.push_str(&r.finish()?);
     }
     drop(fast_producer);
     out.push_str(&profile_section(req, started_at)?);
@@ -324,9 +296,68 @@ pub(crate) fn control_steps(req: &RunRequest, rate: f64) -> Result<u64, crate::E
     Ok((req.duration_s * rate).round() as u64)
 }
 
+/// Start-up checks shared by every robot: the placement check (the provider really runs the
+/// graphs) and `--latency-budget`'s choice of K. Returns the request with K set and the lines
+/// for the report.
+pub(crate) fn start_up(
+    req: &RunRequest,
+    bundle: &Bundle,
+    engine: &Engine,
+    language: &Language,
+    sim_config: &SimConfig,
+) -> Result<(RunRequest, String, Option<String>), crate::Error> {
+    let placement = super::placement::startup_check(bundle, engine, req.candidates)?;
+    let mut req = req.clone();
+    let budget_line = apply_budget(&mut req, bundle, engine, language, sim_config)?;
+    Ok((req, placement, budget_line))
+}
+
+/// The MCAP file a run writes (`--record` or `[record] path`).
+pub(crate) struct Recording {
+    path: PathBuf,
+    /// The writer; hand out senders with [`Recorder::sender`].
+    pub(crate) recorder: Recorder,
+}
+
+impl Recording {
+    /// Creates the file if the request asks for one.
+    pub(crate) fn open(req: &RunRequest) -> Result<Option<Self>, crate::Error> {
+        let Some(path) = req
+            .record
+            .clone()
+            .or_else(|| req.config.record.path.clone())
+        else {
+            return Ok(None);
+        };
+        let recorder = Recorder::create(
+            &path,
+            RecordOptions {
+                image_every: req.config.record.image_every.unwrap_or(10),
+                ..RecordOptions::default()
+            },
+        )
+        .map_err(|e| config_err(e.to_string()))?;
+        Ok(Some(Self { path, recorder }))
+    }
+
+    /// Flushes and closes the file; returns the report line.
+    pub(crate) fn finish(self) -> Result<String, crate::Error> {
+        let stats = self
+            .recorder
+            .finish()
+            .map_err(|e| config_err(e.to_string()))?;
+        Ok(format!(
+            "recorded   {} ({} messages, {} dropped)\n",
+            self.path.display(),
+            stats.messages_per_topic.values().sum::<u64>(),
+            stats.dropped
+        ))
+    }
+}
+
 /// With `--latency-budget`, measures K on a simulated observation and sets `req.candidates`
 /// to the largest that fits; returns the line for the report.
-pub(crate) fn apply_budget(
+fn apply_budget(
     req: &mut RunRequest,
     bundle: &Bundle,
     engine: &Engine,
@@ -340,9 +371,9 @@ pub(crate) fn apply_budget(
         config_err("--latency-budget needs the stage profiler installed (mowam-run does)")
     })?;
     let mut policy = Policy::load(bundle.clone(), engine)?;
-    let (mut arm, mut cameras) =
+    let (arm, mut cameras) =
         sim_pair(sim_config.clone(), req.seed).map_err(|e| config_err(e.to_string()))?;
-    let obs = first_observation(&mut cameras, &mut arm, bundle.dims)?;
+    let obs = first_observation(&mut cameras, &arm, bundle.dims)?;
     let (k, line) = super::profile::calibrate(
         &mut policy,
         language,
@@ -405,10 +436,9 @@ ONNX Runtime per-operator profile (files in {}), top 10 per graph:
 
 fn first_observation(
     cameras: &mut crate::robot::sim::SimCameras,
-    arm: &mut crate::robot::sim::SimArmIo,
+    arm: &dyn Arm,
     dims: crate::bundle::Dims,
 ) -> Result<crate::policy::Observation, crate::Error> {
-    use crate::robot::Arm;
     let mut images = ndarray::Array4::<u8>::zeros((dims.views, dims.height, dims.width, 3));
     Ok(pipeline::observe(cameras, &arm.state(), &mut images).map_err(PipelineError::from)?)
 }
@@ -420,9 +450,7 @@ fn measured_delay(
     arm: &dyn Arm,
     timing: Timing,
 ) -> Result<u32, crate::Error> {
-    let dims = producer.policy().bundle().dims;
-    let mut images = ndarray::Array4::<u8>::zeros((dims.views, dims.height, dims.width, 3));
-    let obs = pipeline::observe(cameras, &arm.state(), &mut images).map_err(PipelineError::from)?;
+    let obs = first_observation(cameras, arm, producer.policy().bundle().dims)?;
     Ok(producer.warm_up(&obs, timing.period)?)
 }
 

@@ -18,7 +18,6 @@ use crate::{
     engine::{Engine, EngineConfig},
     pipeline::{self, Clock, PipelineConfig, PipelineError, Producer, RealClock, Timing},
     policy::Policy,
-    record::{RecordOptions, Recorder},
     robot::{
         serial::{serial_pair, LinkMonitor, LinkRecorder, SerialConfig},
         RobotError,
@@ -80,29 +79,12 @@ pub fn run(
     twin.validate()
         .map_err(|e| config_err(format!("robot config: {e}")))?;
     let engine = Engine::load(engine_config)?;
-    let placement = super::placement::startup_check(bundle, &engine, req.candidates)?;
     let started_at = std::time::SystemTime::now();
-    let mut req = req.clone();
-    let budget_line = super::run::apply_budget(&mut req, bundle, &engine, &language, &twin)?;
+    let (req, placement, budget_line) =
+        super::run::start_up(req, bundle, &engine, &language, &twin)?;
     let req = &req;
-    let record_path = req
-        .record
-        .clone()
-        .or_else(|| req.config.record.path.clone());
-    let recorder = match &record_path {
-        Some(p) => Some(
-            Recorder::create(
-                p,
-                RecordOptions {
-                    image_every: req.config.record.image_every.unwrap_or(10),
-                    ..RecordOptions::default()
-                },
-            )
-            .map_err(|e| config_err(e.to_string()))?,
-        ),
-        None => None,
-    };
-    let sender = recorder.as_ref().map(Recorder::sender);
+    let recording = super::run::Recording::open(req)?;
+    let sender = recording.as_ref().map(|r| r.recorder.sender());
 
     let mut out = String::new();
     out.push_str(&placement);
@@ -191,18 +173,8 @@ pub fn run(
             indent(&link_summary(&monitor))
         );
     }
-    if let Some(rec) = recorder {
-        let stats = rec.finish().map_err(|e| config_err(e.to_string()))?;
-        let _ = writeln!(
-            out,
-            "recorded   {} ({} messages, {} dropped)",
-            record_path
-                .as_ref()
-                .map(|p| p.display().to_string())
-                .unwrap_or_default(),
-            stats.messages_per_topic.values().sum::<u64>(),
-            stats.dropped
-        );
+    if let Some(r) = recording {
+        out.push_str(&r.finish()?);
     }
     out.push_str(&super::run::profile_section(req, started_at)?);
     if stop.load(Ordering::Relaxed) {

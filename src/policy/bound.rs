@@ -28,8 +28,8 @@ use ort::{
 };
 
 use super::{
-    extract, finite, run_err, ChunkTiming, Guidance, ObsValues, Plan, Policy, PolicyError, Source,
-    Stage,
+    extract, finite, keep_outputs, run_err, ChunkTiming, Guidance, ObsValues, Plan, Policy,
+    PolicyError, Source, Stage,
 };
 use crate::engine::{Engine, GraphSession, Provider};
 
@@ -175,20 +175,7 @@ pub(super) fn sample(
             .session
             .run_binding(&binding)
             .map_err(|e| run_err(label, e))?;
-        policy
-            .kept_outputs
-            .iter()
-            .map(|name| {
-                out.remove(name.as_str())
-                    .map(|v| (name.clone(), v))
-                    .ok_or_else(|| PolicyError::Output {
-                        graph: label.to_string(),
-                        output: name.clone(),
-                        got: "nothing".into(),
-                        expected: "the output its signature declares".into(),
-                    })
-            })
-            .collect::<Result<_, _>>()?
+        keep_outputs(label, &policy.kept_outputs, &mut out)?
     };
     timing.encoder = t0.elapsed();
     drop(encoder_span);

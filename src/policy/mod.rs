@@ -431,19 +431,7 @@ impl Policy {
         let cache: HashMap<String, DynValue> = {
             let inputs = feed(plan, &obs_values, &no_cache, None)?;
             let mut out = run(session, &plan.label, inputs)?;
-            self.kept_outputs
-                .iter()
-                .map(|name| {
-                    out.remove(name.as_str())
-                        .map(|v| (name.clone(), v))
-                        .ok_or_else(|| PolicyError::Output {
-                            graph: plan.label.clone(),
-                            output: name.clone(),
-                            got: "nothing".into(),
-                            expected: "the output its signature declares".into(),
-                        })
-                })
-                .collect::<Result<_, _>>()?
+            keep_outputs(&plan.label, &self.kept_outputs, &mut out)?
         };
         timing.encoder = t0.elapsed();
         drop(encoder_span);
@@ -619,6 +607,26 @@ fn run<'s>(
     inputs: Inputs<'_, '_>,
 ) -> Result<ort::session::SessionOutputs<'s>, PolicyError> {
     session.session.run(inputs).map_err(|e| run_err(label, e))
+}
+
+/// Takes the encoder outputs later graphs consume out of `out`, as ONNX Runtime values.
+fn keep_outputs(
+    graph: &str,
+    kept: &[String],
+    out: &mut ort::session::SessionOutputs<'_>,
+) -> Result<HashMap<String, DynValue>, PolicyError> {
+    kept.iter()
+        .map(|name| {
+            out.remove(name.as_str())
+                .map(|v| (name.clone(), v))
+                .ok_or_else(|| PolicyError::Output {
+                    graph: graph.to_string(),
+                    output: name.clone(),
+                    got: "nothing".into(),
+                    expected: "the output its signature declares".into(),
+                })
+        })
+        .collect()
 }
 
 fn run_err(graph: &str, e: impl std::fmt::Display) -> PolicyError {

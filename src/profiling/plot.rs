@@ -10,17 +10,20 @@ const PANEL_W: f64 = 360.0;
 const PANEL_H: f64 = 260.0;
 const TOP: f64 = 60.0;
 
+/// Checks that `path` names a format the plot is written in (SVG), before anything runs.
+pub fn check_path(path: &Path) -> Result<(), ProfilingError> {
+    match path.extension().and_then(|e| e.to_str()) {
+        Some(e) if e.eq_ignore_ascii_case("svg") => Ok(()),
+        _ => Err(ProfilingError::Request(format!(
+            "--plot {}: the plot is written as SVG; give a file name ending in .svg (convert with e.g. `rsvg-convert -o plot.png plot.svg` if you need a PNG)",
+            path.display()
+        ))),
+    }
+}
+
 /// Writes the figure for `results` to `path`; only `.svg` is supported.
 pub fn write_plot(path: &Path, title: &str, results: &[KResult]) -> Result<(), ProfilingError> {
-    match path.extension().and_then(|e| e.to_str()) {
-        Some(e) if e.eq_ignore_ascii_case("svg") => {}
-        _ => {
-            return Err(ProfilingError::Request(format!(
-                "--plot {}: the plot is written as SVG; give a file name ending in .svg (convert with e.g. `rsvg-convert -o plot.png plot.svg` if you need a PNG)",
-                path.display()
-            )))
-        }
-    }
+    check_path(path)?;
     if results.is_empty() {
         return Err(ProfilingError::Request(
             "nothing was measured to plot".into(),

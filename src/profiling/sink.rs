@@ -115,11 +115,13 @@ impl Profiler {
     /// Names the calling thread in traces (allocates: call it before the hot loop).
     pub fn register_current_thread(&self) {
         let n = thread_number();
-        let name = std::thread::current()
-            .name()
-            .map_or_else(|| format!("thread {n}"), str::to_string);
         if let Ok(mut t) = self.0.threads.lock() {
-            t.entry(n).or_insert(name);
+            // Called on every span close: name the thread once, allocate nothing after.
+            t.entry(n).or_insert_with(|| {
+                std::thread::current()
+                    .name()
+                    .map_or_else(|| format!("thread {n}"), str::to_string)
+            });
         }
     }
 
