@@ -146,6 +146,32 @@ fn eval_reports_every_k_and_scene_set_and_is_reproducible() {
 }
 
 #[test]
+fn mini_reaches_the_red_cube_in_most_episodes() {
+    // The committed policy's skill through the runtime (encoder, sampler, executor, safety,
+    // simulator): a regression here means preprocessing, sampling or execution no longer
+    // matches what the model was trained on. The model card has 50 scenes at K = 1, 4 and 8;
+    // this checks the first 10 at K = 1 with a margin, as CPU kernels may differ in the last
+    // bits between machines and a closed loop can amplify that.
+    let tmp = tempfile::tempdir().unwrap();
+    let r = eval_json(
+        &[
+            "--task",
+            "reach-red-cube",
+            "--episodes",
+            "10",
+            "--candidates",
+            "1",
+            "--seed",
+            "0",
+        ],
+        &tmp.path().join("skill.json"),
+    );
+    let row = &r["rows"][0];
+    assert_eq!(row["set"], "id");
+    assert!(row["successes"].as_u64().unwrap() >= 8, "{row}");
+}
+
+#[test]
 fn eval_refuses_a_task_the_bundle_was_not_trained_for() {
     let (code, _, stderr) = run(mowam_run()
         .args([

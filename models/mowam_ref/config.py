@@ -22,6 +22,16 @@ class ModelConfig:
     motion_dim: int = 10
     # Internals.
     patch: int = 8
+    # Patch encoder: "linear" (one strided conv, ViT style) or "conv" (two 3x3 stride-2 convs,
+    # then a strided conv to patch size): a small stem locates few-pixel objects inside a
+    # patch far sooner than a single linear projection does.
+    stem: str = "linear"
+    stem_channels: int = 32
+    # One extra observation token, a learned linear map of every patch token at once
+    # (weights per position, like a CNN's flatten head): it carries "where" in a single
+    # token that attention can read, which a few layers of attention over patch tokens
+    # learn only slowly.
+    summary_token: bool = False
     hidden_video: int = 128
     hidden_am: int = 128
     layers: int = 2  # per branch; layer i of the action-motion branch reads video layer i's K/V
@@ -45,8 +55,8 @@ class ModelConfig:
 
     @property
     def video_tokens(self) -> int:
-        """Sv: patch tokens of every view plus one state token."""
-        return self.views * self.patches_per_view + 1
+        """Sv: patch tokens of every view, one state token and the optional summary token."""
+        return self.views * self.patches_per_view + 1 + int(self.summary_token)
 
     @property
     def latent_dim(self) -> int:

@@ -16,7 +16,6 @@ import re
 import shutil
 import sys
 import time
-import tomllib
 import warnings
 from pathlib import Path
 
@@ -29,7 +28,7 @@ from torch import nn
 from . import config as C
 from .config import PRESETS, ModelConfig
 from .language import HashingEmbedder, slug
-from .manifest import MANIFEST, checksums_table, named_files, toml_value
+from .manifest import MANIFEST, bundle_sections, toml_value, write_manifest
 from .model import MoWAM, param_count
 from .npz import write_npz
 
@@ -254,52 +253,16 @@ def manifest_text(name: str, preset: str, seed: int, cfg: ModelConfig, instructi
         "format = 1",
         f"name = {v(name)}",
         "",
-        "[observation]",
-        f"views = {v(C.OBSERVATION_VIEWS)}",
-        f"height = {cfg.height}",
-        f"width = {cfg.width}",
-        f"state_dim = {cfg.state_dim}",
-        "# eef xyz (m), eef axis-angle (rad), finger positions (m); model state = (raw - offset) / scale",
-        f"state_offset = {v(C.STATE_OFFSET)}",
-        f"state_scale = {v(C.STATE_SCALE)}",
-        "",
-        "[language]",
-        f"tokens = {cfg.lang_tokens}",
-        f"dim = {cfg.lang_dim}",
     ]
-    for entry in instructions:
-        lines += ["", "[[language.instructions]]", f"text = {v(entry['text'])}", f"file = {v(entry['file'])}"]
-    lines += [
-        "",
-        "[action]",
-        f"dim = {cfg.action_dim}",
-        f"horizon = {cfg.horizon}",
-        "# delta eef xyz (m), delta axis-angle (rad), gripper (-1 open, 1 close); raw = model * scale + offset",
-        f"offset = {v(C.ACTION_OFFSET)}",
-        f"scale = {v(C.ACTION_SCALE)}",
-        "",
-        "[motion]",
-        f"views = {v(C.MOTION_VIEWS)}",
-        "# pixels of the 64x64 view: [dc, ds, dr (per-step deltas), s, r]; pixels = model * scale + offset",
-        f"offset = {v(C.MOTION_OFFSET)}",
-        f"scale = {v(C.MOTION_SCALE)}",
-        "",
-        "[sampler]",
-        f"steps = {C.SAMPLER['steps']}",
-        f"shift = {v(C.SAMPLER['shift'])}",
-        f"time_scale = {v(C.SAMPLER['time_scale'])}",
-        "",
-        "[control]",
-        f"rate_hz = {v(C.CONTROL['rate_hz'])}",
-        f"execute = {C.CONTROL['execute']}",
-        "",
-        "[graphs]",
-        'encoder = "encoder.onnx"',
-        'denoiser = "denoiser.onnx"',
-        'verifier = "verifier.onnx"',
-        "",
-        "",
-    ]
+    normalisers = {
+        "state_offset": C.STATE_OFFSET,
+        "state_scale": C.STATE_SCALE,
+        "action_offset": C.ACTION_OFFSET,
+        "action_scale": C.ACTION_SCALE,
+        "motion_offset": C.MOTION_OFFSET,
+        "motion_scale": C.MOTION_SCALE,
+    }
+    lines += bundle_sections(cfg, C.OBSERVATION_VIEWS, C.MOTION_VIEWS, normalisers, C.SAMPLER, C.CONTROL, instructions)
     return "\n".join(lines)
 
 
@@ -318,13 +281,9 @@ def prepare_out(out: Path) -> None:
     out.mkdir(parents=True, exist_ok=True)
 
 
-def export_bundle(preset: str, out: Path, seed: int = 0, name: str | None = None, log=print) -> dict:
-    """Build, export, check and write a bundle. Returns per-graph timings, diffs and sizes."""
-    cfg = PRESETS[preset]
-    name = name or f"mowam-{preset}"
-    torch.manual_seed(seed)
-    model = MoWAM(cfg).eval()
-    prepare_out(out)
+def export_graphs(model: MoWAM, cfg: ModelConfig, out: Path, seed: int, doc: str, log=print) -> dict:
+    """Exports, checks and writes the three graphs of `model` into `out`; `doc` is each
+    graph's doc string, with {graph} filled in. Returns per-graph timings, diffs and sizes."""
     report = {}
     gen = torch.Generator().manual_seed(seed)
     example = random_inputs(cfg, 2, gen)  # K = 2 so the exporter cannot specialise K to 1
@@ -334,6 +293,7 @@ def export_bundle(preset: str, out: Path, seed: int = 0, name: str | None = None
         proto = export_graph(graph, wrapper(model).eval(), graph_args(graph, model, example), cfg)
         if proto.ByteSize() >= TWO_GB:
             raise RuntimeError(f"{graph} is over 2 GB; single-file protobuf cannot hold it")
+        proto.doc_string = doc.format(graph=graph)
         path = out / f"{graph}.onnx"
         onnx.save_model(proto, path)
         onnx.checker.check_model(str(path), full_check=True)
@@ -341,11 +301,20 @@ def export_bundle(preset: str, out: Path, seed: int = 0, name: str | None = None
         diff = check_graph(path, graph, model, cfg, seed)
         report[graph] = {"export_s": exported, "max_abs_diff": diff, "bytes": path.stat().st_size}
         log(f"{graph}: exported in {exported:.1f} s, {path.stat().st_size / 1e6:.2f} MB, torch vs onnxruntime max |diff| = {diff:.3e}")
+    return report
+
+
+def export_bundle(preset: str, out: Path, seed: int = 0, name: str | None = None, log=print) -> dict:
+    """Build, export, check and write a bundle. Returns per-graph timings, diffs and sizes."""
+    cfg = PRESETS[preset]
+    name = name or f"mowam-{preset}"
+    torch.manual_seed(seed)
+    model = MoWAM(cfg).eval()
+    prepare_out(out)
+    report = export_graphs(model, cfg, out, seed, "MoWAM {graph} (reference model, untrained)", log)
     instructions = write_instructions(out, cfg)
     text = manifest_text(name, preset, seed, cfg, instructions, model)
-    (out / MANIFEST).write_text(text)
-    manifest = tomllib.loads(text)
-    (out / MANIFEST).write_text(text + checksums_table(out, named_files(manifest)))
+    write_manifest(out, text)
     return report
 
 

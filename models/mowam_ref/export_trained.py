@@ -14,18 +14,15 @@ import argparse
 import logging
 import shutil
 import sys
-import tomllib
 from pathlib import Path
 
-import numpy as np
-import onnx
 import torch
 
 from . import config as C
 from .config import ModelConfig
-from .export import EncoderGraph, DenoiserGraph, VerifierGraph, check_graph, export_graph, graph_args, random_inputs
+from .export import export_graphs
 from .language import HashingEmbedder, slug
-from .manifest import MANIFEST, checksums_table, named_files, toml_value
+from .manifest import MANIFEST, bundle_sections, toml_value, write_manifest
 from .model import MoWAM, param_count
 from .npz import write_npz
 
@@ -64,7 +61,8 @@ def manifest_text(name: str, checkpoint: Path, cfg: ModelConfig, model: MoWAM, c
         "# (models/ in the mowam repository); training: `python -m mowam_ref.train --config configs/mini.toml`.",
         "#",
         f"# Weights: the reference MoWAM (models/mowam_ref/model.py), hidden {cfg.hidden_video}/{cfg.hidden_am},",
-        f"# {cfg.layers} layers per branch, {cfg.heads} heads x {cfg.head_dim}, patch {cfg.patch}, verifier hidden {cfg.verifier_hidden};",
+        f"# {cfg.layers} layers per branch, {cfg.heads} heads x {cfg.head_dim}, patch {cfg.patch} ({cfg.stem} stem"
+        + (", summary token" if cfg.summary_token else "") + f"), verifier hidden {cfg.verifier_hidden};",
         f"# {param_count(model.video)} + {param_count(model.action_motion)} + {param_count(model.verifier)} parameters (video, action-motion, verifier).",
         f"# TRAINED for {ckpt['steps']} steps on {d['episodes']} scripted-expert demonstrations ({d['frames']} frames) of the",
         "# built-in simulated arm (mowam-run collect); see README.md in this directory.",
@@ -75,68 +73,16 @@ def manifest_text(name: str, checkpoint: Path, cfg: ModelConfig, model: MoWAM, c
         "format = 1",
         f"name = {v(name)}",
         "",
-        "[observation]",
-        f"views = {v(C.OBSERVATION_VIEWS)}",
-        f"height = {cfg.height}",
-        f"width = {cfg.width}",
-        f"state_dim = {cfg.state_dim}",
-        "# tcp xyz (m, base frame), tcp axis-angle (rad), finger positions (m); model state = (raw - offset) / scale",
-        f"state_offset = {v(r(n['state_offset']))}",
-        f"state_scale = {v(r(n['state_scale']))}",
-        "",
-        "[language]",
-        f"tokens = {cfg.lang_tokens}",
-        f"dim = {cfg.lang_dim}",
     ]
-    for entry in instructions:
-        lines += ["", "[[language.instructions]]", f"text = {v(entry['text'])}", f"file = {v(entry['file'])}"]
-    lines += [
-        "",
-        "[action]",
-        f"dim = {cfg.action_dim}",
-        f"horizon = {cfg.horizon}",
-        "# delta tcp xyz (m), delta axis-angle (rad), gripper (-1 open, 1 close); raw = model * scale + offset",
-        f"offset = {v(r(n['action_offset']))}",
-        f"scale = {v(r(n['action_scale']))}",
-        "",
-        "[motion]",
-        f"views = {v(C.MOTION_VIEWS)}",
-        f"# pixels of the {cfg.width}x{cfg.height} view: [dc, ds, dr (per-step deltas), s, r]; pixels = model * scale + offset",
-        f"offset = {v(r(n['motion_offset']))}",
-        f"scale = {v(r(n['motion_scale']))}",
-        "",
-        "[sampler]",
-        f"steps = {int(sampler['steps'])}",
-        f"shift = {v(float(sampler['shift']))}",
-        f"time_scale = {v(float(sampler['time_scale']))}",
-        "",
-        "[control]",
-        f"rate_hz = {v(C.CONTROL['rate_hz'])}",
-        f"execute = {C.CONTROL['execute']}",
-        "",
-        "[graphs]",
-        'encoder = "encoder.onnx"',
-        'denoiser = "denoiser.onnx"',
-        'verifier = "verifier.onnx"',
-        "",
-        "",
-    ]
+    normalisers = {k: r(xs) for k, xs in n.items()}
+    lines += bundle_sections(cfg, C.OBSERVATION_VIEWS, C.MOTION_VIEWS, normalisers, sampler, C.CONTROL, instructions)
     return "\n".join(lines)
 
 
 def export_checkpoint(checkpoint: Path, out: Path, name: str, log=print) -> None:
     model, cfg, ckpt = load(checkpoint)
     clear_bundle(out)
-    gen = torch.Generator().manual_seed(0)
-    example = random_inputs(cfg, 2, gen)  # K = 2 so the exporter cannot specialise K to 1
-    for graph, wrapper in {"encoder": EncoderGraph, "denoiser": DenoiserGraph, "verifier": VerifierGraph}.items():
-        proto = export_graph(graph, wrapper(model).eval(), graph_args(graph, model, example), cfg)
-        proto.doc_string = f"MoWAM {graph} ({name}, trained {ckpt['steps']} steps)"
-        path = out / f"{graph}.onnx"
-        onnx.save_model(proto, path)
-        onnx.checker.check_model(str(path), full_check=True)
-        diff = check_graph(path, graph, model, cfg, 0)
-        log(f"{graph}: {path.stat().st_size / 1e6:.2f} MB, torch vs onnxruntime max |diff| = {diff:.3e}")
+    export_graphs(model, cfg, out, 0, f"MoWAM {{graph}} ({name}, trained {ckpt['steps']} steps)", log)
     embedder = HashingEmbedder(cfg.lang_tokens, cfg.lang_dim)
     (out / "instructions").mkdir()
     entries = []
@@ -145,9 +91,7 @@ def export_checkpoint(checkpoint: Path, out: Path, name: str, log=print) -> None
         rel = f"instructions/{slug(text)}.npz"
         write_npz(out / rel, lang=lang, mask=mask)
         entries.append({"text": text, "file": rel})
-    text = manifest_text(name, checkpoint, cfg, model, ckpt, entries)
-    manifest = tomllib.loads(text)
-    (out / MANIFEST).write_text(text + checksums_table(out, named_files(manifest)))
+    write_manifest(out, manifest_text(name, checkpoint, cfg, model, ckpt, entries))
     log(f"wrote {out}")
 
 

@@ -88,3 +88,67 @@ def rewrite_checksums(bundle: Path, extra: list[str] = ()) -> None:
     files += [f for f in extra if f not in files]
     path = bundle / MANIFEST
     path.write_text(replace_checksums(path.read_text(), checksums_table(bundle, files)))
+
+
+def bundle_sections(cfg, views: list[str], motion_views: list[str], normalisers: dict, sampler: dict, control: dict, instructions: list[dict]) -> list[str]:
+    """Manifest lines from `format` down to `[graphs]`, shared by both exporters.
+
+    cfg: a ModelConfig; normalisers: state/action/motion offset and scale lists; sampler:
+    steps, shift, time_scale; control: rate_hz, execute; instructions: {text, file} entries.
+    """
+    v = toml_value
+    n = normalisers
+    lines = [
+        "[observation]",
+        f"views = {v(views)}",
+        f"height = {cfg.height}",
+        f"width = {cfg.width}",
+        f"state_dim = {cfg.state_dim}",
+        "# tcp xyz (m, base frame), tcp axis-angle (rad), finger positions (m); model state = (raw - offset) / scale",
+        f"state_offset = {v(n['state_offset'])}",
+        f"state_scale = {v(n['state_scale'])}",
+        "",
+        "[language]",
+        f"tokens = {cfg.lang_tokens}",
+        f"dim = {cfg.lang_dim}",
+    ]
+    for entry in instructions:
+        lines += ["", "[[language.instructions]]", f"text = {v(entry['text'])}", f"file = {v(entry['file'])}"]
+    lines += [
+        "",
+        "[action]",
+        f"dim = {cfg.action_dim}",
+        f"horizon = {cfg.horizon}",
+        "# delta tcp xyz (m), delta axis-angle (rad), gripper (-1 open, 1 close); raw = model * scale + offset",
+        f"offset = {v(n['action_offset'])}",
+        f"scale = {v(n['action_scale'])}",
+        "",
+        "[motion]",
+        f"views = {v(motion_views)}",
+        f"# pixels of the {cfg.width}x{cfg.height} view: [dc, ds, dr (per-step deltas), s, r]; pixels = model * scale + offset",
+        f"offset = {v(n['motion_offset'])}",
+        f"scale = {v(n['motion_scale'])}",
+        "",
+        "[sampler]",
+        f"steps = {int(sampler['steps'])}",
+        f"shift = {v(float(sampler['shift']))}",
+        f"time_scale = {v(float(sampler['time_scale']))}",
+        "",
+        "[control]",
+        f"rate_hz = {v(float(control['rate_hz']))}",
+        f"execute = {int(control['execute'])}",
+        "",
+        "[graphs]",
+        'encoder = "encoder.onnx"',
+        'denoiser = "denoiser.onnx"',
+        'verifier = "verifier.onnx"',
+        "",
+        "",
+    ]
+    return lines
+
+
+def write_manifest(bundle: Path, text: str) -> None:
+    """Writes manifest text plus the `[checksums]` of every file it names."""
+    manifest = tomllib.loads(text)
+    (Path(bundle) / MANIFEST).write_text(text + checksums_table(bundle, named_files(manifest)))

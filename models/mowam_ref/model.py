@@ -24,6 +24,7 @@ import math
 
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 from .config import ModelConfig
 
@@ -155,6 +156,57 @@ def image_latents(images: torch.Tensor, patch: int) -> torch.Tensor:
     return x.reshape(*lead, (hh // patch) * (ww // patch), patch * patch * c)
 
 
+class ConvStem(nn.Module):
+    """Two 3x3 stride-2 convs and a strided conv to patch size, FiLM-conditioned on the
+    instruction (as in RT-1's image tokenizer): a language-dependent scale and shift of
+    the middle features lets the instruction pick out its object's colour before any
+    attention, which a 2-layer transformer otherwise learns only slowly."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        if cfg.patch % 4:
+            raise ValueError("the conv stem needs a patch size that is a multiple of 4")
+        c = cfg.stem_channels
+        self.conv1 = nn.Conv2d(3, c, kernel_size=3, stride=2, padding=1)
+        self.conv2 = nn.Conv2d(c, 2 * c, kernel_size=3, stride=2, padding=1)
+        self.conv3 = nn.Conv2d(2 * c, cfg.hidden_video, kernel_size=cfg.patch // 4, stride=cfg.patch // 4)
+        self.film = nn.Linear(cfg.lang_dim, 4 * c)
+        nn.init.zeros_(self.film.weight)  # starts as the plain stem
+        nn.init.zeros_(self.film.bias)
+
+    def forward(self, x: torch.Tensor, lang_vec: torch.Tensor) -> torch.Tensor:
+        """x [N, 3, h, w] in [0, 1], lang_vec [N or 1, lang_dim] -> [N, hidden, h/p, w/p]."""
+        act = lambda t: F.gelu(t, approximate="tanh")  # noqa: E731
+        h = self.conv2(act(self.conv1(x)))
+        scale, shift = self.film(lang_vec)[:, :, None, None].chunk(2, dim=1)
+        return self.conv3(act(h * (1 + scale) + shift))
+
+
+class LinearStem(nn.Module):
+    """ViT-style patch embedding: one conv with kernel = stride = patch."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.proj = nn.Conv2d(3, cfg.hidden_video, kernel_size=cfg.patch, stride=cfg.patch)
+
+    def forward(self, x: torch.Tensor, lang_vec: torch.Tensor) -> torch.Tensor:
+        return self.proj(x)
+
+
+def patch_encoder(cfg: ModelConfig) -> nn.Module:
+    """Images [N, 3, h, w] in [0, 1] (+ instruction) -> patch features [N, hidden, h/patch, w/patch]."""
+    stems = {"linear": LinearStem, "conv": ConvStem}
+    if cfg.stem not in stems:
+        raise ValueError(f"stem {cfg.stem!r}: expected 'linear' or 'conv'")
+    return stems[cfg.stem](cfg)
+
+
+def instruction_vector(lang: torch.Tensor, lang_mask: torch.Tensor) -> torch.Tensor:
+    """Masked mean of the instruction's token embeddings, [B, L, D] -> [B, D] (0 if all masked)."""
+    m = lang_mask.to(lang.dtype)[..., None]
+    return (lang * m).sum(dim=1) / m.sum(dim=1).clamp(min=1.0)
+
+
 class VideoBranch(nn.Module):
     """The Video Transformer G_theta."""
 
@@ -162,10 +214,15 @@ class VideoBranch(nn.Module):
         super().__init__()
         self.cfg = cfg
         hidden = cfg.hidden_video
-        self.patch_embed = nn.Conv2d(3, hidden, kernel_size=cfg.patch, stride=cfg.patch)
+        self.patch_embed = patch_encoder(cfg)
+        # The conv stem's tokens are normalised: raw stem outputs are ~0.05 in scale, and the
+        # (token-independent) language cross-attention added in layer 0 would swamp them,
+        # leaving later layers' keys/values with almost no trace of where things are.
+        self.patch_norm = nn.LayerNorm(hidden, eps=1e-6) if cfg.stem == "conv" else nn.Identity()
         self.view_embed = nn.Parameter(torch.randn(1, cfg.views, 1, hidden) * 0.02)
         self.pos_embed = nn.Parameter(torch.randn(1, 1, cfg.patches_per_view, hidden) * 0.02)
         self.state_embed = nn.Linear(cfg.state_dim, hidden)
+        self.summary = nn.Linear(cfg.views * cfg.patches_per_view * hidden, hidden) if cfg.summary_token else None
         self.lang = LanguageContext(cfg.lang_dim, hidden)
         self.time = TimeConditioner(hidden, cfg.time_freq_dim)
         self.layers = nn.ModuleList(MoTLayer(hidden, cfg.inner, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.layers))
@@ -176,28 +233,39 @@ class VideoBranch(nn.Module):
         self.head_modulation = nn.Parameter(torch.randn(1, 2, hidden) / hidden**0.5)
         self.future_out = nn.Linear(hidden, cfg.latent_dim)
 
-    def observation_tokens(self, images: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
-        """uint8 [B, V, h, w, 3], normalized state [B, state_dim] -> [B, Sv, hidden]."""
+    def observation_tokens(
+        self, images: torch.Tensor, state: torch.Tensor, lang: torch.Tensor, lang_mask: torch.Tensor
+    ) -> torch.Tensor:
+        """uint8 [B, V, h, w, 3], normalized state [B, state_dim], language -> [B, Sv, hidden]."""
         b, v, hh, ww, c = images.shape
         x = images.to(torch.float32) / 255.0
         x = x.permute(0, 1, 4, 2, 3).reshape(b * v, c, hh, ww)
-        x = self.patch_embed(x).flatten(2).transpose(1, 2)  # [B*V, P, hidden], row-major patches
+        # One instruction vector per image (language may be batch 1 while images are not).
+        lang_vec = instruction_vector(lang, lang_mask).expand(b, -1).repeat_interleave(v, dim=0)
+        x = self.patch_norm(self.patch_embed(x, lang_vec).flatten(2).transpose(1, 2))  # [B*V, P, hidden], row-major patches
         x = x.reshape(b, v, -1, x.shape[-1]) + self.view_embed + self.pos_embed
         state_token = self.state_embed(state)[:, None]
-        return torch.cat([state_token, x.reshape(b, -1, x.shape[-1])], dim=1)
+        patches = x.reshape(b, -1, x.shape[-1])
+        if self.summary is None:
+            return torch.cat([state_token, patches], dim=1)
+        summary = self.summary(F.gelu(patches, approximate="tanh").flatten(1))[:, None]
+        return torch.cat([state_token, summary, patches], dim=1)
 
     def observe(
         self, images: torch.Tensor, lang: torch.Tensor, lang_mask: torch.Tensor, state: torch.Tensor
     ) -> tuple[list[tuple[torch.Tensor, torch.Tensor]], torch.Tensor]:
         """Observation pass at t = 0: per-layer (K, V) [B, Sv, inner] and pooled [B, hidden]."""
-        h = self.observation_tokens(images, state)
+        h = self.observation_tokens(images, state, lang, lang_mask)
         ctx, ctx_mask = self.lang(lang, lang_mask)
         _, mod = self.time(torch.zeros(1, dtype=torch.float32, device=h.device))
         kv = []
         for layer in self.layers:
             h, k, v = layer(h, mod, ctx, ctx_mask)
             kv.append((k, v))
-        return kv, self.norm_out(h).mean(dim=1)
+        h = self.norm_out(h)
+        # obs_pooled: the summary token's output when there is one (a CLS-like read-out that
+        # learns "where" far sooner than the mean of all tokens does), else the mean.
+        return kv, (h[:, 1] if self.summary is not None else h.mean(dim=1))
 
     def predict_future(
         self,

@@ -71,8 +71,28 @@ class GoalHead(torch.nn.Module):
         return self.net(pooled)
 
 
+GOAL_SCALE = 0.1  # m
+
+
 GOAL_CENTRE = np.array([0.51, 0.0], np.float32)  # middle of the placement area (m)
-GOAL_SCALE = 0.1
+
+
+def goal_offsets(data: Demonstrations, frames: np.ndarray) -> np.ndarray:
+    """The instructed object's (x, y) relative to the TCP (`goal_target = "relative"`).
+    Relative, so the arm's own position (in the state) cannot stand in for looking: late
+    in a demonstration the TCP sits over the object, and an absolute target is largely
+    predictable from the state alone."""
+    return data.goal[frames] - data.state[frames, :2]
+
+
+def goal_targets(data: Demonstrations, frames: np.ndarray, kind: str) -> np.ndarray:
+    """Goal-head targets in metres: "relative" (goal_offsets) or "absolute" (the object's
+    table position about the middle of the placement area; the committed mini run)."""
+    if kind == "relative":
+        return goal_offsets(data, frames)
+    if kind == "absolute":
+        return data.goal[frames] - GOAL_CENTRE
+    raise SystemExit(f"[train] goal_target = {kind!r}: expected \"relative\" or \"absolute\"")
 
 
 def losses_with_goal(model, head, batch, goal, normalizer, weights, goal_weight, shift, margin, gen):
@@ -83,7 +103,7 @@ def losses_with_goal(model, head, batch, goal, normalizer, weights, goal_weight,
     total = sum(getattr(weights, name) * value for name, value in losses.items())
     if goal_weight > 0:
         valid = torch.isfinite(goal).all(dim=1)
-        target = (goal - torch.from_numpy(GOAL_CENTRE)) / GOAL_SCALE
+        target = goal / GOAL_SCALE
         err = (head(pooled) - torch.nan_to_num(target)).pow(2).sum(dim=1)
         losses["goal"] = (err * valid).sum() / valid.sum().clamp(min=1)
         total = total + goal_weight * losses["goal"]
@@ -124,6 +144,8 @@ def train(cfg: dict, data_dir: Path, out: Path, max_minutes: float | None, log=p
     log(f"model: {param_count(model.video)} + {param_count(model.action_motion)} + {param_count(model.verifier)} parameters")
     head = GoalHead(mcfg.hidden_video)
     goal_weight = float(t_cfg.get("goal_weight", 0.0))
+    goal_target = str(t_cfg.get("goal_target", "absolute"))
+    goal_targets(data, np.arange(1), goal_target)  # refuse a bad value before training
     params = list(model.parameters()) + (list(head.parameters()) if goal_weight > 0 else [])
     opt = torch.optim.AdamW(params, lr=float(t_cfg["lr"]), weight_decay=float(t_cfg["weight_decay"]))
     weights = LossWeights(**cfg.get("loss_weights", {}))
@@ -142,7 +164,7 @@ def train(cfg: dict, data_dir: Path, out: Path, max_minutes: float | None, log=p
         frames = rng.integers(0, len(data), batch)
         b = make_batch(data, frames, norm, lang, mcfg)
         model.train()
-        goal = torch.from_numpy(data.goal[frames])
+        goal = torch.from_numpy(goal_targets(data, frames, goal_target))
         losses = losses_with_goal(model, head, b, goal, normalizer, weights, goal_weight, float(cfg["sampler"]["shift"]), float(t_cfg["margin"]), gen)
         opt.zero_grad(set_to_none=True)
         losses["total"].backward()
@@ -158,22 +180,23 @@ def train(cfg: dict, data_dir: Path, out: Path, max_minutes: float | None, log=p
             running = {}
             log(json.dumps(row))
             if (step + 1) % (every * 10) == 0:
-                save(out / "checkpoint.pt", model, mcfg, norm, cfg, history, offset + step + 1, data)
+                save(out / "checkpoint.pt", model, head, mcfg, norm, cfg, history, offset + step + 1, data)
             if stop_after is not None and step + 1 >= stop_after:
                 log(f"stopping at step {offset + step + 1}: --stop-after {stop_after} reached")
                 break
             if max_minutes is not None and elapsed > 60 * max_minutes:
                 log(f"stopping at step {step + 1}: --max-minutes {max_minutes} reached")
                 break
-    path = save(out / "checkpoint.pt", model, mcfg, norm, cfg, history, offset + step + 1, data)
+    path = save(out / "checkpoint.pt", model, head, mcfg, norm, cfg, history, offset + step + 1, data)
     log(f"trained {step + 1} steps in {time.perf_counter() - started:.0f} s; checkpoint {path}")
     return path
 
 
-def save(path: Path, model: MoWAM, mcfg, norm, cfg, history, steps, data: Demonstrations) -> Path:
+def save(path: Path, model: MoWAM, head: GoalHead, mcfg, norm, cfg, history, steps, data: Demonstrations) -> Path:
     torch.save(
         {
             "model": model.state_dict(),
+            "goal_head": head.state_dict(),  # training aid, never exported
             "model_config": mcfg.__dict__,
             "normalisers": norm,
             "config": cfg,

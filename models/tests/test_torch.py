@@ -118,5 +118,47 @@ class ExportTest(unittest.TestCase):
             np.testing.assert_allclose(chunk.scores, scores.numpy(), atol=1e-4)
 
 
+@unittest.skipUnless(HAS_TORCH, "torch is not installed in this env")
+class StemTest(unittest.TestCase):
+    def test_conv_stem_tokens_and_export(self):
+        from dataclasses import replace
+
+        from mowam_ref.export import EncoderGraph, check_graph, export_graph, graph_args, random_inputs
+
+        torch.set_num_threads(1)
+        for patch, summary in ((8, False), (16, True)):
+            cfg = replace(PRESETS["tiny"], stem="conv", patch=patch, summary_token=summary)
+            model = MoWAM(cfg).eval()
+            images = torch.randint(0, 256, (2, cfg.views, cfg.height, cfg.width, 3), dtype=torch.uint8)
+            lang = torch.randn(1, cfg.lang_tokens, cfg.lang_dim)
+            tokens = model.video.observation_tokens(images, torch.zeros(2, cfg.state_dim), lang, torch.ones(1, cfg.lang_tokens, dtype=torch.bool))
+            self.assertEqual(tokens.shape, (2, cfg.video_tokens, cfg.hidden_video))
+            self.assertEqual(cfg.video_tokens, 2 * (64 // patch) ** 2 + 1 + summary)
+        # The FiLM stem and the summary token are part of the encoder graph: torch and
+        # onnxruntime agree (cfg is the last one: 16x16 patches with the summary token).
+        with tempfile.TemporaryDirectory() as d:
+            path = Path(d) / "encoder.onnx"
+            example = random_inputs(cfg, 2, torch.Generator().manual_seed(0))
+            import onnx
+
+            onnx.save_model(export_graph("encoder", EncoderGraph(model).eval(), graph_args("encoder", model, example), cfg), path)
+            self.assertLessEqual(check_graph(path, "encoder", model, cfg, 0), 1e-4)
+        with self.assertRaisesRegex(ValueError, "stem 'vae'"):
+            MoWAM(replace(PRESETS["tiny"], stem="vae"))
+        with self.assertRaisesRegex(ValueError, "multiple of 4"):
+            MoWAM(replace(PRESETS["tiny"], stem="conv", patch=2))
+
+    def test_probe_overrides_are_typed_and_checked(self):
+        from mowam_ref.probe import parse_override
+
+        cfg = PRESETS["tiny"]
+        self.assertEqual(parse_override("summary_token=true", cfg), ("summary_token", True))
+        self.assertEqual(parse_override("patch=16", cfg), ("patch", 16))
+        self.assertEqual(parse_override("stem=conv", cfg), ("stem", "conv"))
+        for bad in ("patches=16", "patch", "patch=x", "summary_token=yes"):
+            with self.assertRaises(SystemExit, msg=bad):
+                parse_override(bad, cfg)
+
+
 if __name__ == "__main__":
     unittest.main()
