@@ -28,7 +28,7 @@ from torch.nn import functional as F
 from .config import PRESETS, ModelConfig
 from .dataset import Demonstrations
 from .language import HashingEmbedder
-from .model import MoWAM, instruction_vector
+from .model import ConvStem, MoWAM, instruction_vector
 from .train import GOAL_SCALE, GoalHead, goal_offsets
 
 
@@ -50,24 +50,20 @@ def parse_override(text: str, cfg: ModelConfig) -> tuple[str, object]:
 
 
 class CnnBaseline(nn.Module):
-    """The same FiLM conv stem, then a flatten head with weights per position (no attention)."""
+    """The video branch's FiLM conv stem (model.ConvStem), then a flatten head with weights
+    per position (no attention)."""
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
-        c = cfg.stem_channels
-        self.conv1 = nn.Conv2d(3, c, 3, 2, 1)
-        self.conv2 = nn.Conv2d(c, 2 * c, 3, 2, 1)
-        self.conv3 = nn.Conv2d(2 * c, cfg.hidden_video, cfg.patch // 4, cfg.patch // 4)
-        self.film = nn.Linear(cfg.lang_dim, 4 * c)
+        self.stem = ConvStem(cfg)
         features = cfg.views * cfg.patches_per_view * cfg.hidden_video
         self.head = nn.Sequential(nn.Linear(features + cfg.state_dim, 256), nn.GELU(), nn.Linear(256, 2))
 
     def forward(self, images, lang, lang_mask, state):
         b, v, hh, ww, c = images.shape
         x = images.to(torch.float32).permute(0, 1, 4, 2, 3).reshape(b * v, c, hh, ww) / 255.0
-        h = self.conv2(F.gelu(self.conv1(x)))
-        scale, shift = self.film(instruction_vector(lang, lang_mask)).repeat_interleave(v, 0)[:, :, None, None].chunk(2, 1)
-        h = F.gelu(self.conv3(F.gelu(h * (1 + scale) + shift)))
+        lang_vec = instruction_vector(lang, lang_mask).repeat_interleave(v, dim=0)
+        h = F.gelu(self.stem(x, lang_vec))
         return self.head(torch.cat([h.reshape(b, -1), state], dim=1))
 
 

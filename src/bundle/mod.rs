@@ -273,6 +273,20 @@ impl Bundle {
     pub fn instruction(&self, text: &str) -> Option<&Instruction> {
         self.instructions.iter().find(|i| i.text == text)
     }
+
+    /// The instruction texts, quoted and comma-separated ("none" if there are none), for
+    /// errors that name what the bundle offers.
+    pub fn instruction_list(&self) -> String {
+        if self.instructions.is_empty() {
+            return "none".into();
+        }
+        let known: Vec<String> = self
+            .instructions
+            .iter()
+            .map(|i| format!("{:?}", i.text))
+            .collect();
+        known.join(", ")
+    }
 }
 
 fn check_versions(file: &str, sig: &GraphSignature, problems: &mut Vec<Problem>) {

@@ -164,12 +164,7 @@ pub fn run(req: &EvalRequest, engine_config: EngineConfig) -> Result<String, cra
                 "task {:?} is not an instruction of {}; it lists: {}",
                 task.text(),
                 m.name,
-                bundle
-                    .instructions
-                    .iter()
-                    .map(|i| format!("{:?}", i.text))
-                    .collect::<Vec<_>>()
-                    .join(", ")
+                bundle.instruction_list()
             ))
         })?;
         languages.push(ins.language.clone());

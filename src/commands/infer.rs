@@ -48,10 +48,9 @@ pub fn run(req: &InferRequest, engine_config: EngineConfig) -> Result<String, cr
             .instruction(text)
             .map(|i| i.language.clone())
             .ok_or_else(|| {
-                let known: Vec<String> = bundle.instructions.iter().map(|i| format!("{:?}", i.text)).collect();
                 PolicyError::Request(format!(
                     "instruction {text:?} is not in the bundle; it lists: {}; or pass --lang FILE with an embedding",
-                    if known.is_empty() { "none".to_string() } else { known.join(", ") }
+                    bundle.instruction_list()
                 ))
             })?,
         LanguageChoice::File(path) => npz::read_language(path, bundle.dims.tokens, bundle.dims.lang_dim)?,

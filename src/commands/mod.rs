@@ -28,12 +28,7 @@ pub(crate) fn instruction_language(
         Some(t) => bundle.instruction(t).ok_or_else(|| {
             PolicyError::Request(format!(
                 "instruction {t:?} is not in the bundle; it lists: {}",
-                bundle
-                    .instructions
-                    .iter()
-                    .map(|i| format!("{:?}", i.text))
-                    .collect::<Vec<_>>()
-                    .join(", ")
+                bundle.instruction_list()
             ))
         })?,
         None => bundle.instructions.first().ok_or_else(|| {
