@@ -1,4 +1,4 @@
-//! The IoBinding path of the sampler: encoder outputs stay where the provider put them.
+//! The IoBinding backend of the sampler: encoder outputs stay where the provider put them.
 //!
 //! On CUDA and TensorRT the plain path hands encoder outputs to the denoiser as values that
 //! already live on the GPU too, but every `run` re-validates and re-binds all inputs. Here each
@@ -12,24 +12,25 @@
 //! whose outputs are the next step's inputs, and only the last step's result comes back to the
 //! host. With inpainting guidance, which edits the actions on the host every step, the
 //! candidates move per step instead (the update then runs on the host, as in the plain path).
-//! Either way the arithmetic and its order are the plain path's, so on the CPU both paths give
-//! bit-identical chunks.
+//! Either way the loop is [`super::sampler::sample`], the plain path's, and the Euler graph does
+//! the same arithmetic as `scaled_add`, so on the CPU both paths give bit-identical chunks.
 //!
 //! Only owned tensors are ever bound: binding a borrowed `TensorRef` takes ONNX Runtime's
 //! global lock twice and deadlocks.
 
-use std::{collections::HashMap, time::Instant};
+use std::collections::HashMap;
 
 use ndarray::{Array1, Array3, Array4};
 use ort::{
     memory::{AllocationDevice, AllocatorType, MemoryInfo, MemoryType},
-    session::IoBinding,
+    session::{IoBinding, SessionOutputs},
     value::{DynValue, Tensor},
 };
 
 use super::{
-    extract, finite, keep_outputs, run_err, ChunkTiming, Guidance, ObsValues, Plan, Policy,
-    PolicyError, Source, Stage,
+    keep_outputs, no_verifier, run_err,
+    sampler::{Backend, Candidates, Outputs},
+    Graphs, ObsValues, Plan, PolicyError, Source, Stage, Step,
 };
 use crate::engine::{Engine, GraphSession, Provider};
 
@@ -73,6 +74,7 @@ impl Bound {
     }
 }
 
+/// An IoBinding failure of `what` (an input or output name) of `graph`.
 fn bind_err(graph: &str, what: &str, e: impl std::fmt::Display) -> PolicyError {
     PolicyError::Run {
         graph: graph.to_string(),
@@ -118,14 +120,11 @@ fn bind_step_inputs(
     t: &Array1<f32>,
 ) -> Result<(), PolicyError> {
     let label = plan.label.as_str();
-    let owned = |a: ndarray::ArrayD<f32>, what: &str| {
-        Tensor::from_array(a).map_err(|e| bind_err(label, what, e))
-    };
     for (name, source) in &plan.inputs {
         let value = match source {
-            Source::XAction => owned(x_action.clone().into_dyn(), name)?,
-            Source::XMotion | Source::Motion => owned(x_motion.clone().into_dyn(), name)?,
-            Source::T => owned(t.clone().into_dyn(), name)?,
+            Source::XAction => owned(x_action.clone().into_dyn(), label, name)?,
+            Source::XMotion | Source::Motion => owned(x_motion.clone().into_dyn(), label, name)?,
+            Source::T => owned(t.clone().into_dyn(), label, name)?,
             _ => continue,
         };
         binding
@@ -135,190 +134,167 @@ fn bind_step_inputs(
     Ok(())
 }
 
-/// Final candidates (actions, motion) and the verifier's scores, if it ran.
-type Sampled = (Array3<f32>, Array4<f32>, Option<Array1<f32>>);
+/// One chunk's graphs run through IoBinding, one binding per graph and chunk.
+pub(super) struct Binding<'p> {
+    /// The graphs and the encoder's outputs.
+    graphs: Graphs<'p>,
+    /// Memory and the Euler session.
+    bound: &'p mut Bound,
+    /// The denoiser's binding, its observation and cache inputs bound once per chunk.
+    steps: Option<IoBinding>,
+    /// The Euler graph's binding, while candidates are on the device.
+    euler: Option<IoBinding>,
+    /// The verifier's binding, kept here because its outputs borrow it.
+    verifying: Option<IoBinding>,
+}
 
-/// Encoder, N denoising steps and the verifier over IoBinding. Same arithmetic, same order as
-/// the plain path in `Policy::infer_guided`; returns the final candidates and the scores.
-#[allow(clippy::too_many_arguments)]
-pub(super) fn sample(
-    policy: &mut Policy,
-    obs: &ObsValues,
-    (mut x_action, mut x_motion): (Array3<f32>, Array4<f32>),
-    guidance: Option<&Guidance>,
-    initial_action: Option<&Array3<f32>>,
-    k: usize,
-    timing: &mut ChunkTiming,
-) -> Result<Sampled, PolicyError> {
-    let memory = policy
-        .binding
-        .as_mut()
-        .ok_or_else(|| PolicyError::Request("IoBinding is not set up for this policy".into()))?;
+impl<'p> Binding<'p> {
+    /// A backend for `graphs` on `bound`'s memory; bindings are made as the loop needs them.
+    pub(super) fn new(graphs: Graphs<'p>, bound: &'p mut Bound) -> Self {
+        Self {
+            graphs,
+            bound,
+            steps: None,
+            euler: None,
+            verifying: None,
+        }
+    }
+}
 
-    // Encoder, once: its kept outputs are bound to the provider's memory and stay there.
-    let encoder_span = crate::stage_span!("encoder").entered();
-    let t0 = Instant::now();
-    let Stage { plan, session } = &mut policy.encoder;
-    let label = plan.label.as_str();
-    let cache: HashMap<String, DynValue> = {
+/// Candidates on the graphs' device between steps, as ONNX Runtime values.
+pub(super) struct OnDevice {
+    /// Actions `[K, H, A]`.
+    action: DynValue,
+    /// Motion `[K, H, Vm, 10]`.
+    motion: DynValue,
+    /// The shape of `action`, which every step's velocity must have.
+    action_shape: Vec<usize>,
+    /// The shape of `motion`, likewise.
+    motion_shape: Vec<usize>,
+}
+
+/// The loop called a step method before [`Backend::start_steps`] or [`Backend::upload`].
+fn not_started(graph: &str) -> PolicyError {
+    run_err(graph, "IoBinding used before the steps were set up")
+}
+
+impl Backend for Binding<'_> {
+    /// Noise goes in once; only the last step's result comes back.
+    type Device = OnDevice;
+
+    fn encode(&mut self) -> Result<(), PolicyError> {
+        // Its kept outputs are bound to the provider's memory and stay there.
+        let g = &mut self.graphs;
+        let Stage { plan, session } = &mut *g.encoder;
+        let label = plan.label.as_str();
         let mut binding = session
             .session
             .create_binding()
             .map_err(|e| run_err(label, e))?;
-        bind_chunk_inputs(plan, &mut binding, obs, &HashMap::new())?;
-        for name in &policy.kept_outputs {
+        bind_chunk_inputs(plan, &mut binding, g.obs, &HashMap::new())?;
+        for name in g.kept_outputs {
             binding
-                .bind_output_to_device(name, &memory.device)
+                .bind_output_to_device(name, &self.bound.device)
                 .map_err(|e| bind_err(label, name, e))?;
         }
         let mut out = session
             .session
             .run_binding(&binding)
             .map_err(|e| run_err(label, e))?;
-        keep_outputs(label, &policy.kept_outputs, &mut out)?
-    };
-    timing.encoder = t0.elapsed();
-    drop(encoder_span);
-
-    // Denoiser: one binding for all steps; the cache is bound once.
-    let Stage { plan, session } = &mut policy.denoiser;
-    let label = plan.label.clone();
-    let mut binding = session
-        .session
-        .create_binding()
-        .map_err(|e| run_err(&label, e))?;
-    bind_chunk_inputs(plan, &mut binding, obs, &cache)?;
-    let mut t_buf = Array1::<f32>::zeros(k);
-    if guidance.is_none() {
-        (x_action, x_motion) = device_steps(
-            &policy.steps,
-            plan,
-            session,
-            &mut binding,
-            memory,
-            (x_action, x_motion),
-            &mut t_buf,
-            timing,
-        )?;
-    } else {
-        let mut t_buf = Array1::<f32>::zeros(k);
-        for (i, step) in policy.steps.iter().enumerate() {
-            let _step_span = crate::stage_span!("denoise_step", step = i).entered();
-            t_buf.fill(step.t);
-            let t0 = Instant::now();
-            if let (Some(g), Some(eps)) = (guidance, initial_action) {
-                g.apply(&mut x_action, eps, policy.sigmas[i] as f32);
-            }
-            bind_step_inputs(plan, &mut binding, &x_action, &x_motion, &t_buf)?;
-            // Re-bound every step: the binding would otherwise hand back the same buffers.
-            for name in ["v_action", "v_motion"] {
-                binding
-                    .bind_output_to_device(name, &memory.host)
-                    .map_err(|e| bind_err(&label, name, e))?;
-            }
-            let out = session
-                .session
-                .run_binding(&binding)
-                .map_err(|e| run_err(&label, e))?;
-            let v_action = extract(&label, &out, "v_action", x_action.shape())?;
-            let v_motion = extract(&label, &out, "v_motion", x_motion.shape())?;
-            finite(&label, "v_action", Some(i), v_action.iter())?;
-            finite(&label, "v_motion", Some(i), v_motion.iter())?;
-            x_action.scaled_add(
-                step.dt,
-                &v_action
-                    .into_dimensionality::<ndarray::Ix3>()
-                    .map_err(|e| run_err(&label, e))?,
-            );
-            x_motion.scaled_add(
-                step.dt,
-                &v_motion
-                    .into_dimensionality::<ndarray::Ix4>()
-                    .map_err(|e| run_err(&label, e))?,
-            );
-            timing.steps.push(t0.elapsed());
-        }
-    }
-    drop(binding);
-    if let (Some(g), Some(eps)) = (guidance, initial_action) {
-        g.apply(&mut x_action, eps, 0.0);
+        g.cache = keep_outputs(label, g.kept_outputs, &mut out)?;
+        Ok(())
     }
 
-    // Verifier: reads the same device-resident cache.
-    let scores = match (&mut policy.verifier, k > 1) {
-        (Some(Stage { plan, session }), true) => {
-            let _span = crate::stage_span!("verifier").entered();
-            let t0 = Instant::now();
-            let label = plan.label.as_str();
-            let mut binding = session
-                .session
-                .create_binding()
-                .map_err(|e| run_err(label, e))?;
-            bind_chunk_inputs(plan, &mut binding, obs, &cache)?;
-            bind_step_inputs(plan, &mut binding, &x_action, &x_motion, &t_buf)?;
+    fn start_steps(&mut self) -> Result<(), PolicyError> {
+        // One binding for all steps: the observation and the cache are bound once.
+        let g = &mut self.graphs;
+        let Stage { plan, session } = &mut *g.denoiser;
+        let mut binding = session
+            .session
+            .create_binding()
+            .map_err(|e| run_err(&plan.label, e))?;
+        bind_chunk_inputs(plan, &mut binding, g.obs, &g.cache)?;
+        self.steps = Some(binding);
+        Ok(())
+    }
+
+    fn upload(
+        &mut self,
+        x_action: Array3<f32>,
+        x_motion: Array4<f32>,
+    ) -> Result<Candidates<OnDevice>, PolicyError> {
+        let label = self.graphs.denoiser.plan.label.as_str();
+        let (action_shape, motion_shape) = (x_action.shape().to_vec(), x_motion.shape().to_vec());
+        let action = owned(x_action.into_dyn(), label, "x_action")?;
+        let motion = owned(x_motion.into_dyn(), label, "x_motion")?;
+        let euler = self
+            .bound
+            .euler
+            .session
+            .create_binding()
+            .map_err(|e| run_err("euler", e))?;
+        self.euler = Some(euler);
+        Ok(Candidates::Device(OnDevice {
+            action,
+            motion,
+            action_shape,
+            motion_shape,
+        }))
+    }
+
+    fn velocity(
+        &mut self,
+        x_action: &Array3<f32>,
+        x_motion: &Array4<f32>,
+        t: &Array1<f32>,
+    ) -> Result<Outputs<'_>, PolicyError> {
+        let Stage { plan, session } = &mut *self.graphs.denoiser;
+        let label = plan.label.as_str();
+        let binding = self.steps.as_mut().ok_or_else(|| not_started(label))?;
+        bind_step_inputs(plan, binding, x_action, x_motion, t)?;
+        // Re-bound every step: the binding would otherwise hand back the same buffers.
+        for name in ["v_action", "v_motion"] {
             binding
-                .bind_output_to_device("score", &memory.host)
-                .map_err(|e| bind_err(label, "score", e))?;
-            let out = session
-                .session
-                .run_binding(&binding)
-                .map_err(|e| run_err(label, e))?;
-            let score = extract(label, &out, "score", &[k])?;
-            finite(label, "score", None, score.iter())?;
-            let score: Array1<f32> = score.iter().copied().collect();
-            timing.verifier = Some(t0.elapsed());
-            Some(score)
+                .bind_output_to_device(name, &self.bound.host)
+                .map_err(|e| bind_err(label, name, e))?;
         }
-        _ => None,
-    };
-    Ok((x_action, x_motion, scores))
-}
+        let values = session
+            .session
+            .run_binding(binding)
+            .map_err(|e| run_err(label, e))?;
+        Ok(Outputs {
+            graph: label,
+            values,
+        })
+    }
 
-/// The denoising steps with the candidates on the device: noise in once, result out once.
-#[allow(clippy::too_many_arguments)]
-fn device_steps(
-    steps: &[super::Step],
-    plan: &Plan,
-    session: &mut GraphSession,
-    binding: &mut IoBinding,
-    bound: &mut Bound,
-    (x_action, x_motion): (Array3<f32>, Array4<f32>),
-    t_buf: &mut Array1<f32>,
-    timing: &mut ChunkTiming,
-) -> Result<(Array3<f32>, Array4<f32>), PolicyError> {
-    let label = plan.label.as_str();
-    let (action_shape, motion_shape) = (x_action.shape().to_vec(), x_motion.shape().to_vec());
-    let owned = |a: ndarray::ArrayD<f32>, what: &str| -> Result<DynValue, PolicyError> {
-        Tensor::from_array(a)
-            .map(|t| t.into_dyn())
-            .map_err(|e| bind_err(label, what, e))
-    };
-    let mut xa = owned(x_action.into_dyn(), "x_action")?;
-    let mut xm = owned(x_motion.into_dyn(), "x_motion")?;
-    let mut euler_binding = bound
-        .euler
-        .session
-        .create_binding()
-        .map_err(|e| run_err("euler", e))?;
-    for (i, step) in steps.iter().enumerate() {
-        let _step_span = crate::stage_span!("denoise_step", step = i).entered();
-        let t0 = Instant::now();
-        t_buf.fill(step.t);
+    fn advance(
+        &mut self,
+        x: &mut OnDevice,
+        step: &Step,
+        t: &Array1<f32>,
+        last: bool,
+    ) -> Result<(), PolicyError> {
+        let Stage { plan, session } = &mut *self.graphs.denoiser;
+        let label = plan.label.as_str();
+        let binding = self.steps.as_mut().ok_or_else(|| not_started(label))?;
+        let euler_binding = self.euler.as_mut().ok_or_else(|| not_started("euler"))?;
         for (name, source) in &plan.inputs {
             let r = match source {
-                Source::XAction => binding.bind_input(name, &xa),
-                Source::XMotion | Source::Motion => binding.bind_input(name, &xm),
+                Source::XAction => binding.bind_input(name, &x.action),
+                Source::XMotion | Source::Motion => binding.bind_input(name, &x.motion),
                 Source::T => {
-                    let t = owned(t_buf.clone().into_dyn(), name)?;
+                    let t = owned(t.clone().into_dyn(), label, name)?;
                     binding.bind_input(name, &t)
                 }
                 _ => continue,
             };
             r.map_err(|e| bind_err(label, name, e))?;
         }
+        // Velocities stay on the device: only the Euler graph reads them.
         for name in ["v_action", "v_motion"] {
             binding
-                .bind_output_to_device(name, &bound.device)
+                .bind_output_to_device(name, &self.bound.device)
                 .map_err(|e| bind_err(label, name, e))?;
         }
         let (va, vm) = {
@@ -326,36 +302,16 @@ fn device_steps(
                 .session
                 .run_binding(binding)
                 .map_err(|e| run_err(label, e))?;
-            let mut take = |name: &str, want: &[usize]| -> Result<DynValue, PolicyError> {
-                let v = out.remove(name).ok_or_else(|| PolicyError::Output {
-                    graph: label.into(),
-                    output: name.into(),
-                    got: "nothing".into(),
-                    expected: format!("float32 {want:?}"),
-                })?;
-                let shape: Option<Vec<i64>> = v.dtype().tensor_shape().map(|s| s.to_vec());
-                let want_i: Vec<i64> = want.iter().map(|&d| d as i64).collect();
-                if shape.as_deref() != Some(want_i.as_slice()) {
-                    return Err(PolicyError::Output {
-                        graph: label.into(),
-                        output: name.into(),
-                        got: format!("shape {shape:?}"),
-                        expected: format!("float32 {want:?}"),
-                    });
-                }
-                Ok(v)
-            };
             (
-                take("v_action", &action_shape)?,
-                take("v_motion", &motion_shape)?,
+                take(&mut out, label, "v_action", &x.action_shape)?,
+                take(&mut out, label, "v_motion", &x.motion_shape)?,
             )
         };
-        let last = i + 1 == steps.len();
-        let dt = owned(ndarray::arr1(&[step.dt]).into_dyn(), "dt")?;
+        let dt = owned(ndarray::arr1(&[step.dt]).into_dyn(), label, "dt")?;
         for (name, value) in [
-            ("x_action", &xa),
+            ("x_action", &x.action),
             ("v_action", &va),
-            ("x_motion", &xm),
+            ("x_motion", &x.motion),
             ("v_motion", &vm),
             ("dt", &dt),
         ] {
@@ -364,16 +320,21 @@ fn device_steps(
                 .map_err(|e| bind_err("euler", name, e))?;
         }
         // The last step's candidates come back to the host; earlier ones stay on the device.
-        let target = if last { &bound.host } else { &bound.device };
+        let target = if last {
+            &self.bound.host
+        } else {
+            &self.bound.device
+        };
         for name in ["x_action_next", "x_motion_next"] {
             euler_binding
                 .bind_output_to_device(name, target)
                 .map_err(|e| bind_err("euler", name, e))?;
         }
-        let mut out = bound
+        let mut out = self
+            .bound
             .euler
             .session
-            .run_binding(&euler_binding)
+            .run_binding(euler_binding)
             .map_err(|e| run_err("euler", e))?;
         let missing = |name: &str| PolicyError::Output {
             graph: "euler".into(),
@@ -381,34 +342,116 @@ fn device_steps(
             got: "nothing".into(),
             expected: "the updated candidates".into(),
         };
-        xa = out
+        x.action = out
             .remove("x_action_next")
             .ok_or_else(|| missing("x_action_next"))?;
-        xm = out
+        x.motion = out
             .remove("x_motion_next")
             .ok_or_else(|| missing("x_motion_next"))?;
-        timing.steps.push(t0.elapsed());
+        Ok(())
     }
-    let host =
-        |v: &DynValue, name: &str, shape: &[usize]| -> Result<ndarray::ArrayD<f32>, PolicyError> {
-            let a = v
-                .try_extract_array::<f32>()
-                .map_err(|e| PolicyError::Output {
-                    graph: label.into(),
-                    output: name.into(),
-                    got: e.to_string(),
-                    expected: format!("float32 {shape:?} on the host"),
-                })?
-                .to_owned();
-            // Velocities were never read on the host: a NaN anywhere shows in the result.
-            finite(label, name, None, a.iter())?;
-            Ok(a)
+
+    fn download(&mut self, x: OnDevice) -> Result<(Array3<f32>, Array4<f32>), PolicyError> {
+        let label = self.graphs.denoiser.plan.label.as_str();
+        let x_action = to_host(label, &x.action, "x_action", &x.action_shape)?
+            .into_dimensionality::<ndarray::Ix3>()
+            .map_err(|e| run_err(label, e))?;
+        let x_motion = to_host(label, &x.motion, "x_motion", &x.motion_shape)?
+            .into_dimensionality::<ndarray::Ix4>()
+            .map_err(|e| run_err(label, e))?;
+        Ok((x_action, x_motion))
+    }
+
+    fn denoiser(&self) -> &str {
+        &self.graphs.denoiser.plan.label
+    }
+
+    fn has_verifier(&self) -> bool {
+        self.graphs.verifier.is_some()
+    }
+
+    fn verify(
+        &mut self,
+        x_action: &Array3<f32>,
+        x_motion: &Array4<f32>,
+        t: &Array1<f32>,
+    ) -> Result<Outputs<'_>, PolicyError> {
+        // The steps are over; their bindings go before the verifier's is made.
+        self.steps = None;
+        self.euler = None;
+        // Reads the same device-resident cache.
+        let g = &mut self.graphs;
+        let Some(Stage { plan, session }) = g.verifier.as_deref_mut() else {
+            return Err(no_verifier());
         };
-    let x_action = host(&xa, "x_action", &action_shape)?
-        .into_dimensionality::<ndarray::Ix3>()
-        .map_err(|e| run_err(label, e))?;
-    let x_motion = host(&xm, "x_motion", &motion_shape)?
-        .into_dimensionality::<ndarray::Ix4>()
-        .map_err(|e| run_err(label, e))?;
-    Ok((x_action, x_motion))
+        let label = plan.label.as_str();
+        let mut binding = session
+            .session
+            .create_binding()
+            .map_err(|e| run_err(label, e))?;
+        bind_chunk_inputs(plan, &mut binding, g.obs, &g.cache)?;
+        bind_step_inputs(plan, &mut binding, x_action, x_motion, t)?;
+        binding
+            .bind_output_to_device("score", &self.bound.host)
+            .map_err(|e| bind_err(label, "score", e))?;
+        let binding = self.verifying.insert(binding);
+        let values = session
+            .session
+            .run_binding(binding)
+            .map_err(|e| run_err(label, e))?;
+        Ok(Outputs {
+            graph: label,
+            values,
+        })
+    }
+}
+
+/// A freshly owned tensor: the only kind ever bound (a borrowed one deadlocks).
+fn owned(a: ndarray::ArrayD<f32>, graph: &str, what: &str) -> Result<DynValue, PolicyError> {
+    Tensor::from_array(a)
+        .map(|t| t.into_dyn())
+        .map_err(|e| bind_err(graph, what, e))
+}
+
+/// Takes output `name` of `graph` out of `out`, refused unless its shape is `want`.
+fn take(
+    out: &mut SessionOutputs<'_>,
+    graph: &str,
+    name: &str,
+    want: &[usize],
+) -> Result<DynValue, PolicyError> {
+    let v = out.remove(name).ok_or_else(|| PolicyError::Output {
+        graph: graph.into(),
+        output: name.into(),
+        got: "nothing".into(),
+        expected: format!("float32 {want:?}"),
+    })?;
+    let shape: Option<Vec<i64>> = v.dtype().tensor_shape().map(|s| s.to_vec());
+    let want_i: Vec<i64> = want.iter().map(|&d| d as i64).collect();
+    if shape.as_deref() != Some(want_i.as_slice()) {
+        return Err(PolicyError::Output {
+            graph: graph.into(),
+            output: name.into(),
+            got: format!("shape {shape:?}"),
+            expected: format!("float32 {want:?}"),
+        });
+    }
+    Ok(v)
+}
+
+/// Copies candidates `name` (on host memory after the last step) into a host array.
+fn to_host(
+    graph: &str,
+    v: &DynValue,
+    name: &str,
+    shape: &[usize],
+) -> Result<ndarray::ArrayD<f32>, PolicyError> {
+    Ok(v.try_extract_array::<f32>()
+        .map_err(|e| PolicyError::Output {
+            graph: graph.into(),
+            output: name.into(),
+            got: e.to_string(),
+            expected: format!("float32 {shape:?} on the host"),
+        })?
+        .to_owned())
 }

@@ -8,11 +8,16 @@
 //!                        ▼                ▼
 //!                  x_action, x_motion ──► verifier ──► score [K] ──► first argmax ──► decode
 //! ```
+//!
+//! That loop is written once (`sampler`), over a backend that runs the graphs: plain `run`
+//! calls (`host`) or IoBinding (`bound`), chosen at load time.
 
 mod bound;
 mod error;
 mod guidance;
+mod host;
 mod inputs;
+mod sampler;
 pub mod schedule;
 
 use std::{
@@ -21,7 +26,7 @@ use std::{
 };
 
 use ndarray::{Array1, Array2, Array3, ArrayView, Axis, Dimension};
-use ort::value::{DynValue, Tensor, TensorRef};
+use ort::value::{DynValue, Tensor};
 
 pub use error::PolicyError;
 pub use guidance::Guidance;
@@ -39,18 +44,28 @@ pub const MAX_CANDIDATES: usize = 1024;
 /// Where one graph input comes from.
 #[derive(Debug, Clone, PartialEq, Eq)]
 enum Source {
+    /// The observation's camera images.
     Images,
+    /// The instruction's token embeddings.
     Lang,
+    /// Which language tokens are real.
     LangMask,
+    /// The normalised robot state.
     State,
+    /// The candidates' actions.
     XAction,
+    /// The candidates' motion.
     XMotion,
+    /// Flow time of the step.
     T,
+    /// The verifier's name for the candidates' motion.
     Motion,
+    /// An encoder output of this name.
     Encoder(String),
 }
 
 impl Source {
+    /// The source an input of this name is fed from; unknown names are encoder outputs.
     fn of(name: &str) -> Source {
         match name {
             "images" => Source::Images,
@@ -69,12 +84,17 @@ impl Source {
 /// What a graph takes and from where; kept apart from the session so both can be borrowed
 /// at once (the plan shared, the session mutably) without cloning per step.
 struct Plan {
+    /// The graph's file name, for messages.
     label: String,
+    /// Each input's name and where its value comes from, in signature order.
     inputs: Vec<(String, Source)>,
 }
 
+/// One graph of the bundle: its plan and its session.
 struct Stage {
+    /// What it takes.
     plan: Plan,
+    /// Where it runs.
     session: GraphSession,
 }
 
@@ -122,12 +142,19 @@ pub struct Chunk {
 
 /// A loaded bundle ready to produce chunks.
 pub struct Policy {
+    /// The bundle the graphs came from.
     bundle: Bundle,
+    /// Its tensor sizes.
     dims: Dims,
+    /// The Euler schedule: flow time and step size of each denoising step.
     steps: Vec<Step>,
+    /// The noise level at each step, for inpainting guidance.
     sigmas: Vec<f64>,
+    /// Runs once per chunk.
     encoder: Stage,
+    /// Runs once per step.
     denoiser: Stage,
+    /// Scores the candidates, if the bundle has one.
     verifier: Option<Stage>,
     /// Encoder outputs some later graph consumes.
     kept_outputs: Vec<String>,
@@ -387,9 +414,7 @@ impl Policy {
                 )));
             }
         }
-        let (mut x_action, mut x_motion) = noise.draw(k, &self.dims)?;
-        // Inpainting needs each candidate's starting noise at every step.
-        let initial_action = guidance.map(|_| x_action.clone());
+        let noise = noise.draw(k, &self.dims)?;
         let mut timing = ChunkTiming::default();
 
         // Observation-level tensors: built once, batch 1, shared by every graph by reference.
@@ -410,87 +435,24 @@ impl Policy {
         };
         drop(preprocess);
 
-        if self.binding.is_some() {
-            let (x_action, x_motion, scores) = bound::sample(
-                self,
-                &obs_values,
-                (x_action, x_motion),
-                guidance,
-                initial_action.as_ref(),
-                k,
-                &mut timing,
-            )?;
-            return Ok(self.decode(x_action, x_motion, scores, timing, started));
-        }
-
-        // Encoder, once. Its outputs stay ONNX Runtime values.
-        let encoder_span = crate::stage_span!("encoder").entered();
-        let t0 = Instant::now();
-        let no_cache = HashMap::new();
-        let Stage { plan, session } = &mut self.encoder;
-        let cache: HashMap<String, DynValue> = {
-            let inputs = feed(plan, &obs_values, &no_cache, None)?;
-            let mut out = run(session, &plan.label, inputs)?;
-            keep_outputs(&plan.label, &self.kept_outputs, &mut out)?
+        let graphs = Graphs {
+            encoder: &mut self.encoder,
+            denoiser: &mut self.denoiser,
+            verifier: self.verifier.as_mut(),
+            kept_outputs: &self.kept_outputs,
+            obs: &obs_values,
+            cache: HashMap::new(),
         };
-        timing.encoder = t0.elapsed();
-        drop(encoder_span);
-
-        // N Euler steps, all K candidates in one call each.
-        let mut t_buf = Array1::<f32>::zeros(k);
-        for (i, step) in self.steps.iter().enumerate() {
-            t_buf.fill(step.t);
-            let _step_span = crate::stage_span!("denoise_step", step = i).entered();
-            let t0 = Instant::now();
-            if let (Some(g), Some(eps)) = (guidance, &initial_action) {
-                g.apply(&mut x_action, eps, self.sigmas[i] as f32);
+        let (steps, sigmas) = (&self.steps, &self.sigmas);
+        let (x_action, x_motion, scores) = match &mut self.binding {
+            Some(bound) => {
+                let mut backend = bound::Binding::new(graphs, bound);
+                sampler::sample(&mut backend, steps, sigmas, noise, guidance, &mut timing)?
             }
-            let Stage { plan, session } = &mut self.denoiser;
-            let label = plan.label.as_str();
-            {
-                let dynamic = Dynamic::new(&x_action, &x_motion, &t_buf, label)?;
-                let inputs = feed(plan, &obs_values, &cache, Some(&dynamic))?;
-                let out = run(session, label, inputs)?;
-                let v_action = extract(label, &out, "v_action", x_action.shape())?;
-                let v_motion = extract(label, &out, "v_motion", x_motion.shape())?;
-                finite(label, "v_action", Some(i), v_action.iter())?;
-                finite(label, "v_motion", Some(i), v_motion.iter())?;
-                drop(dynamic);
-                x_action.scaled_add(
-                    step.dt,
-                    &v_action
-                        .into_dimensionality::<ndarray::Ix3>()
-                        .map_err(|e| run_err(label, e))?,
-                );
-                x_motion.scaled_add(
-                    step.dt,
-                    &v_motion
-                        .into_dimensionality::<ndarray::Ix4>()
-                        .map_err(|e| run_err(label, e))?,
-                );
+            None => {
+                let mut backend = host::Host(graphs);
+                sampler::sample(&mut backend, steps, sigmas, noise, guidance, &mut timing)?
             }
-            timing.steps.push(t0.elapsed());
-        }
-        if let (Some(g), Some(eps)) = (guidance, &initial_action) {
-            g.apply(&mut x_action, eps, 0.0);
-        }
-
-        // Verifier picks among candidates; with one candidate there is nothing to pick.
-        let scores = match (&mut self.verifier, k > 1) {
-            (Some(Stage { plan, session }), true) => {
-                let _span = crate::stage_span!("verifier").entered();
-                let t0 = Instant::now();
-                let label = plan.label.as_str();
-                let dynamic = Dynamic::new(&x_action, &x_motion, &t_buf, label)?;
-                let inputs = feed(plan, &obs_values, &cache, Some(&dynamic))?;
-                let out = run(session, label, inputs)?;
-                let score = extract(label, &out, "score", &[k])?;
-                finite(label, "score", None, score.iter())?;
-                let score: Array1<f32> = score.iter().copied().collect();
-                timing.verifier = Some(t0.elapsed());
-                Some(score)
-            }
-            _ => None,
         };
         Ok(self.decode(x_action, x_motion, scores, timing, started))
     }
@@ -535,78 +497,37 @@ impl Policy {
     }
 }
 
+/// The observation as ONNX Runtime tensors, batch 1, built once per chunk.
 struct ObsValues {
+    /// uint8 `[1, V, height, width, 3]`.
     images: Tensor<u8>,
+    /// float32 `[1, tokens, lang_dim]`.
     lang: Tensor<f32>,
+    /// bool `[1, tokens]`.
     lang_mask: Tensor<bool>,
+    /// float32 `[1, state_dim]`, normalised.
     state: Tensor<f32>,
 }
 
-/// The per-step tensors, borrowed zero-copy from the sampler's buffers.
-struct Dynamic<'a> {
-    x_action: TensorRef<'a, f32>,
-    x_motion: TensorRef<'a, f32>,
-    t: TensorRef<'a, f32>,
+/// One chunk's graphs and what they share, as a sampler backend borrows them from the policy.
+struct Graphs<'p> {
+    /// Runs once per chunk.
+    encoder: &'p mut Stage,
+    /// Runs once per step.
+    denoiser: &'p mut Stage,
+    /// Scores the final candidates, if the bundle has one.
+    verifier: Option<&'p mut Stage>,
+    /// Encoder outputs some later graph consumes.
+    kept_outputs: &'p [String],
+    /// The observation, shared by every graph.
+    obs: &'p ObsValues,
+    /// The kept encoder outputs, filled by the backend's encoder run.
+    cache: HashMap<String, DynValue>,
 }
 
-impl<'a> Dynamic<'a> {
-    fn new(
-        x_action: &'a Array3<f32>,
-        x_motion: &'a ndarray::Array4<f32>,
-        t: &'a Array1<f32>,
-        label: &str,
-    ) -> Result<Self, PolicyError> {
-        Ok(Self {
-            x_action: TensorRef::from_array_view(x_action.view()).map_err(|e| run_err(label, e))?,
-            x_motion: TensorRef::from_array_view(x_motion.view()).map_err(|e| run_err(label, e))?,
-            t: TensorRef::from_array_view(t.view()).map_err(|e| run_err(label, e))?,
-        })
-    }
-}
-
-type Inputs<'i, 'v> = Vec<(
-    std::borrow::Cow<'i, str>,
-    ort::session::SessionInputValue<'v>,
-)>;
-
-fn feed<'i, 'v>(
-    plan: &'i Plan,
-    obs: &'v ObsValues,
-    cache: &'v HashMap<String, DynValue>,
-    dynamic: Option<&'v Dynamic<'_>>,
-) -> Result<Inputs<'i, 'v>, PolicyError> {
-    let missing = |name: &str| {
-        PolicyError::Request(format!(
-            "{}: input {name} has no value at this stage",
-            plan.label
-        ))
-    };
-    plan.inputs
-        .iter()
-        .map(|(name, source)| {
-            let value: ort::session::SessionInputValue<'v> = match source {
-                Source::Images => (&obs.images).into(),
-                Source::Lang => (&obs.lang).into(),
-                Source::LangMask => (&obs.lang_mask).into(),
-                Source::State => (&obs.state).into(),
-                Source::XAction => dynamic.ok_or_else(|| missing(name))?.x_action.view().into(),
-                Source::XMotion | Source::Motion => {
-                    dynamic.ok_or_else(|| missing(name))?.x_motion.view().into()
-                }
-                Source::T => dynamic.ok_or_else(|| missing(name))?.t.view().into(),
-                Source::Encoder(n) => cache.get(n).ok_or_else(|| missing(name))?.into(),
-            };
-            Ok((std::borrow::Cow::Borrowed(name.as_str()), value))
-        })
-        .collect()
-}
-
-fn run<'s>(
-    session: &'s mut GraphSession,
-    label: &str,
-    inputs: Inputs<'_, '_>,
-) -> Result<ort::session::SessionOutputs<'s>, PolicyError> {
-    session.session.run(inputs).map_err(|e| run_err(label, e))
+/// The verifier was asked for though the bundle has none (the loop checks first).
+fn no_verifier() -> PolicyError {
+    PolicyError::Request("bundle has no verifier graph".into())
 }
 
 /// Takes the encoder outputs later graphs consume out of `out`, as ONNX Runtime values.
@@ -629,6 +550,7 @@ fn keep_outputs(
         .collect()
 }
 
+/// A failed `run` (or a result it gave that cannot be read) of `graph`.
 fn run_err(graph: &str, e: impl std::fmt::Display) -> PolicyError {
     PolicyError::Run {
         graph: graph.to_string(),
@@ -636,54 +558,7 @@ fn run_err(graph: &str, e: impl std::fmt::Display) -> PolicyError {
     }
 }
 
-fn extract<'o>(
-    graph: &str,
-    out: &'o ort::session::SessionOutputs<'_>,
-    name: &str,
-    shape: &[usize],
-) -> Result<ndarray::ArrayViewD<'o, f32>, PolicyError> {
-    let value = out.get(name).ok_or_else(|| PolicyError::Output {
-        graph: graph.into(),
-        output: name.into(),
-        got: "nothing".into(),
-        expected: format!("float32 {shape:?}"),
-    })?;
-    let view = value
-        .try_extract_array::<f32>()
-        .map_err(|e| PolicyError::Output {
-            graph: graph.into(),
-            output: name.into(),
-            got: e.to_string(),
-            expected: format!("float32 {shape:?}"),
-        })?;
-    if view.shape() != shape {
-        return Err(PolicyError::Output {
-            graph: graph.into(),
-            output: name.into(),
-            got: format!("shape {:?}", view.shape()),
-            expected: format!("float32 {shape:?}"),
-        });
-    }
-    Ok(view)
-}
-
-fn finite<'a>(
-    graph: &str,
-    output: &str,
-    step: Option<usize>,
-    mut values: impl Iterator<Item = &'a f32>,
-) -> Result<(), PolicyError> {
-    match values.position(|v| !v.is_finite()) {
-        None => Ok(()),
-        Some(index) => Err(PolicyError::NonFinite {
-            graph: graph.into(),
-            output: output.into(),
-            step,
-            index,
-        }),
-    }
-}
-
+/// An owned, standard-layout copy of `view` as an ONNX Runtime tensor.
 fn owned_tensor<T, D>(view: ArrayView<'_, T, D>) -> Result<Tensor<T>, PolicyError>
 where
     T: ort::value::PrimitiveTensorElementType + Clone + std::fmt::Debug + 'static,
@@ -697,6 +572,7 @@ where
     })
 }
 
+/// Refuses a language embedding whose shape is not the bundle's.
 fn check_language(lang: &Language, dims: &Dims) -> Result<(), PolicyError> {
     if lang.lang.dim() != (dims.tokens, dims.lang_dim) || lang.mask.len() != dims.tokens {
         return Err(PolicyError::Input {
