@@ -53,14 +53,15 @@ pub struct Config {
 #[derive(Debug, Clone, Default, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct RobotConfig {
-    /// `sim` (default) or `serial:/dev/PATH`.
-    pub kind: Option<String>,
+    /// `sim` (default) or `serial:/dev/PATH[?…]`, checked when the file is read.
+    pub kind: Option<crate::plan::RobotSpec>,
     /// Control rate; default the bundle's `control.rate_hz`.
     pub rate_hz: Option<f64>,
     /// Seed of the simulated scene.
     pub sim_seed: Option<u64>,
-    /// Origin of the reported end-effector position in the base frame (the simulator reports
-    /// `tcp − state_frame_base`), so a bundle trained in a world frame sees its own units.
+    /// Position of the robot base in the frame the policy's state vector uses (m): the state
+    /// reports `tcp + state_frame_base`, so a bundle trained in a world frame sees its own
+    /// units. The safety layer's workspace box stays in the base frame.
     pub state_frame_base: Option<[f64; 3]>,
 }
 

@@ -8,7 +8,17 @@
 //!  policy/   observation ─► encoder (once) ─► K/V cache ─► N flow steps × K candidates
 //!            ─► verifier ─► first argmax ─► decoded action chunk + pixel motion
 //!     │
-//!  commands/ infer, inspect, doctor (the `mowam-run` binary is a thin shell over these)
+//!     │
+//!  plan/     a run decided once: timing, pipeline spec, safety, robot, mode, cores, start-up
+//!     │
+//!  pipeline/ control thread (real time, absolute deadlines) ◄─ chunks ─ inference worker
+//!            observation thread ─► latest observation; robot I/O thread ◄─ commands
+//!     │
+//!  robot/    the simulated arm, or a controller on a serial line (firmware-bridge protocol)
+//!
+//!  rt/       leaf: injected clock, histograms, thread roles and core plan (used by all)
+//!  commands/ run, infer, inspect, doctor, eval, profile (the `mowam-run` binary is a thin
+//!            shell over these)
 //! ```
 //!
 //! The bundle contract is documented in `docs/bundle-format.md`.
@@ -20,10 +30,13 @@ pub mod engine;
 mod error;
 pub mod npz;
 pub mod pipeline;
+pub mod plan;
 pub mod policy;
 pub mod profiling;
 pub mod record;
 pub mod robot;
+pub mod robot_model;
+pub mod rt;
 pub mod sim;
 pub mod tasks;
 

@@ -7,19 +7,18 @@ use common::*;
 use mowam::{
     bundle::Bundle,
     engine::{Engine, EngineConfig},
-    pipeline::{run_fast, PipelineConfig, Play, Producer, SafetyConfig, Timing, Transition},
+    pipeline::{run_fast, PipelineConfig, PipelineSpec, Play, Producer, SafetyConfig, Transition},
     policy::Policy,
     robot::{sim::sim_pair, Command},
     sim::SimConfig,
 };
-use std::time::Duration;
 
-fn setup(transition: Transition) -> (Producer, SimConfig, Timing) {
+fn setup(transition: Transition) -> (Producer, SimConfig, Bundle) {
     let engine = Engine::load(EngineConfig::default()).expect("ONNX Runtime (scripts/setup.sh)");
     let bundle = Bundle::open(tiny()).unwrap();
     let lang = bundle.instructions[0].language.clone();
     let m = bundle.manifest.clone();
-    let policy = Policy::load(bundle, &engine).unwrap();
+    let policy = Policy::load(bundle.clone(), &engine).unwrap();
     let producer = Producer::new(policy, lang, 2, transition, 11).unwrap();
     let sim = SimConfig {
         views: m.observation.views.clone(),
@@ -28,12 +27,11 @@ fn setup(transition: Transition) -> (Producer, SimConfig, Timing) {
         rate_hz: m.control.rate_hz,
         ..SimConfig::default()
     };
-    let timing = Timing {
-        period: Duration::from_secs_f64(1.0 / m.control.rate_hz),
-        execute: m.control.execute,
-        horizon: m.action.horizon,
-    };
-    (producer, sim, timing)
+    (producer, sim, bundle)
+}
+
+fn spec(bundle: &Bundle, config: PipelineConfig, safety: SafetyConfig) -> PipelineSpec {
+    mowam::plan::pipeline_spec(bundle, bundle.manifest.control.rate_hz, config, safety).unwrap()
 }
 
 /// Limits wide enough that the safety layer passes actions through unchanged, so the test sees
@@ -46,12 +44,13 @@ fn permissive() -> SafetyConfig {
         workspace_max: [1e3; 3],
         gripper_min: -1e3,
         gripper_max: 1e3,
+        ..SafetyConfig::default()
     }
 }
 
 /// Runs `steps` in virtual time; returns (step, chunk, index, action) for played steps.
 fn played(transition: Transition, delay: u32, steps: u64) -> Vec<(u64, u64, usize, Vec<f32>)> {
-    let (mut producer, sim, timing) = setup(transition);
+    let (mut producer, sim, bundle) = setup(transition);
     let (mut arm, mut cams) = sim_pair(sim, 3).unwrap();
     let config = PipelineConfig {
         transition,
@@ -63,9 +62,7 @@ fn played(transition: Transition, delay: u32, steps: u64) -> Vec<(u64, u64, usiz
         &mut producer,
         &mut arm,
         &mut cams,
-        &config,
-        &permissive(),
-        timing,
+        &spec(&bundle, config, permissive()),
         delay,
         steps,
         None,
@@ -76,6 +73,7 @@ fn played(transition: Transition, delay: u32, steps: u64) -> Vec<(u64, u64, usiz
                 out.push((step, *chunk, *index, values[..*len].to_vec()));
             }
         },
+        || false,
     )
     .unwrap();
     assert_eq!(report.executor.starvations, 0, "{report:?}");
@@ -141,19 +139,18 @@ fn blend_and_inpaint_smooth_chunk_boundaries() {
 
 #[test]
 fn a_delay_longer_than_execute_is_refused() {
-    let (mut producer, sim, timing) = setup(Transition::Switch);
+    let (mut producer, sim, bundle) = setup(Transition::Switch);
     let (mut arm, mut cams) = sim_pair(sim, 0).unwrap();
     let e = run_fast(
         &mut producer,
         &mut arm,
         &mut cams,
-        &PipelineConfig::default(),
-        &SafetyConfig::default(),
-        timing,
+        &spec(&bundle, PipelineConfig::default(), SafetyConfig::default()),
         11,
         10,
         None,
         |_, _, _, _| {},
+        || false,
     )
     .unwrap_err()
     .to_string();
@@ -234,26 +231,44 @@ fn serial_robots_and_bad_settings_are_clear_errors() {
 
 #[test]
 fn ctrl_c_stops_the_run_holding_and_keeps_the_recording() {
+    use std::io::{BufRead, Read};
     let tmp = tempfile::tempdir().unwrap();
     let rec = tmp.path().join("interrupted.mcap");
-    let child = mowam_run()
-        .args(["run", "--quiet", "--duration", "forever", "--record"])
+    let mut child = mowam_run()
+        .args(["run", "--duration", "forever", "--record"])
         .arg(&rec)
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::piped())
         .spawn()
         .unwrap();
-    // Let it get going (bundle, sessions, warm-up, a few seconds of control).
-    std::thread::sleep(Duration::from_secs(4));
+    // Wait for the run's own progress line to say the loop is under way (however long
+    // start-up takes on this machine), not for a fixed time.
+    let mut stderr = std::io::BufReader::new(child.stderr.take().unwrap());
+    let mut seen = String::new();
+    loop {
+        let mut line = String::new();
+        assert!(
+            stderr.read_line(&mut line).unwrap() > 0,
+            "the run ended before it made progress:\n{seen}"
+        );
+        seen.push_str(&line);
+        let done = line
+            .trim()
+            .strip_prefix("step")
+            .and_then(|r| r.trim().split('/').next())
+            .and_then(|n| n.trim().parse::<u64>().ok());
+        if done.is_some_and(|n| n >= 10) {
+            assert!(line.contains("/until stopped"), "{line}");
+            break;
+        }
+    }
     // SAFETY: sending a signal to our own child process.
     assert_eq!(unsafe { libc::kill(child.id() as i32, libc::SIGINT) }, 0);
+    let mut rest = String::new();
+    stderr.read_to_string(&mut rest).unwrap();
     let out = child.wait_with_output().unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert!(out.status.success(), "{seen}{rest}");
     assert!(stdout.contains("stopped    by interrupt"), "{stdout}");
     let recording = mowam::record::read_recording(&rec).unwrap();
     assert!(recording.complete, "finished cleanly, with its index");
@@ -262,5 +277,115 @@ fn ctrl_c_stops_the_run_holding_and_keeps_the_recording() {
         .iter()
         .filter(|m| m.topic == "/mowam/action")
         .count();
-    assert!(actions > 10, "{actions} actions recorded");
+    assert!(actions >= 10, "{actions} actions recorded");
+}
+
+#[test]
+fn the_progress_line_counts_the_episodes_steps() {
+    let (code, _, err) = run(mowam_run()
+        .args(["run", "--fast", "--duration", "3", "--model"])
+        .arg(tiny()));
+    assert_eq!(code, 0, "{err}");
+    // Virtual time may finish before a progress line is due; any line printed is in range.
+    for line in err.lines().filter(|l| l.trim_start().starts_with("step")) {
+        let (done, total) = line.trim()[4..].split_once('/').unwrap();
+        let total: u64 = total.split_whitespace().next().unwrap().parse().unwrap();
+        assert!(done.trim().parse::<u64>().unwrap() <= total, "{line}");
+    }
+}
+
+#[test]
+fn run_options_work_without_the_word_run() {
+    let (code, out, err) = run(mowam_run()
+        .args(["--fast", "--quiet", "--duration", "1", "--model"])
+        .arg(tiny()));
+    assert_eq!(code, 0, "{err}");
+    assert!(out.contains("mowam-tiny on the simulated arm"), "{out}");
+    assert!(out.contains("steps            20"), "{out}");
+}
+
+/// The messages of a recording with the measured wall-clock latency taken out.
+fn comparable(path: &std::path::Path) -> Vec<(String, u64, serde_json::Value)> {
+    mowam::record::read_back(path)
+        .unwrap()
+        .into_iter()
+        .map(|(topic, time, mut v)| {
+            if let Some(o) = v.as_object_mut() {
+                o.remove("latency_ms");
+            }
+            (topic, time, v)
+        })
+        .collect()
+}
+
+#[test]
+fn fast_runs_repeat_exactly_on_a_loaded_machine() {
+    let tmp = tempfile::tempdir().unwrap();
+    let record = |name: &str| {
+        let path = tmp.path().join(name);
+        let (code, out, err) = run(mowam_run()
+            .args([
+                "run",
+                "--fast",
+                "--quiet",
+                "--duration",
+                "3",
+                "-k",
+                "2",
+                "--model",
+            ])
+            .arg(tiny())
+            .arg("--record")
+            .arg(&path));
+        assert_eq!(code, 0, "{err}");
+        assert!(out.contains("inference delay fixed at 2 steps"), "{out}");
+        path
+    };
+    let quiet = record("quiet.mcap");
+    // Both cores busy while the second run goes: its inference is slower, its result is not.
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let hogs: Vec<_> = (0..2)
+        .map(|_| {
+            let stop = stop.clone();
+            std::thread::spawn(move || {
+                let mut x = 0u64;
+                while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                    x = std::hint::black_box(x.wrapping_mul(6364136223846793005).wrapping_add(1));
+                }
+            })
+        })
+        .collect();
+    let loaded = record("loaded.mcap");
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    for h in hogs {
+        h.join().unwrap();
+    }
+    let (a, b) = (comparable(&quiet), comparable(&loaded));
+    assert!(a.iter().filter(|(t, _, _)| t == "/mowam/action").count() == 60);
+    assert_eq!(a.len(), b.len());
+    for (x, y) in a.iter().zip(&b) {
+        assert_eq!(x, y);
+    }
+}
+
+#[test]
+fn a_graph_that_fails_mid_run_exits_5_holding_and_keeps_the_recording() {
+    let (_t, bundle) = mutated("nan-denoiser-late");
+    let tmp = tempfile::tempdir().unwrap();
+    let rec = tmp.path().join("nan.mcap");
+    let (code, _, err) = run(mowam_run()
+        .args(["run", "--quiet", "--duration", "30", "--model"])
+        .arg(&bundle)
+        .arg("--record")
+        .arg(&rec));
+    assert_eq!(code, 5, "inference failed, not a robot fault: {err}");
+    assert!(err.contains("non-finite value in v_action"), "{err}");
+    let recording = mowam::record::read_recording(&rec).unwrap();
+    assert!(recording.complete, "the recording was finished");
+    let actions: Vec<_> = recording
+        .messages
+        .iter()
+        .filter(|m| m.topic == "/mowam/action")
+        .collect();
+    assert!(actions.len() > 5, "it failed mid-run, after chunks played");
 }

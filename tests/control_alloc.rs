@@ -12,13 +12,14 @@ use mowam::{
     bundle::Bundle,
     engine::{Engine, EngineConfig},
     pipeline::{
-        Clock, MakeProducer, ManualClock, Pipeline, PipelineConfig, Producer, SafetyConfig, Timing,
+        MakeProducer, Pipeline, PipelineConfig, PipelineSpec, Producer, SafetyConfig, Timing,
         Transition,
     },
     policy::Policy,
     profiling::{self, Profiler, Stage},
     record::{RecordOptions, Recorder},
     robot::sim::sim_pair,
+    rt::{Clock, ManualClock},
     sim::SimConfig,
 };
 
@@ -71,22 +72,25 @@ fn pipeline(
         Recorder::create(&tmp.path().join("alloc.mcap"), RecordOptions::default()).unwrap();
     let clock = ManualClock::new();
     let p = Pipeline::start(
+        PipelineSpec {
+            timing,
+            config: PipelineConfig {
+                transition,
+                // Virtual time outruns the camera thread here; freshness is not under test.
+                max_observation_age: Duration::from_secs(3600),
+                ..PipelineConfig::default()
+            },
+            safety: SafetyConfig::default(),
+            dims,
+            views: m.observation.views.clone(),
+            motion_views: m.motion.views.clone(),
+            cores: mowam::rt::CorePlan::of_process().clone(),
+        },
         make,
         Box::new(arm),
         Box::new(cams),
         Arc::new(clock.clone()),
-        timing,
-        PipelineConfig {
-            transition,
-            // Virtual time outruns the camera thread here; freshness is not under test.
-            max_observation_age: Duration::from_secs(3600),
-            ..PipelineConfig::default()
-        },
-        SafetyConfig::default(),
-        dims,
         Some(recorder.sender()),
-        m.observation.views.clone(),
-        m.motion.views.clone(),
     )
     .unwrap();
     (p, clock, timing, recorder, tmp)

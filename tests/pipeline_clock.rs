@@ -18,7 +18,7 @@ use mowam::{
     bundle::Bundle,
     engine::{Engine, EngineConfig},
     pipeline::{
-        Clock, MakeProducer, ManualClock, Pipeline, PipelineConfig, Producer, SafetyConfig, Timing,
+        MakeProducer, Pipeline, PipelineConfig, PipelineSpec, Producer, SafetyConfig, Timing,
         Transition,
     },
     policy::Policy,
@@ -27,6 +27,7 @@ use mowam::{
         sim::{sim_pair, SimCameras},
         Cameras, RobotError,
     },
+    rt::{Clock, ManualClock},
     sim::SimConfig,
 };
 
@@ -93,20 +94,23 @@ fn rig(max_observation_age: Duration) -> Rig {
     let clock = ManualClock::new();
     let shared: Arc<dyn Clock> = Arc::new(clock.clone());
     let pipeline = Pipeline::start(
+        PipelineSpec {
+            timing,
+            config: PipelineConfig {
+                max_observation_age,
+                ..PipelineConfig::default()
+            },
+            safety: SafetyConfig::default(),
+            dims,
+            views: m.observation.views.clone(),
+            motion_views: m.motion.views.clone(),
+            cores: mowam::rt::CorePlan::of_process().clone(),
+        },
         make,
         Box::new(arm),
         Box::new(cameras),
         shared,
-        timing,
-        PipelineConfig {
-            max_observation_age,
-            ..PipelineConfig::default()
-        },
-        SafetyConfig::default(),
-        dims,
         Some(recorder.sender()),
-        m.observation.views.clone(),
-        m.motion.views.clone(),
     )
     .unwrap();
     Rig {

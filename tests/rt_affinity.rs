@@ -1,131 +1,156 @@
-//! ONNX Runtime's threads stay off the control core: the inference worker pins itself before it
-//! builds the sessions, so the thread pool ONNX Runtime creates inherits that mask.
+//! Real time is a property of every episode: with default settings, each of three episodes has
+//! exactly one real-time thread (the control thread, alone on its core), no inference, pool,
+//! capture or robot thread may run on the control core, and no deadline is missed. Read from
+//! the run's own per-episode thread census (`threads` line), taken while the episode runs.
 
 mod common;
 
-use std::{sync::Arc, time::Duration};
-
 use common::*;
-use mowam::{
-    bundle::Bundle,
-    engine::{Engine, EngineConfig},
-    pipeline::{
-        rt, Clock, MakeProducer, Pipeline, PipelineConfig, Producer, RealClock, SafetyConfig,
-        Timing, Transition,
-    },
-    policy::Policy,
-    robot::sim::sim_pair,
-    sim::SimConfig,
-};
 
-/// (thread name, allowed cores) for every thread of this process.
-fn threads() -> Vec<(String, String)> {
-    let mut out = vec![];
-    for task in std::fs::read_dir("/proc/self/task").unwrap().flatten() {
-        let status = std::fs::read_to_string(task.path().join("status")).unwrap_or_default();
-        let field = |k: &str| {
-            status
-                .lines()
-                .find_map(|l| l.strip_prefix(k))
-                .map(|v| v.trim().to_string())
-                .unwrap_or_default()
-        };
-        out.push((field("Name:"), field("Cpus_allowed_list:")));
+/// (real-time groups, other groups) of one `threads` line: (names, cores) each.
+type Groups = Vec<(Vec<String>, Vec<usize>)>;
+
+fn parse_groups(part: &str) -> Groups {
+    if part.trim() == "none" {
+        return vec![];
     }
-    out
+    part.split(';')
+        .map(|g| {
+            let g = g.trim();
+            let (names, cores) = g.rsplit_once(" [").expect("`names [cores]`");
+            let names = names
+                .split(", ")
+                .map(|n| n.split(" x").next().unwrap().to_string())
+                .collect();
+            let cores = cores
+                .trim_end_matches(']')
+                .split(',')
+                .map(|c| c.parse().unwrap())
+                .collect();
+            (names, cores)
+        })
+        .collect()
+}
+
+fn episodes(out: &str) -> Vec<(Groups, Groups, u64)> {
+    let mut eps = vec![];
+    let mut misses = None;
+    for line in out.lines().map(str::trim) {
+        if let Some(rest) = line.strip_prefix("control jitter") {
+            let n = rest.rsplit("deadline misses").next().unwrap().trim();
+            misses = Some(n.parse::<u64>().unwrap());
+        }
+        if let Some(rest) = line.strip_prefix("threads") {
+            let rest = rest.trim().strip_prefix("real-time: ").unwrap();
+            let (rt, other) = rest.split_once(" | other: ").unwrap();
+            eps.push((
+                parse_groups(rt),
+                parse_groups(other),
+                misses.take().unwrap(),
+            ));
+        }
+    }
+    eps
+}
+
+fn check_every_episode(extra: &[&str]) {
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let (code, out, err) = run(mowam_run()
+        .args([
+            "run",
+            "--quiet",
+            "--episodes",
+            "3",
+            "--duration",
+            "2",
+            "--model",
+        ])
+        .arg(tiny())
+        .args(extra));
+    assert_eq!(code, 0, "{err}");
+    let eps = episodes(&out);
+    assert_eq!(eps.len(), 3, "a thread census per episode:\n{out}");
+    let granted = !err.contains("not granted");
+    if !granted {
+        eprintln!("no real-time privileges here: checking placement only\n{err}");
+    }
+    for (i, (rt, other, misses)) in eps.iter().enumerate() {
+        let rt_names: Vec<&String> = rt.iter().flat_map(|(n, _)| n).collect();
+        if granted {
+            assert_eq!(
+                rt_names,
+                vec!["mowam-control"],
+                "episode {i}: exactly one real-time thread\n{out}"
+            );
+            assert_eq!(*misses, 0, "episode {i}: deadline misses\n{out}");
+        } else {
+            assert!(rt_names.is_empty(), "episode {i}: {out}");
+        }
+        if cores < 2 {
+            continue;
+        }
+        let control_core = *rt
+            .first()
+            .map(|(_, c)| c)
+            .or_else(|| {
+                other
+                    .iter()
+                    .find(|(n, _)| n.iter().any(|n| n == "mowam-control"))
+                    .map(|(_, c)| c)
+            })
+            .expect("the control thread is in the census")
+            .first()
+            .unwrap();
+        let mut seen_workers = 0;
+        for (names, allowed) in other {
+            for n in names {
+                let worker = [
+                    "mowam-infer",
+                    "mowam-ort-pool",
+                    "mowam-observe",
+                    "mowam-robot",
+                ]
+                .iter()
+                .any(|w| n.starts_with(w));
+                if worker {
+                    seen_workers += 1;
+                    assert!(
+                        !allowed.contains(&control_core),
+                        "episode {i}: {n} may run on the control core {control_core}\n{out}"
+                    );
+                }
+            }
+        }
+        assert!(
+            seen_workers >= 3,
+            "episode {i}: workers in the census\n{out}"
+        );
+    }
 }
 
 #[test]
-fn inference_threads_never_share_the_control_core() {
-    let (control, others) = rt::plan_cores();
-    let Some(control) = control else {
-        eprintln!("one core only: nothing to separate (the pipeline warns about it)");
-        return;
-    };
-    // Two intra-op threads, so ONNX Runtime really creates a pool.
-    let engine = Engine::load(EngineConfig {
-        intra_threads: Some(2),
-        ..EngineConfig::default()
-    })
-    .expect("ONNX Runtime (scripts/setup.sh)");
-    let bundle = Bundle::open(tiny()).unwrap();
-    let m = bundle.manifest.clone();
-    let dims = bundle.dims;
-    let lang = bundle.instructions[0].language.clone();
-    let make: MakeProducer = Box::new(move || {
-        Producer::new(
-            Policy::load(bundle, &engine)?,
-            lang,
-            2,
-            Transition::Switch,
-            0,
-        )
-    });
-    let (arm, cams) = sim_pair(
-        SimConfig {
-            views: m.observation.views.clone(),
-            ..SimConfig::default()
-        },
-        0,
-    )
-    .unwrap();
-    // A long period, so the start-up delay check passes even on a loaded machine.
-    let timing = Timing {
-        period: Duration::from_millis(200),
-        execute: 10,
-        horizon: m.action.horizon,
-    };
-    let clock: Arc<dyn Clock> = Arc::new(RealClock::new());
-    let p = Pipeline::start(
-        make,
-        Box::new(arm),
-        Box::new(cams),
-        clock,
-        timing,
-        PipelineConfig::default(),
-        SafetyConfig::default(),
-        dims,
-        None,
-        m.observation.views.clone(),
-        m.motion.views.clone(),
-    )
-    .unwrap();
-    let all = threads();
-    let infer: Vec<_> = all
-        .iter()
-        .filter(|(n, _)| n.starts_with("mowam-infer"))
-        .collect();
-    // The worker plus ONNX Runtime's pool threads, which inherit the worker's name.
+fn every_episode_keeps_one_real_time_thread_and_a_free_control_core() {
+    check_every_episode(&[]);
+}
+
+#[test]
+fn onnx_runtime_pool_threads_stay_off_the_control_core_whatever_intra_threads_says() {
+    // More intra-op threads than this machine has cores: ONNX Runtime really makes a pool.
+    let (code, out, err) = run(mowam_run()
+        .args([
+            "run",
+            "--quiet",
+            "--duration",
+            "1",
+            "--intra-threads",
+            "3",
+            "--model",
+        ])
+        .arg(tiny()));
+    assert_eq!(code, 0, "{err}");
     assert!(
-        infer.len() >= 2,
-        "expected ONNX Runtime pool threads beside the worker: {all:?}"
+        out.contains("mowam-ort-pool"),
+        "the pool's threads are in the census:\n{out}"
     );
-    let expected = if others.len() == 1 {
-        others[0].to_string()
-    } else {
-        format!("{}-{}", others[0], others[others.len() - 1])
-    };
-    for (name, cores) in &infer {
-        assert_eq!(
-            cores, &expected,
-            "{name} may run on {cores}, the control core is {control}"
-        );
-    }
-    for (name, cores) in all
-        .iter()
-        .filter(|(n, _)| n.starts_with("mowam-robot") || n.starts_with("mowam-observe"))
-    {
-        assert_eq!(cores, &expected, "{name} may run on {cores}");
-    }
-    // This thread became the control thread: pinned to the control core alone.
-    assert_eq!(p.rt.control_core, Some(control));
-    let me = std::fs::read_to_string("/proc/thread-self/status").unwrap();
-    let mine = me
-        .lines()
-        .find_map(|l| l.strip_prefix("Cpus_allowed_list:"))
-        .unwrap()
-        .trim()
-        .to_string();
-    assert_eq!(mine, control.to_string());
-    p.finish(0, Duration::ZERO).unwrap();
+    check_every_episode(&["--intra-threads", "3"]);
 }

@@ -11,13 +11,13 @@ mod serial_harness;
 use std::{sync::Arc, time::Duration};
 
 use mowam::{
-    pipeline::RealClock,
     record::{read_back, RecordOptions, Recorder},
     robot::{
         emulator::{panda_hard_limits, EmulatorEvent, Faults},
         serial::{LinkRecorder, LinkStats},
         Arm, Command,
     },
+    rt::RealClock,
 };
 use serial_harness::*;
 

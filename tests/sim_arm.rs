@@ -2,7 +2,7 @@
 //! limits, the gripper moves at a finite speed, bad input is refused without change, and
 //! the same seed gives the same episode.
 
-use mowam::sim::kinematics as kin;
+use mowam::robot_model::kinematics as kin;
 use mowam::sim::{SimArm, SimConfig, SimError, ACTION_DIM};
 use nalgebra::{UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};

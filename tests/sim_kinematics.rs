@@ -1,7 +1,7 @@
 //! Kinematics of the simulated arm: FK against hand-built DH matrices and known values,
 //! the Jacobian against finite differences, and IK round trips.
 
-use mowam::sim::kinematics::{self as kin, IkOptions, JOINTS};
+use mowam::robot_model::kinematics::{self as kin, IkOptions, JOINTS};
 use nalgebra::{Isometry3, Matrix4, UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;

@@ -2,10 +2,8 @@
 
 use mowam::{
     commands::collect::{record_episode, sim_config},
-    sim::{
-        kinematics::{self, IkOptions},
-        motion, SimArm,
-    },
+    robot_model::kinematics::{self, IkOptions},
+    sim::{motion, SimArm},
     tasks::{reach_point, Task, TaskMonitor, PUSH_DISTANCE, REACH_TOLERANCE},
 };
 use nalgebra::{Isometry3, Translation3};

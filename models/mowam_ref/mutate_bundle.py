@@ -178,6 +178,55 @@ def nan_denoiser(m: Mutation) -> None:
     m.save("denoiser", model)
 
 
+# Denoiser calls before the late NaN may fire: more than a run's start-up (three warm-up
+# chunks of up to 10 steps) plus its first chunks, well within a 2 s episode at 20 Hz.
+LATE_NAN_CALLS = (45, 90)
+LATE_NAN_P = 0.03
+
+
+def _first_hit(seed: float, calls: int) -> int | None:
+    """Call index at which RandomUniform(seed) first draws below LATE_NAN_P in ONNX Runtime."""
+    import onnxruntime as ort
+
+    g = helper.make_graph(
+        [helper.make_node("RandomUniform", [], ["u"], shape=[1], seed=seed)],
+        "probe",
+        [],
+        [helper.make_tensor_value_info("u", TensorProto.FLOAT, [1])],
+    )
+    model = helper.make_model(g, opset_imports=[helper.make_opsetid("", 18)], ir_version=10)
+    sess = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
+    for i in range(calls):
+        if sess.run(None, {})[0][0] < LATE_NAN_P:
+            return i
+    return None
+
+
+def nan_denoiser_late(m: Mutation) -> None:
+    """Finite velocities for the first chunks, then NaN (a graph that fails mid-run): a seeded
+    RandomUniform draw per call, the seed chosen so the first NaN comes after start-up."""
+    lo, hi = LATE_NAN_CALLS
+    seed = next(
+        float(s) for s in range(1, 10_000) if (lambda i: i is not None and lo <= i < hi)(_first_hit(float(s), hi))
+    )
+    model = m.load("denoiser")
+    finite = "v_action__finite"
+    for node in model.graph.node:
+        node.output[:] = [finite if x == "v_action" else x for x in node.output]
+        node.input[:] = [finite if x == "v_action" else x for x in node.input]
+    for name, value in [("mutate_p", LATE_NAN_P), ("mutate_nan", np.nan), ("mutate_one", 1.0)]:
+        model.graph.initializer.append(numpy_helper.from_array(np.array([value], dtype=np.float32), name))
+    model.graph.node.extend(
+        [
+            helper.make_node("RandomUniform", [], ["mutate_u"], shape=[1], seed=seed, name="mutate_draw"),
+            helper.make_node("Less", ["mutate_u", "mutate_p"], ["mutate_hit"], name="mutate_less"),
+            helper.make_node("Where", ["mutate_hit", "mutate_nan", "mutate_one"], ["mutate_gain"], name="mutate_where"),
+            helper.make_node("Mul", [finite, "mutate_gain"], ["v_action"], name="mutate_nan_late"),
+        ]
+    )
+    m.save("denoiser", model)
+
+
 def bad_checksum(m: Mutation) -> None:
     """Applied after the checksums are rewritten: change one hex digit of the denoiser's."""
     manifest_path = m.dst / MANIFEST
@@ -203,6 +252,7 @@ CASES = {
     "bad-checksum": None,
     "encoder-batch": encoder_batch,
     "nan-denoiser": nan_denoiser,
+    "nan-denoiser-late": nan_denoiser_late,
 }
 
 

@@ -25,6 +25,9 @@ use mowam::{
 struct Cli {
     #[command(flatten)]
     runtime: RuntimeArgs,
+    /// `run`'s options, for `mowam-run [--model DIR] …` without the word `run`.
+    #[command(flatten)]
+    run: RunArgs,
     /// Log filter (e.g. `info`, `mowam=debug,ort=warn`); also RUST_LOG.
     #[arg(long, global = true, default_value = "warn")]
     log: String,
@@ -168,6 +171,10 @@ fn parse_duration(s: &str) -> Result<f64, String> {
         .ok_or_else(|| format!("{s:?} is not a number of seconds or `forever`"))
 }
 
+fn parse_robot(s: &str) -> Result<mowam::plan::RobotSpec, String> {
+    s.parse()
+}
+
 /// Tasks named on the command line (`all` expands to every task).
 fn parse_tasks(names: &[String]) -> anyhow::Result<Vec<mowam::tasks::Task>> {
     let mut tasks = Vec::new();
@@ -232,14 +239,15 @@ struct EmulateArgs {
     duration: Option<f64>,
 }
 
-#[derive(Args, Default)]
+#[derive(Args, Default, PartialEq)]
 struct RunArgs {
     /// Bundle directory (default: [model] dir, else the committed mini bundle).
     #[arg(long, value_name = "DIR")]
     model: Option<PathBuf>,
-    /// `sim`, or `serial:/dev/PATH` for a controller on a serial line.
-    #[arg(long)]
-    robot: Option<String>,
+    /// `sim`, or `serial:/dev/PATH[?baud=N&timeout_ms=T&give_up_ms=G]` for a controller on
+    /// a serial line.
+    #[arg(long, value_parser = parse_robot)]
+    robot: Option<mowam::plan::RobotSpec>,
     /// Candidates K per chunk.
     #[arg(long, short = 'k')]
     candidates: Option<usize>,
@@ -261,6 +269,10 @@ struct RunArgs {
     /// As fast as possible in virtual time (evaluation), instead of real time.
     #[arg(long)]
     fast: bool,
+    /// With --fast: inference delay assumed, in control steps (default [pipeline]
+    /// simulated_delay_steps, else 2); fixed, so runs repeat exactly on any machine.
+    #[arg(long, value_name = "STEPS", requires = "fast")]
+    delay_steps: Option<u32>,
     /// Seed for noise and scenes.
     #[arg(long)]
     seed: Option<u64>,
@@ -274,7 +286,7 @@ struct RunArgs {
     latency_budget: Option<f64>,
 }
 
-#[derive(Args, Default)]
+#[derive(Args, Default, PartialEq)]
 struct ProfilingArgs {
     /// Write a Chrome/Perfetto trace of every stage (open in ui.perfetto.dev).
     #[arg(long, value_name = "FILE.json")]
@@ -400,7 +412,21 @@ fn run(cli: Cli, profiler: &Profiler) -> anyhow::Result<String> {
         flag.or_else(|| config.model.dir.clone())
             .context("no bundle given: pass --model DIR (or set [model] dir in --config)")
     };
-    match cli.command.unwrap_or(Command::Run(RunArgs::default())) {
+    let command = match cli.command {
+        None => Command::Run(cli.run),
+        Some(c) if cli.run == RunArgs::default() => c,
+        // A run option before another command would be silently ignored: refuse it.
+        Some(_) => {
+            use clap::CommandFactory;
+            Cli::command()
+                .error(
+                    clap::error::ErrorKind::ArgumentConflict,
+                    "run options (such as --model or --robot) before a command belong to `run`; put them after the command they are for",
+                )
+                .exit()
+        }
+    };
+    match command {
         Command::Run(a) => {
             let model = a
                 .model
@@ -413,7 +439,7 @@ fn run(cli: Cli, profiler: &Profiler) -> anyhow::Result<String> {
                 robot: a
                     .robot
                     .or_else(|| config.robot.kind.clone())
-                    .unwrap_or_else(|| "sim".into()),
+                    .unwrap_or(mowam::plan::RobotSpec::Sim),
                 candidates: a.candidates.or(config.model.candidates).unwrap_or(1),
                 instruction: a.instruction.or_else(|| config.model.instruction.clone()),
                 episodes: a.episodes.unwrap_or(1),
@@ -421,6 +447,7 @@ fn run(cli: Cli, profiler: &Profiler) -> anyhow::Result<String> {
                 transition: a.transition,
                 record: a.record,
                 fast: a.fast,
+                delay_steps: a.delay_steps,
                 seed: a.seed.or(config.model.seed).unwrap_or(0),
                 progress: !a.quiet,
                 config: config.clone(),

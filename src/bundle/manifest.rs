@@ -210,6 +210,27 @@ impl Manifest {
         if act.dim == 0 || act.horizon == 0 {
             bad("action", "dim and horizon must both be at least 1".into());
         }
+        // Commands and arm states are fixed-size (the control thread never allocates).
+        if act.dim > crate::robot::MAX_ACTION_DIM {
+            bad(
+                "action.dim",
+                format!(
+                    "is {}; this runtime carries at most {} action values per step",
+                    act.dim,
+                    crate::robot::MAX_ACTION_DIM
+                ),
+            );
+        }
+        if obs.state_dim > crate::robot::MAX_STATE_DIM {
+            bad(
+                "observation.state_dim",
+                format!(
+                    "is {}; this runtime carries at most {} state values",
+                    obs.state_dim,
+                    crate::robot::MAX_STATE_DIM
+                ),
+            );
+        }
         check_affine(
             &mut bad,
             "action.offset",

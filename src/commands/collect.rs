@@ -51,10 +51,10 @@ pub fn random_start(sim: &mut SimArm, seed: u64, p: f64) -> Result<bool, TaskErr
         nalgebra::Translation3::from(nalgebra::Vector3::from(t)),
         sim.tcp_pose().rotation,
     );
-    let ik = crate::sim::kinematics::solve_ik(
+    let ik = crate::robot_model::kinematics::solve_ik(
         &sim.joints(),
         &target,
-        &crate::sim::kinematics::IkOptions::default(),
+        &crate::robot_model::kinematics::IkOptions::default(),
     );
     if !ik.converged {
         return Ok(false);

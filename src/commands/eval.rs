@@ -3,12 +3,12 @@
 //! (virtual time, a fixed inference delay, fixed seeds: the same request gives the same
 //! numbers on any machine).
 
-use std::{fmt::Write, path::PathBuf, time::Duration};
+use std::{fmt::Write, path::PathBuf};
 
 use crate::{
     bundle::{Bundle, Language},
     engine::{Engine, EngineConfig},
-    pipeline::{self, PipelineConfig, PipelineError, Producer, SafetyConfig, Timing},
+    pipeline::{self, PipelineConfig, PipelineError, PipelineSpec, Producer, SafetyConfig},
     policy::{Noise, Observation, Policy},
     robot::sim::sim_pair,
     sim::{Perturbation, SimArm, SimConfig},
@@ -176,18 +176,23 @@ pub fn run(req: &EvalRequest, engine_config: EngineConfig) -> Result<String, cra
             )));
         }
     }
-    let timing = Timing {
-        period: Duration::from_secs_f64(1.0 / m.control.rate_hz),
-        execute: m.control.execute,
-        horizon: m.action.horizon,
-    };
-    pipeline::schedule::check_horizons(req.delay_steps as usize, timing.execute, timing.horizon)
-        .map_err(|e| crate::Error::from(PipelineError::Config(e)))?;
-    let pcfg = PipelineConfig {
-        simulated_delay_steps: Some(req.delay_steps),
-        ..PipelineConfig::default()
-    };
-    let safety = SafetyConfig::default();
+    let rate = crate::plan::control_rate(&m, None)?;
+    let spec = crate::plan::pipeline_spec(
+        &bundle,
+        rate,
+        PipelineConfig {
+            simulated_delay_steps: Some(req.delay_steps),
+            ..PipelineConfig::default()
+        },
+        SafetyConfig::default(),
+    )?;
+    pipeline::schedule::check_horizons(
+        req.delay_steps as usize,
+        spec.timing.execute,
+        spec.timing.horizon,
+    )
+    .map_err(|e| crate::Error::from(PipelineError::Config(e)))?;
+    let scene = crate::plan::sim_config(&bundle, rate, 0, &crate::config::Config::default())?;
     let engine = Engine::load(engine_config)?;
     let mut probe_policy = Policy::load(bundle.clone(), &engine)?;
     let sets: Vec<(&'static str, Perturbation)> = if req.ood {
@@ -200,12 +205,8 @@ pub fn run(req: &EvalRequest, engine_config: EngineConfig) -> Result<String, cra
     for (task, lang) in req.tasks.iter().zip(&languages) {
         for &(set, perturbation) in &sets {
             let config = SimConfig {
-                views: m.observation.views.clone(),
-                height: m.observation.height,
-                width: m.observation.width,
-                rate_hz: m.control.rate_hz,
                 perturbation,
-                ..SimConfig::default()
+                ..scene.clone()
             };
             for &k in &req.candidates {
                 rows.push(evaluate(
@@ -218,7 +219,7 @@ pub fn run(req: &EvalRequest, engine_config: EngineConfig) -> Result<String, cra
                     set,
                     &config,
                     k,
-                    (&pcfg, &safety, timing),
+                    &spec,
                     motion_view,
                 )?);
             }
@@ -238,7 +239,7 @@ pub fn run(req: &EvalRequest, engine_config: EngineConfig) -> Result<String, cra
             "episodes": req.episodes,
             "seed": req.seed,
             "delay_steps": req.delay_steps,
-            "transition": pcfg.transition.to_string(),
+            "transition": spec.config.transition.to_string(),
             "ood_perturbation": {
                 "camera_position_m": OOD.camera_position_m,
                 "light_angle_rad": OOD.light_angle_rad,
@@ -269,7 +270,7 @@ fn evaluate(
     set: &'static str,
     config: &SimConfig,
     k: usize,
-    (pcfg, safety, timing): (&PipelineConfig, &SafetyConfig, Timing),
+    spec: &PipelineSpec,
     motion_view: usize,
 ) -> Result<EvalRow, crate::Error> {
     let mut successes = 0u32;
@@ -281,7 +282,7 @@ fn evaluate(
         // A fresh producer per episode: no inpainting from the previous episode's chunk,
         // and the same noise for episode i whatever ran before it.
         let policy = Policy::load(bundle.clone(), engine)?;
-        let mut producer = Producer::new(policy, lang.clone(), k, pcfg.transition, seed)?;
+        let mut producer = Producer::new(policy, lang.clone(), k, spec.config.transition, seed)?;
         let (io, mut cameras) = sim_pair(config.clone(), seed).map_err(TaskError::from)?;
 
         // Motion probes: at the reset state, and after some expert steps.
@@ -302,13 +303,11 @@ fn evaluate(
 
         let (mut arm, done) = WatchedArm::new(io, task)?;
         // The episode ends at success: the rest would not change the result.
-        pipeline::run_fast_until(
+        pipeline::run_fast(
             &mut producer,
             &mut arm,
             &mut cameras,
-            pcfg,
-            safety,
-            timing,
+            spec,
             req.delay_steps,
             task.episode_steps(),
             None,

@@ -11,8 +11,6 @@ pub mod inspect;
 pub mod placement;
 pub mod profile;
 pub mod run;
-#[cfg(unix)]
-pub mod run_serial;
 
 use crate::{
     bundle::{Bundle, Language},

@@ -15,7 +15,6 @@ use crate::{
         write_chrome_trace, Profiler, ProfilingError,
     },
     robot::{sim::sim_pair, Arm},
-    sim::SimConfig,
 };
 
 /// Everything `profile` needs beyond the engine settings.
@@ -64,17 +63,9 @@ pub fn run(
     }
     let (language, text) = super::instruction_language(&bundle, req.instruction.as_deref())?;
     let m = bundle.manifest.clone();
-    let sim_config = SimConfig {
-        views: m.observation.views.clone(),
-        height: m.observation.height,
-        width: m.observation.width,
-        rate_hz: m.control.rate_hz,
-        seed: req.seed,
-        ..SimConfig::default()
-    };
-    sim_config
-        .validate()
-        .map_err(|e| PipelineError::Config(format!("simulated cameras: {e}")))?;
+    let rate = crate::plan::control_rate(&m, None)?;
+    let sim_config =
+        crate::plan::sim_config(&bundle, rate, req.seed, &crate::config::Config::default())?;
     if let Some(dir) = &req.ort_profile {
         std::fs::create_dir_all(dir).map_err(|source| ProfilingError::Write {
             path: dir.clone(),

@@ -140,6 +140,59 @@ pub fn locate(explicit: Option<&Path>) -> Result<(LibrarySource, PathBuf), Engin
 struct Loaded {
     env: ort::environment::Environment,
     info: LoadedLibrary,
+    pools: ThreadPools,
+}
+
+/// ONNX Runtime's one set of thread pools for the process (environment-level, shared by every
+/// session), fixed when the library is loaded.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ThreadPools {
+    /// Intra-op threads, the calling (inference) thread included.
+    pub intra: usize,
+    /// Inter-op threads (only used by parallel execution).
+    pub inter: Option<usize>,
+    /// Where the pool's threads may run.
+    pub plan: crate::rt::CorePlan,
+}
+
+impl ThreadPools {
+    /// Pools for `intra_threads` (default: one per non-control core), on the non-control
+    /// cores of `plan` whatever the count: more threads than cores share them.
+    pub fn new(
+        intra_threads: Option<usize>,
+        inter: Option<usize>,
+        plan: &crate::rt::CorePlan,
+    ) -> Self {
+        Self {
+            intra: intra_threads.unwrap_or(plan.others.len()).max(1),
+            inter,
+            plan: plan.clone(),
+        }
+    }
+}
+
+/// Starts ONNX Runtime's pool threads ourselves, so each gets the worker class and the
+/// non-control cores explicitly instead of whatever the creating thread had.
+struct PinnedPoolThreads(crate::rt::CorePlan);
+
+impl ort::environment::ThreadManager for PinnedPoolThreads {
+    type Thread = std::thread::JoinHandle<()>;
+
+    fn create(&self, work: impl FnOnce() + Send + 'static) -> ort::Result<Self::Thread> {
+        crate::rt::threads::spawn(
+            "mowam-ort-pool",
+            crate::rt::ThreadRole::Worker,
+            &self.0,
+            work,
+        )
+        .map_err(|e| ort::Error::new(format!("cannot start an ONNX Runtime pool thread: {e}")))
+    }
+
+    fn join(thread: Self::Thread) -> ort::Result<()> {
+        thread
+            .join()
+            .map_err(|_| ort::Error::new("an ONNX Runtime pool thread panicked"))
+    }
 }
 
 static LOADED: OnceLock<Result<Loaded, String>> = OnceLock::new();
@@ -148,6 +201,7 @@ static LOADING: Mutex<()> = Mutex::new(());
 /// Loads ONNX Runtime once per process and returns the environment and what was loaded.
 pub(crate) fn load(
     explicit: Option<&Path>,
+    pools: &ThreadPools,
 ) -> Result<(ort::environment::Environment, LoadedLibrary), EngineError> {
     let _guard = LOADING.lock().unwrap_or_else(|e| e.into_inner());
     if let Some(done) = LOADED.get() {
@@ -162,13 +216,19 @@ pub(crate) fn load(
                         });
                     }
                 }
+                if &l.pools != pools {
+                    return Err(EngineError::Config(format!(
+                        "ONNX Runtime's thread pool was set up for {} intra-op threads on cores {:?} when it was loaded; it cannot change in the same process (asked: {} on {:?})",
+                        l.pools.intra, l.pools.plan.others, pools.intra, pools.plan.others
+                    )));
+                }
                 Ok((l.env.clone(), l.info.clone()))
             }
             Err(e) => Err(EngineError::EarlierFailure(e.clone())),
         };
     }
     let (source, path) = locate(explicit)?;
-    let result = load_from(source, &path);
+    let result = load_from(source, &path, pools);
     let stored = result.as_ref().map(|_| ()).map_err(|e| e.to_string());
     match result {
         Ok(loaded) => {
@@ -185,7 +245,11 @@ pub(crate) fn load(
     }
 }
 
-fn load_from(source: LibrarySource, path: &Path) -> Result<Loaded, EngineError> {
+fn load_from(
+    source: LibrarySource,
+    path: &Path,
+    pools: &ThreadPools,
+) -> Result<Loaded, EngineError> {
     let fail = |reason: String, hint: &str| EngineError::LibraryLoad {
         path: path.to_path_buf(),
         source_of: source.to_string(),
@@ -205,12 +269,37 @@ fn load_from(source: LibrarySource, path: &Path) -> Result<Loaded, EngineError> 
     }
     let builder = ort::init_from(path)
         .map_err(|e| fail(e.to_string(), "The library could not be initialised"))?;
-    let env = builder.with_name("mowam").build().map_err(|e| {
+    let init = |e: ort::Error| {
         fail(
             e.to_string(),
-            "ONNX Runtime loaded but could not create its environment",
+            "ONNX Runtime rejected its thread-pool settings",
         )
-    })?;
+    };
+    // One pool for every session, pinned explicitly: ONNX Runtime's default pools (one per
+    // session) pin their threads by themselves, onto any core, the control core included.
+    let mut options = ort::environment::GlobalThreadPoolOptions::default()
+        .with_intra_threads(pools.intra)
+        .map_err(init)?
+        .with_thread_manager(PinnedPoolThreads(pools.plan.clone()))
+        .map_err(init)?;
+    if pools.intra > 1 {
+        options = options
+            .with_intra_affinity(pools.plan.ort_affinity(pools.intra - 1))
+            .map_err(init)?;
+    }
+    if let Some(n) = pools.inter {
+        options = options.with_inter_threads(n).map_err(init)?;
+    }
+    let env = builder
+        .with_name("mowam")
+        .with_global_thread_pool(options)
+        .build()
+        .map_err(|e| {
+            fail(
+                e.to_string(),
+                "ONNX Runtime loaded but could not create its environment",
+            )
+        })?;
     let providers = available_providers()
         .map_err(|e| fail(e, "ONNX Runtime loaded but does not answer queries"))?;
     let info = LoadedLibrary {
@@ -221,7 +310,11 @@ fn load_from(source: LibrarySource, path: &Path) -> Result<Loaded, EngineError> 
         build_info: ort::info().to_string(),
         providers,
     };
-    Ok(Loaded { env, info })
+    Ok(Loaded {
+        env,
+        info,
+        pools: pools.clone(),
+    })
 }
 
 /// Whether a `1.x.y` version string is at least `1.min_minor`.

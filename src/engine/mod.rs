@@ -17,7 +17,8 @@ use serde::Deserialize;
 
 pub use error::EngineError;
 pub use library::{
-    candidates, locate, project_local_dir, LibrarySource, LoadedLibrary, LIB_NAME, MIN_ORT_MINOR,
+    candidates, locate, project_local_dir, LibrarySource, LoadedLibrary, ThreadPools, LIB_NAME,
+    MIN_ORT_MINOR,
 };
 pub use provider::{Fallback, IoBindingMode, Provider};
 pub use tensorrt::{EnginePlan, TensorrtConfig};
@@ -30,7 +31,8 @@ pub struct EngineConfig {
     pub provider: Provider,
     /// What to do when `provider` cannot run; `None` makes that an error.
     pub fallback: Option<Fallback>,
-    /// Threads inside one operator; `None` is ONNX Runtime's default (one per core).
+    /// Threads inside one operator, in the process's one pool (the inference thread included);
+    /// `None`: one per non-control core. Pool threads always stay off the control core.
     pub intra_threads: Option<usize>,
     /// Threads across independent operators; `None` is ONNX Runtime's default.
     pub inter_threads: Option<usize>,
@@ -127,7 +129,12 @@ impl Engine {
                 )));
             }
         }
-        let (env, library) = library::load(config.ort_lib.as_deref())?;
+        let pools = ThreadPools::new(
+            config.intra_threads,
+            config.inter_threads,
+            crate::rt::CorePlan::of_process(),
+        );
+        let (env, library) = library::load(config.ort_lib.as_deref(), &pools)?;
         Ok(Self {
             env,
             library,
@@ -281,16 +288,7 @@ impl Engine {
             .map_err(other)?
             .with_optimization_level(GraphOptimizationLevel::Level3)
             .map_err(|e| Failure::Other(e.to_string()))?;
-        if let Some(n) = self.config.intra_threads {
-            builder = builder
-                .with_intra_threads(n)
-                .map_err(|e| Failure::Other(e.to_string()))?;
-        }
-        if let Some(n) = self.config.inter_threads {
-            builder = builder
-                .with_inter_threads(n)
-                .map_err(|e| Failure::Other(e.to_string()))?;
-        }
+        // Thread counts live in the environment's one pool (set at load); sessions use it.
         let profile_prefix = options.profile_prefix.clone().or_else(|| {
             self.config
                 .ort_profile_dir

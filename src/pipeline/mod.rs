@@ -13,30 +13,48 @@
 //! executor, scheduler and safety layer also run in a single-threaded, virtual-time mode
 //! ([`run_fast`]) for evaluation as fast as possible, with a fixed simulated inference delay.
 
-pub mod clock;
+mod control;
 pub mod executor;
 mod producer;
 mod realtime;
 mod recording;
-pub mod rt;
 pub mod safety;
 pub mod schedule;
-pub mod stats;
 
 use std::time::Duration;
 
 use serde::Deserialize;
 
-pub use clock::{Clock, ManualClock, RealClock};
 pub use executor::{ChunkBuf, Executor, ExecutorCounters, HoldReason, Play, Transition};
 pub use producer::{Produced, Producer};
-pub use realtime::{run_realtime, ControlLoop, MakeProducer, Pipeline, Progress};
-pub use safety::{SafetyConfig, SafetyEvent};
+pub use realtime::{ControlLoop, MakeProducer, Pipeline, Progress};
+pub use safety::{SafetyConfig, SafetyCounts, SafetyEvent, TrackingFault};
 
 use crate::{
     policy::{Observation, PolicyError},
     robot::{Arm, ArmState, Cameras, Command, RobotError},
+    rt::{stats, threads::ThreadInfo, CorePlan},
 };
+
+/// Everything a loop needs to run one episode, in either mode: decided once per run by the
+/// run plan ([`crate::plan`]).
+#[derive(Debug, Clone)]
+pub struct PipelineSpec {
+    /// Control period and chunk geometry.
+    pub timing: Timing,
+    /// Transitions, scheduling and freshness.
+    pub config: PipelineConfig,
+    /// The robot's limits.
+    pub safety: SafetyConfig,
+    /// The bundle's dims (image buffers, action length).
+    pub dims: crate::bundle::Dims,
+    /// Observation view names, for the recording.
+    pub views: Vec<String>,
+    /// Motion view names, for the recording.
+    pub motion_views: Vec<String>,
+    /// Which cores the control thread and everything else run on.
+    pub cores: CorePlan,
+}
 
 /// How the loop runs. The `[pipeline]` table of the robot config.
 #[derive(Debug, Clone, Deserialize, PartialEq)]
@@ -51,8 +69,8 @@ pub struct PipelineConfig {
     /// An observation older than this is not used for inference.
     #[serde(with = "millis")]
     pub max_observation_age: Duration,
-    /// Inference delay (control steps) assumed in virtual-time mode; `None`: measured at
-    /// start-up from warm-up chunks.
+    /// Inference delay (control steps) assumed in virtual-time mode (`--fast`); fixed, so a
+    /// virtual-time run gives the same result on any machine. Default 2.
     pub simulated_delay_steps: Option<u32>,
 }
 
@@ -95,6 +113,9 @@ pub enum PipelineError {
     /// A setting that cannot work.
     #[error("{0}")]
     Config(String),
+    /// The arm stopped following its commands; it was left holding.
+    #[error("the arm did not follow its commands: {:.3} m from the commanded position for {} ticks in a row (worst {:.3} m, limit {:.3} m, [safety] max_tracking_error / tracking_ticks); the arm was left holding. Check for a collision or a controller that stopped following, then restart", .0.error_m, .0.ticks, .0.worst_m, .0.limit_m)]
+    Tracking(TrackingFault),
 }
 
 impl From<RobotError> for PipelineError {
@@ -122,13 +143,16 @@ pub struct RunReport {
     /// Control-period jitter (wake-up lateness).
     pub jitter: stats::DurationHistogram,
     /// Safety events by kind.
-    pub safety: [u64; 5],
+    pub safety: SafetyCounts,
     /// Observations too old to use.
     pub stale_observations: u64,
     /// Commands the robot I/O side did not take in time.
     pub commands_dropped: u64,
     /// Wall time of the run.
     pub wall: Duration,
+    /// Every thread of the process with its class and cores, taken during the episode (real
+    /// time only).
+    pub threads: Vec<ThreadInfo>,
 }
 
 impl RunReport {
@@ -174,17 +198,10 @@ impl RunReport {
             "holds            {} at start-up, {} starved",
             e.startup_holds, e.starvations
         );
-        let names = [
-            "delta clipped",
-            "workspace clipped",
-            "gripper clipped",
-            "non-finite",
-            "wrong length",
-        ];
-        let safety: Vec<String> = names
+        let safety: Vec<String> = self
+            .safety
             .iter()
-            .zip(self.safety)
-            .map(|(n, c)| format!("{n} {c}"))
+            .map(|(e, c)| format!("{} {c}", e.name()))
             .collect();
         let _ = writeln!(s, "safety events    {}", safety.join(", "));
         let _ = writeln!(
@@ -192,8 +209,51 @@ impl RunReport {
             "observations     {} too old to use; commands dropped {}",
             self.stale_observations, self.commands_dropped
         );
+        if !self.threads.is_empty() {
+            let _ = writeln!(s, "threads          {}", threads_line(&self.threads));
+        }
         s
     }
+}
+
+/// `real-time: mowam-control [1]; other: mowam-infer, mowam-observe, mowam-robot [0];
+/// mowam-run [0,1]`: thread names grouped by class and allowed cores, for the summary.
+fn threads_line(threads: &[ThreadInfo]) -> String {
+    let group = |realtime: bool| {
+        let mut groups: Vec<(Vec<usize>, Vec<String>)> = Vec::new();
+        for t in threads.iter().filter(|t| t.realtime == realtime) {
+            match groups.iter_mut().find(|(c, _)| *c == t.cores) {
+                Some((_, names)) => names.push(t.name.clone()),
+                None => groups.push((t.cores.clone(), vec![t.name.clone()])),
+            }
+        }
+        if groups.is_empty() {
+            return "none".to_string();
+        }
+        groups
+            .into_iter()
+            .map(|(cores, mut names)| {
+                names.sort();
+                // ONNX Runtime's pool threads share a name: count them.
+                let mut shown: Vec<String> = Vec::new();
+                for n in &names {
+                    let count = names.iter().filter(|m| *m == n).count();
+                    let label = if count > 1 {
+                        format!("{n} x{count}")
+                    } else {
+                        n.clone()
+                    };
+                    if !shown.contains(&label) {
+                        shown.push(label);
+                    }
+                }
+                let cores: Vec<String> = cores.iter().map(|c| c.to_string()).collect();
+                format!("{} [{}]", shown.join(", "), cores.join(","))
+            })
+            .collect::<Vec<_>>()
+            .join("; ")
+    };
+    format!("real-time: {} | other: {}", group(true), group(false))
 }
 
 /// Control-step bookkeeping shared by both modes.
@@ -220,32 +280,6 @@ impl Timing {
     }
 }
 
-fn command_from(
-    play: &Play,
-    action: &[f32],
-    state: &ArmState,
-    safety_cfg: &SafetyConfig,
-    counts: &mut [u64; 5],
-) -> (Command, safety::SafetyEvents) {
-    match play {
-        Play::Hold(_) => (Command::Hold, safety::SafetyEvents::default()),
-        Play::Action { .. } => {
-            let mut values = [0.0f32; 16];
-            let len = action.len().min(16);
-            values[..len].copy_from_slice(&action[..len]);
-            let (verdict, events) =
-                safety::check(safety_cfg, &mut values[..len], state.ee_position);
-            for e in events.iter() {
-                counts[e as usize] += 1;
-            }
-            match verdict {
-                safety::Verdict::Send => (Command::Action { values, len }, events),
-                safety::Verdict::Hold => (Command::Hold, events),
-            }
-        }
-    }
-}
-
 /// Observation from the cameras and the arm state, in the bundle's layout.
 pub fn observe(
     cameras: &mut dyn Cameras,
@@ -263,98 +297,55 @@ pub fn observe(
 }
 
 /// Runs `steps` control steps in virtual time, single-threaded and deterministic: a chunk
-/// requested at step `n` arrives at `n + delay`.
+/// requested at step `n` arrives at `n + delay`. Ends early, before the first step at which
+/// `stop()` is true (an evaluation whose task is done, or Ctrl-C); the report counts the steps
+/// that ran. `on_step` sees every tick.
 #[allow(clippy::too_many_arguments)]
 pub fn run_fast(
     producer: &mut Producer,
     arm: &mut dyn Arm,
     cameras: &mut dyn Cameras,
-    config: &PipelineConfig,
-    safety_cfg: &SafetyConfig,
-    timing: Timing,
-    delay: u32,
-    steps: u64,
-    recorder: Option<&crate::record::RecordSender>,
-    on_step: impl FnMut(u64, &Play, &Command, &ArmState),
-) -> Result<RunReport, PipelineError> {
-    run_fast_until(
-        producer,
-        arm,
-        cameras,
-        config,
-        safety_cfg,
-        timing,
-        delay,
-        steps,
-        recorder,
-        on_step,
-        || false,
-    )
-}
-
-/// [`run_fast`] that ends early, before the first step at which `stop()` is true (an
-/// evaluation whose task is done); the report counts the steps that ran.
-#[allow(clippy::too_many_arguments)]
-pub fn run_fast_until(
-    producer: &mut Producer,
-    arm: &mut dyn Arm,
-    cameras: &mut dyn Cameras,
-    config: &PipelineConfig,
-    safety_cfg: &SafetyConfig,
-    timing: Timing,
+    spec: &PipelineSpec,
     delay: u32,
     steps: u64,
     recorder: Option<&crate::record::RecordSender>,
     mut on_step: impl FnMut(u64, &Play, &Command, &ArmState),
     mut stop: impl FnMut() -> bool,
 ) -> Result<RunReport, PipelineError> {
+    let timing = spec.timing;
     schedule::check_horizons(delay as usize, timing.execute, timing.horizon)
         .map_err(PipelineError::Config)?;
     let started = std::time::Instant::now();
-    let dims = producer.policy().bundle().dims;
+    let dims = spec.dims;
     let mut images = ndarray::Array4::<u8>::zeros((dims.views, dims.height, dims.width, 3));
-    let mut executor = Executor::new(config.transition, config.blend_steps);
-    let mut tracker = schedule::LatencyTracker::new();
+    let mut core =
+        control::ControlCore::new(timing, &spec.config, spec.safety, dims.action_dim, delay);
     let mut report = RunReport::default();
     let mut pending: Option<(ChunkBuf, u64)> = None;
     let mut spare: Vec<ChunkBuf> = Vec::new();
-    let mut action = vec![0.0f32; dims.action_dim];
-    let manifest = &producer.policy().bundle().manifest;
-    let views = manifest.observation.views.clone();
-    let motion_views = manifest.motion.views.clone();
     let mut ran = 0;
     for step in 0..steps {
-        if stop() {
+        if stop() || core.fault().is_some() {
             break;
         }
         ran = step + 1;
         let time_ns = timing.deadline(step).as_nanos() as u64;
         if let Some((buf, arrive)) = pending.take() {
             if arrive <= step {
-                tracker.record((step - buf.obs_step) as u32);
-                spare.extend(executor.accept(buf, step).into_iter().flatten());
+                core.accept(buf, step, |b| spare.push(b));
             } else {
                 pending = Some((buf, arrive));
             }
         }
-        spare.extend(executor.retire_faded(step));
-        let d95 = tracker.p95().unwrap_or(delay);
-        if pending.is_none()
-            && schedule::should_request(
-                step,
-                executor.active().map(|c| c.obs_step),
-                timing.execute,
-                timing.horizon,
-                d95,
-                config.request_margin,
-            )
-        {
+        let state = arm.state();
+        let out = core.tick(step, &state, false, |b| spare.push(b));
+        if out.request.is_some() {
             let obs = {
                 let _span = crate::stage_span!("capture").entered();
-                observe(cameras, &arm.state(), &mut images)?
+                observe(cameras, &state, &mut images)?
             };
             if let Some(rec) = recorder {
-                recording::observation(rec, step, time_ns, &obs, &views);
+                recording::observation(rec, step, time_ns, &obs, &spec.views);
             }
             let p = producer.produce(&obs, step, delay, spare.pop())?;
             if let Some(rec) = recorder {
@@ -363,35 +354,29 @@ pub fn run_fast_until(
                     rec,
                     &p,
                     timing.deadline(step + delay as u64).as_nanos() as u64,
-                    &motion_views,
+                    &spec.motion_views,
                 );
             }
             report.chunks_produced += 1;
             report.latencies_ms.push(p.latency.as_secs_f64() * 1e3);
             pending = Some((p.buf, step + delay as u64));
         }
-        let play = executor.tick(step, &mut action);
-        let state = arm.state();
-        let t0 = std::time::Instant::now();
-        let (command, events) =
-            command_from(&play, &action, &state, safety_cfg, &mut report.safety);
-        crate::profiling::record(
-            crate::profiling::Stage::Safety,
-            t0,
-            std::time::Instant::now(),
-        );
         {
             let _io = crate::stage_span!("robot_io").entered();
-            arm.apply(&command)?;
+            arm.apply(&out.command)?;
         }
         if let Some(rec) = recorder {
-            recording::tick(rec, step, time_ns, &play, &command, events);
+            recording::tick(rec, step, time_ns, &out.play, &out.command, out.events);
         }
-        on_step(step, &play, &command, &state);
+        on_step(step, &out.play, &out.command, &state);
+    }
+    if let Some(f) = core.fault() {
+        return Err(PipelineError::Tracking(f));
     }
     report.steps = ran;
-    report.executor = executor.counters();
-    report.delay_p95_steps = tracker.p95().unwrap_or(delay);
+    report.executor = core.counters();
+    report.safety = core.safety_counts();
+    report.delay_p95_steps = core.delay_p95();
     report.wall = started.elapsed();
     Ok(report)
 }

@@ -1,28 +1,43 @@
-//! The real-time, multi-threaded loop.
+//! The real-time, multi-threaded loop: four named tasks and the queues between them.
+//!
+//! | task            | role    | loop                                                      |
+//! |-----------------|---------|-----------------------------------------------------------|
+//! | `mowam-control` | control | [`ControlLoop::run`]: ticks on absolute deadlines          |
+//! | `mowam-infer`   | worker  | waits for a request, takes the freshest observation, infers |
+//! | `mowam-observe` | worker  | one observation per period into a latest-value slot        |
+//! | `mowam-robot`   | worker  | applies commands, publishes the arm state                  |
+//!
+//! Every thread takes its [`ThreadRole`] under the run's [`CorePlan`](crate::rt::CorePlan)
+//! itself when it starts; nothing inherits the control thread's class or core.
 
 use std::{
     sync::{
         atomic::{AtomicBool, AtomicU64, Ordering},
         Arc, Mutex,
     },
-    thread::{self, JoinHandle, Thread},
+    thread::{JoinHandle, Thread},
     time::{Duration, Instant},
 };
 
 use crossbeam_queue::ArrayQueue;
 
 use super::{
-    command_from, executor::Executor, observe, rt, schedule, stats::DurationHistogram, ChunkBuf,
-    Clock, PipelineConfig, PipelineError, Play, Producer, RunReport, SafetyConfig, Timing,
+    control::ControlCore, observe, recording, schedule, ChunkBuf, PipelineError, PipelineSpec,
+    Producer, RunReport,
 };
 use crate::{
     policy::{Observation, PolicyError},
     profiling::{self, Stage},
     record::RecordSender,
-    robot::{Arm, ArmState, Cameras, Command, RobotError},
+    robot::{Arm, ArmState, Cameras, Command},
+    rt::{
+        threads::{self, ThreadInfo},
+        Clock, DurationHistogram, RtStatus, ThreadRole,
+    },
 };
 
-/// Everything the threads share: lock-free queues and atomic counters.
+/// Everything the threads share: lock-free queues and atomic counters. The failure slot is
+/// only written by a thread that is about to stop, never by the control thread.
 struct Shared {
     observation: ArrayQueue<(u64, Observation)>,
     chunks: ArrayQueue<ChunkBuf>,
@@ -34,17 +49,18 @@ struct Shared {
     state_for_capture: ArrayQueue<ArmState>,
     stop: AtomicBool,
     failed: AtomicBool,
-    failure: Mutex<Option<String>>,
+    failure: Mutex<Option<PipelineError>>,
     stale: AtomicU64,
     commands_dropped: AtomicU64,
-    /// Progress for the terminal, written by the control thread.
-    step: AtomicU64,
+    /// Progress for the terminal, written by the control thread: steps done in this episode.
+    done: AtomicU64,
     chunks_started: AtomicU64,
     holds: AtomicU64,
 }
 
 impl Shared {
-    fn fail(&self, why: String) {
+    /// Keeps the first failure, typed, so it reaches the exit code as it is.
+    fn fail(&self, why: PipelineError) {
         if let Ok(mut f) = self.failure.lock() {
             f.get_or_insert(why);
         }
@@ -57,10 +73,10 @@ impl Shared {
 pub struct Progress(Arc<Shared>);
 
 impl Progress {
-    /// (control step, chunks started, holds).
+    /// (control steps done this episode, chunks started, holds).
     pub fn read(&self) -> (u64, u64, u64) {
         (
-            self.0.step.load(Ordering::Relaxed),
+            self.0.done.load(Ordering::Relaxed),
             self.0.chunks_started.load(Ordering::Relaxed),
             self.0.holds.load(Ordering::Relaxed),
         )
@@ -71,20 +87,13 @@ impl Progress {
 pub struct ControlLoop {
     shared: Arc<Shared>,
     clock: Arc<dyn Clock>,
-    timing: Timing,
-    safety: SafetyConfig,
-    config: PipelineConfig,
-    executor: Executor,
-    tracker: schedule::LatencyTracker,
+    spec: PipelineSpec,
+    core: ControlCore,
     state: ArmState,
-    action: Vec<f32>,
-    outstanding: bool,
     worker: Thread,
     robot: Thread,
     jitter: DurationHistogram,
     deadline_misses: u64,
-    safety_counts: [u64; 5],
-    initial_delay: u32,
     recorder: Option<RecordSender>,
 }
 
@@ -97,85 +106,60 @@ impl ControlLoop {
             if let Some(ready) = buf.ready_at {
                 profiling::record(Stage::HandoffWait, ready, Instant::now());
             }
-            self.tracker
-                .record(step.saturating_sub(buf.obs_step) as u32);
-            self.outstanding = false;
-            for retired in self.executor.accept(buf, step).into_iter().flatten() {
-                let _ = s.recycle.push(retired);
-            }
-        }
-        if let Some(retired) = self.executor.retire_faded(step) {
-            let _ = s.recycle.push(retired);
+            self.core.accept(buf, step, |b| {
+                let _ = s.recycle.push(b);
+            });
         }
         while let Some(st) = s.state_for_control.pop() {
             self.state = st;
         }
-        let d95 = self.tracker.p95().unwrap_or(self.initial_delay);
-        if !self.outstanding
-            && schedule::should_request(
-                step,
-                self.executor.active().map(|c| c.obs_step),
-                self.timing.execute,
-                self.timing.horizon,
-                d95,
-                self.config.request_margin,
-            )
-        {
+        let out = self
+            .core
+            .tick(step, &self.state, s.failed.load(Ordering::Relaxed), |b| {
+                let _ = s.recycle.push(b);
+            });
+        if let Some(d95) = out.request {
             let _ = s.requests.force_push((step, d95));
-            self.outstanding = true;
             self.worker.unpark();
         }
-        let play = self.executor.tick(step, &mut self.action);
-        let (command, events) = if s.failed.load(Ordering::Relaxed) {
-            (Command::Hold, Default::default())
-        } else {
-            let t0 = Instant::now();
-            let r = command_from(
-                &play,
-                &self.action,
-                &self.state,
-                &self.safety,
-                &mut self.safety_counts,
-            );
-            profiling::record(Stage::Safety, t0, Instant::now());
-            r
-        };
         if let Some(rec) = &self.recorder {
             let time_ns = self.clock.now().as_nanos() as u64;
-            super::recording::tick(rec, step, time_ns, &play, &command, events);
+            recording::tick(rec, step, time_ns, &out.play, &out.command, out.events);
         }
-        if s.commands.force_push(command).is_some() {
+        if s.commands.force_push(out.command).is_some() {
             s.commands_dropped.fetch_add(1, Ordering::Relaxed);
         }
         self.robot.unpark();
-        s.step.store(step, Ordering::Relaxed);
-        let c = self.executor.counters();
-        s.chunks_started.store(c.chunks_started, Ordering::Relaxed);
-        if matches!(play, Play::Hold(_)) {
+        s.chunks_started
+            .store(self.core.counters().chunks_started, Ordering::Relaxed);
+        if matches!(out.play, super::Play::Hold(_)) {
             s.holds.fetch_add(1, Ordering::Relaxed);
         }
     }
 
-    /// Runs ticks on absolute deadlines until `steps` are done, `stop` is set, or a thread
-    /// failed.
+    /// Runs ticks on absolute deadlines on the calling thread until `steps` are done, `stop`
+    /// is set, a thread failed or the arm stopped tracking; returns the steps run.
     pub fn run(&mut self, steps: u64, stop: &AtomicBool) -> u64 {
+        let timing = self.spec.timing;
         // Steps count on the shared clock (the observation thread stamps with it too); start at
         // the next whole period so start-up time is not counted as lateness.
-        let first = self.timing.step_at(self.clock.now()) + 1;
+        let first = timing.step_at(self.clock.now()) + 1;
         let mut step = first;
         while step - first < steps
             && !stop.load(Ordering::Relaxed)
             && !self.shared.failed.load(Ordering::Relaxed)
+            && self.core.fault().is_none()
         {
-            let deadline = self.timing.deadline(step);
+            let deadline = timing.deadline(step);
             self.clock.sleep_until(deadline);
             let late = self.clock.now().saturating_sub(deadline);
             self.jitter.record(late);
-            if late > self.timing.period {
+            if late > timing.period {
                 self.deadline_misses += 1;
             }
             self.tick(step);
             step += 1;
+            self.shared.done.store(step - first, Ordering::Relaxed);
         }
         step - first
     }
@@ -183,36 +167,30 @@ impl ControlLoop {
 
 /// A started pipeline: the worker, observation and robot threads are running.
 pub struct Pipeline {
-    /// The control loop, to run on the calling thread.
+    /// The control loop (run it with [`Pipeline::run`]; tests tick it directly).
     pub control: ControlLoop,
     /// Progress counters for a display.
     pub progress: Progress,
     handles: Vec<JoinHandle<()>>,
     worker: Option<JoinHandle<Vec<f64>>>,
-    /// Real-time settings that were not granted.
-    pub rt: rt::RtStatus,
+    /// Real-time settings of the control thread that were not granted (after [`Pipeline::run`]).
+    pub rt: RtStatus,
+    threads: Vec<ThreadInfo>,
 }
 
-/// Builds the producer on the inference thread (so ONNX Runtime's threads inherit its core
-/// mask); returns it with the measured start-up inference latency.
+/// Builds the producer on the inference thread; returns it ready to produce.
 pub type MakeProducer = Box<dyn FnOnce() -> Result<Producer, PolicyError> + Send>;
 
 impl Pipeline {
-    #[allow(clippy::too_many_arguments)]
     /// Starts the worker (building the policy there, then two warm-up chunks to measure the
     /// delay), the observation thread and the robot thread, and checks `d ≤ s ≤ H − d`.
     pub fn start(
+        spec: PipelineSpec,
         make_producer: MakeProducer,
         mut arm: Box<dyn Arm>,
         mut cameras: Box<dyn Cameras>,
         clock: Arc<dyn Clock>,
-        timing: Timing,
-        config: PipelineConfig,
-        safety: SafetyConfig,
-        dims: crate::bundle::Dims,
         recorder: Option<RecordSender>,
-        views: Vec<String>,
-        motion_views: Vec<String>,
     ) -> Result<Self, PipelineError> {
         let shared = Arc::new(Shared {
             observation: ArrayQueue::new(1),
@@ -227,38 +205,39 @@ impl Pipeline {
             failure: Mutex::new(None),
             stale: AtomicU64::new(0),
             commands_dropped: AtomicU64::new(0),
-            step: AtomicU64::new(0),
+            done: AtomicU64::new(0),
             chunks_started: AtomicU64::new(0),
             holds: AtomicU64::new(0),
         });
-        let (control_core, other_cores) = rt::plan_cores();
         let initial = arm.state();
         let _ = shared.state_for_capture.push(initial);
+        let timing = spec.timing;
+        let spawn_err = |what: &str, e: std::io::Error| {
+            PipelineError::Config(format!("cannot start the {what} thread: {e}"))
+        };
 
         // Robot I/O: applies commands as they come, publishes state.
         let robot = {
             let s = shared.clone();
-            thread::Builder::new()
-                .name("mowam-robot".into())
-                .spawn(move || {
-                    let _ = rt::pin_current_thread(&other_cores_or_all());
-                    while !s.stop.load(Ordering::Relaxed) {
-                        while let Some(cmd) = s.commands.pop() {
-                            let _io = crate::stage_span!("robot_io").entered();
-                            if let Err(e) = arm.apply(&cmd) {
-                                s.fail(format!("robot: {e}"));
-                                return;
-                            }
-                            let st = arm.state();
-                            s.state_for_control.force_push(st);
-                            s.state_for_capture.force_push(st);
+            threads::spawn("mowam-robot", ThreadRole::Worker, &spec.cores, move || {
+                while !s.stop.load(Ordering::Relaxed) {
+                    while let Some(cmd) = s.commands.pop() {
+                        let _io = crate::stage_span!("robot_io").entered();
+                        if let Err(e) = arm.apply(&cmd) {
+                            s.fail(e.into());
+                            let _ = arm.apply(&Command::Hold);
+                            return;
                         }
-                        thread::park_timeout(Duration::from_millis(50));
+                        let st = arm.state();
+                        s.state_for_control.force_push(st);
+                        s.state_for_capture.force_push(st);
                     }
-                    // Leave the arm holding.
-                    let _ = arm.apply(&Command::Hold);
-                })
-                .map_err(|e| PipelineError::Config(format!("cannot start the robot thread: {e}")))?
+                    std::thread::park_timeout(Duration::from_millis(50));
+                }
+                // Leave the arm holding.
+                let _ = arm.apply(&Command::Hold);
+            })
+            .map_err(|e| spawn_err("robot", e))?
         };
 
         // Observation capture: one frame set per control period into the latest-value slot.
@@ -266,10 +245,12 @@ impl Pipeline {
             let s = shared.clone();
             let clock = clock.clone();
             let rec = recorder.clone();
-            thread::Builder::new()
-                .name("mowam-observe".into())
-                .spawn(move || {
-                    let _ = rt::pin_current_thread(&other_cores_or_all());
+            let (dims, views) = (spec.dims, spec.views.clone());
+            threads::spawn(
+                "mowam-observe",
+                ThreadRole::Worker,
+                &spec.cores,
+                move || {
                     let mut images =
                         ndarray::Array4::<u8>::zeros((dims.views, dims.height, dims.width, 3));
                     let mut state = initial;
@@ -292,7 +273,7 @@ impl Pipeline {
                         match captured {
                             Ok(obs) => {
                                 if let Some(rec) = &rec {
-                                    super::recording::observation(
+                                    recording::observation(
                                         rec,
                                         step,
                                         clock.now().as_nanos() as u64,
@@ -303,15 +284,14 @@ impl Pipeline {
                                 s.observation.force_push((step, obs));
                             }
                             Err(e) => {
-                                s.fail(format!("cameras: {e}"));
+                                s.fail(e.into());
                                 return;
                             }
                         }
                     }
-                })
-                .map_err(|e| {
-                    PipelineError::Config(format!("cannot start the observation thread: {e}"))
-                })?
+                },
+            )
+            .map_err(|e| spawn_err("observation", e))?
         };
 
         // Inference worker.
@@ -319,145 +299,176 @@ impl Pipeline {
         let worker = {
             let s = shared.clone();
             let clock = clock.clone();
-            let cores = other_cores.clone();
-            let max_age = config.max_observation_age;
+            let max_age = spec.config.max_observation_age;
             let rec = recorder.clone();
-            thread::Builder::new()
-                .name("mowam-infer".into())
-                .spawn(move || {
-                    let _ = rt::pin_current_thread(&cores);
-                    let mut latencies = Vec::new();
-                    let mut producer = match make_producer() {
-                        Ok(p) => p,
-                        Err(e) => {
-                            let _ = ready_tx.send(Err(e.into()));
-                            return latencies;
-                        }
+            let motion_views = spec.motion_views.clone();
+            threads::spawn("mowam-infer", ThreadRole::Worker, &spec.cores, move || {
+                let mut latencies = Vec::new();
+                let mut producer = match make_producer() {
+                    Ok(p) => p,
+                    Err(e) => {
+                        let _ = ready_tx.send(Err(e.into()));
+                        return latencies;
+                    }
+                };
+                // Warm-up on the first observation: primes ONNX Runtime and measures delay.
+                let first = loop {
+                    if let Some((_, o)) = s.observation.pop() {
+                        break o;
+                    }
+                    if s.stop.load(Ordering::Relaxed) {
+                        return latencies;
+                    }
+                    std::thread::park_timeout(Duration::from_millis(1));
+                };
+                let delay = match producer.warm_up(&first, timing.period) {
+                    Ok(d) => d,
+                    Err(e) => {
+                        let _ = ready_tx.send(Err(e.into()));
+                        return latencies;
+                    }
+                };
+                let _ = ready_tx.send(Ok(delay));
+                let mut latest: Option<(u64, Observation)> = None;
+                while !s.stop.load(Ordering::Relaxed) {
+                    let Some((_, d95)) = s.requests.pop() else {
+                        std::thread::park_timeout(Duration::from_millis(20));
+                        continue;
                     };
-                    // Warm-up on the first observation: primes ONNX Runtime and measures delay.
-                    let first = loop {
-                        if let Some((_, o)) = s.observation.pop() {
-                            break o;
+                    let waiting = crate::stage_span!("observation_wait").entered();
+                    let (obs_step, obs) = loop {
+                        if let Some(o) = s.observation.pop() {
+                            latest = Some(o);
+                        }
+                        if let Some((step, obs)) = latest.take() {
+                            let age = clock.now().saturating_sub(timing.deadline(step));
+                            if age <= max_age {
+                                break (step, obs);
+                            }
+                            s.stale.fetch_add(1, Ordering::Relaxed);
                         }
                         if s.stop.load(Ordering::Relaxed) {
                             return latencies;
                         }
-                        thread::park_timeout(Duration::from_millis(1));
+                        std::thread::park_timeout(Duration::from_millis(1));
                     };
-                    let delay = match producer.warm_up(&first, timing.period) {
-                        Ok(d) => d,
+                    drop(waiting);
+                    match producer.produce(&obs, obs_step, d95, s.recycle.pop()) {
+                        Ok(mut p) => {
+                            latencies.push(p.latency.as_secs_f64() * 1e3);
+                            if let Some(rec) = &rec {
+                                recording::chunk(
+                                    rec,
+                                    &p,
+                                    clock.now().as_nanos() as u64,
+                                    &motion_views,
+                                );
+                            }
+                            p.buf.ready_at = Some(Instant::now());
+                            if s.chunks.push(p.buf).is_err() {
+                                s.fail(PipelineError::Config(
+                                    "chunk queue overflow (more chunks than requests)".into(),
+                                ));
+                            }
+                        }
                         Err(e) => {
-                            let _ = ready_tx.send(Err(e.into()));
+                            s.fail(e.into());
                             return latencies;
                         }
-                    };
-                    let _ = ready_tx.send(Ok(delay));
-                    let mut latest: Option<(u64, Observation)> = None;
-                    while !s.stop.load(Ordering::Relaxed) {
-                        let Some((_, d95)) = s.requests.pop() else {
-                            thread::park_timeout(Duration::from_millis(20));
-                            continue;
-                        };
-                        let waiting = crate::stage_span!("observation_wait").entered();
-                        let (obs_step, obs) = loop {
-                            if let Some(o) = s.observation.pop() {
-                                latest = Some(o);
-                            }
-                            if let Some((step, obs)) = latest.take() {
-                                let age = clock.now().saturating_sub(timing.deadline(step));
-                                if age <= max_age {
-                                    break (step, obs);
-                                }
-                                s.stale.fetch_add(1, Ordering::Relaxed);
-                            }
-                            if s.stop.load(Ordering::Relaxed) {
-                                return latencies;
-                            }
-                            thread::park_timeout(Duration::from_millis(1));
-                        };
-                        drop(waiting);
-                        match producer.produce(&obs, obs_step, d95, s.recycle.pop()) {
-                            Ok(mut p) => {
-                                latencies.push(p.latency.as_secs_f64() * 1e3);
-                                if let Some(rec) = &rec {
-                                    super::recording::chunk(
-                                        rec,
-                                        &p,
-                                        clock.now().as_nanos() as u64,
-                                        &motion_views,
-                                    );
-                                }
-                                p.buf.ready_at = Some(Instant::now());
-                                if s.chunks.push(p.buf).is_err() {
-                                    s.fail("chunk queue overflow".into());
-                                }
-                            }
-                            Err(e) => {
-                                s.fail(format!("policy: {e}"));
-                                return latencies;
-                            }
-                        }
                     }
-                    latencies
-                })
-                .map_err(|e| {
-                    PipelineError::Config(format!("cannot start the inference thread: {e}"))
-                })?
+                }
+                latencies
+            })
+            .map_err(|e| spawn_err("inference", e))?
+        };
+        let stop_all = |shared: &Shared| {
+            shared.stop.store(true, Ordering::SeqCst);
+            worker.thread().unpark();
+            robot.thread().unpark();
         };
         let delay = match ready_rx.recv() {
             Ok(Ok(d)) => d,
             Ok(Err(e)) => {
-                shared.stop.store(true, Ordering::SeqCst);
+                stop_all(&shared);
                 return Err(e);
             }
             Err(_) => {
-                shared.stop.store(true, Ordering::SeqCst);
+                stop_all(&shared);
                 let why = shared
                     .failure
                     .lock()
                     .ok()
-                    .and_then(|f| f.clone())
-                    .unwrap_or_else(|| "the inference thread stopped".into());
-                return Err(PipelineError::Config(why));
+                    .and_then(|mut f| f.take())
+                    .unwrap_or_else(|| {
+                        PipelineError::Config("the inference thread stopped".into())
+                    });
+                return Err(why);
             }
         };
         if let Err(e) = schedule::check_horizons(delay as usize, timing.execute, timing.horizon) {
-            shared.stop.store(true, Ordering::SeqCst);
+            stop_all(&shared);
             return Err(PipelineError::Config(e));
         }
-        let rt = rt::make_current_thread_realtime(80, control_core);
-        if let Some(p) = profiling::global() {
-            p.register_current_thread();
-        }
+        let core = ControlCore::new(
+            timing,
+            &spec.config,
+            spec.safety,
+            spec.dims.action_dim,
+            delay,
+        );
         let control = ControlLoop {
             shared: shared.clone(),
             clock,
-            timing,
-            safety,
-            executor: Executor::new(config.transition, config.blend_steps),
-            config,
-            tracker: schedule::LatencyTracker::new(),
+            core,
             state: initial,
-            action: vec![0.0; dims.action_dim],
-            outstanding: false,
             worker: worker.thread().clone(),
             robot: robot.thread().clone(),
             jitter: DurationHistogram::new(),
             deadline_misses: 0,
-            safety_counts: [0; 5],
-            initial_delay: delay,
             recorder,
+            spec,
         };
         Ok(Self {
             control,
             progress: Progress(shared),
             handles: vec![robot, capture],
             worker: Some(worker),
-            rt,
+            rt: RtStatus::default(),
+            threads: Vec::new(),
         })
     }
 
-    /// Stops the threads (the robot thread sends a final hold) and collects the report.
+    /// Runs the control loop on its own real-time thread (`mowam-control`, SCHED_FIFO on the
+    /// control core) for `steps` steps or until `stop`; the calling thread's class and mask
+    /// are never touched. Returns the steps run.
+    pub fn run(&mut self, steps: u64, stop: &AtomicBool) -> Result<u64, PipelineError> {
+        let plan = self.control.spec.cores.clone();
+        let control = &mut self.control;
+        let (ran, status, census) = std::thread::scope(|scope| {
+            std::thread::Builder::new()
+                .name("mowam-control".into())
+                .spawn_scoped(scope, move || {
+                    let status = threads::apply(ThreadRole::Control, &plan);
+                    if let Some(p) = profiling::global() {
+                        p.register_current_thread();
+                    }
+                    let ran = control.run(steps, stop);
+                    // Every thread of the episode is still running: see what each really got.
+                    (ran, status, threads::census())
+                })
+                .map_err(|e| {
+                    PipelineError::Config(format!("cannot start the control thread: {e}"))
+                })?
+                .join()
+                .map_err(|_| PipelineError::Config("the control thread panicked".into()))
+        })?;
+        self.rt = status;
+        self.threads = census;
+        Ok(ran)
+    }
+
+    /// Stops the threads (the robot thread sends a final hold) and collects the report; the
+    /// first failure of any thread is returned as it was raised.
     pub fn finish(mut self, steps: u64, wall: Duration) -> Result<RunReport, PipelineError> {
         let s = self.progress.0.clone();
         s.stop.store(true, Ordering::SeqCst);
@@ -471,67 +482,26 @@ impl Pipeline {
         for h in self.handles.drain(..) {
             let _ = h.join();
         }
+        if let Some(f) = self.control.core.fault() {
+            return Err(PipelineError::Tracking(f));
+        }
+        if let Some(e) = s.failure.lock().ok().and_then(|mut f| f.take()) {
+            return Err(e);
+        }
         let c = &self.control;
-        let report = RunReport {
+        Ok(RunReport {
             steps,
-            executor: c.executor.counters(),
+            executor: c.core.counters(),
             chunks_produced: latencies.len() as u64,
             latencies_ms: latencies,
-            delay_p95_steps: c.tracker.p95().unwrap_or(c.initial_delay),
+            delay_p95_steps: c.core.delay_p95(),
             deadline_misses: c.deadline_misses,
             jitter: c.jitter.clone(),
-            safety: c.safety_counts,
+            safety: c.core.safety_counts(),
             stale_observations: s.stale.load(Ordering::Relaxed),
             commands_dropped: s.commands_dropped.load(Ordering::Relaxed),
             wall,
-        };
-        if let Some(why) = s.failure.lock().ok().and_then(|f| f.clone()) {
-            return Err(PipelineError::Robot(RobotError(format!(
-                "{why} (the arm was left holding)"
-            ))));
-        }
-        Ok(report)
+            threads: std::mem::take(&mut self.threads),
+        })
     }
-}
-
-fn other_cores_or_all() -> Vec<usize> {
-    let (_, rest) = rt::plan_cores();
-    rest
-}
-
-/// Starts, runs `steps` control steps (or until `stop`), and finishes.
-#[allow(clippy::too_many_arguments)]
-pub fn run_realtime(
-    make_producer: MakeProducer,
-    arm: Box<dyn Arm>,
-    cameras: Box<dyn Cameras>,
-    timing: Timing,
-    config: PipelineConfig,
-    safety: SafetyConfig,
-    dims: crate::bundle::Dims,
-    steps: u64,
-    stop: &AtomicBool,
-    recorder: Option<RecordSender>,
-    views: Vec<String>,
-    motion_views: Vec<String>,
-) -> Result<(RunReport, rt::RtStatus), PipelineError> {
-    let clock: Arc<dyn Clock> = Arc::new(super::RealClock::new());
-    let started = std::time::Instant::now();
-    let mut p = Pipeline::start(
-        make_producer,
-        arm,
-        cameras,
-        clock,
-        timing,
-        config,
-        safety,
-        dims,
-        recorder,
-        views,
-        motion_views,
-    )?;
-    let rt = p.rt.clone();
-    let ran = p.control.run(steps, stop);
-    let report = p.finish(ran, started.elapsed())?;
-    Ok((report, rt))
 }

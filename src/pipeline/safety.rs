@@ -3,7 +3,10 @@
 //! Actions are end-effector deltas `[dx, dy, dz, drx, dry, drz, gripper, ...]` in raw units.
 //! Per step the translation and rotation are clipped to configured norms, the resulting target
 //! is kept inside a workspace box, the gripper command to its range; any NaN or infinity
-//! rejects the whole action, and the arm holds.
+//! rejects the whole action, and the arm holds. Beside the per-action checks a
+//! [`TrackingMonitor`] compares where the arm is with where it was sent: an arm that stays
+//! far from its commanded position (a collision, a controller that stopped following) fails
+//! the run closed, holding.
 
 use serde::Deserialize;
 
@@ -23,6 +26,12 @@ pub struct SafetyConfig {
     pub gripper_min: f32,
     /// See `gripper_min`.
     pub gripper_max: f32,
+    /// Largest distance (m) between the measured end-effector position and the last
+    /// commanded target that is tolerated for `tracking_ticks` ticks in a row.
+    pub max_tracking_error: f32,
+    /// Consecutive control ticks over `max_tracking_error` before the arm is held and the
+    /// run stops with a robot fault.
+    pub tracking_ticks: u32,
 }
 
 impl Default for SafetyConfig {
@@ -35,6 +44,9 @@ impl Default for SafetyConfig {
             workspace_max: [0.85, 0.5, 0.8],
             gripper_min: -1.0,
             gripper_max: 1.0,
+            // Five full-speed steps of lag are normal; half a second ten centimetres off is not.
+            max_tracking_error: 0.1,
+            tracking_ticks: 10,
         }
     }
 }
@@ -75,7 +87,113 @@ impl SafetyConfig {
                 self.gripper_min, self.gripper_max
             ));
         }
+        if !(finite(self.max_tracking_error) && self.max_tracking_error > 0.0) {
+            return Err(format!(
+                "safety.max_tracking_error is {}, must be > 0 (metres)",
+                self.max_tracking_error
+            ));
+        }
+        if self.tracking_ticks == 0 {
+            return Err("safety.tracking_ticks is 0, must be at least 1".into());
+        }
         Ok(())
+    }
+}
+
+/// Watches that the arm follows its commands. Allocation-free (control thread).
+#[derive(Debug, Clone)]
+pub struct TrackingMonitor {
+    max_error: f32,
+    ticks: u32,
+    over: u32,
+    worst: f32,
+    target: Option<[f32; 3]>,
+}
+
+/// The arm did not follow: it stayed farther than the limit for the configured ticks.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrackingFault {
+    /// Distance (m) at the last of those ticks.
+    pub error_m: f32,
+    /// Largest distance seen in the run of ticks over the limit.
+    pub worst_m: f32,
+    /// The limit.
+    pub limit_m: f32,
+    /// Ticks in a row over the limit.
+    pub ticks: u32,
+}
+
+impl TrackingMonitor {
+    /// A monitor with the limits of `config`; nothing is checked before the first command.
+    pub fn new(config: &SafetyConfig) -> Self {
+        Self {
+            max_error: config.max_tracking_error,
+            ticks: config.tracking_ticks.max(1),
+            over: 0,
+            worst: 0.0,
+            target: None,
+        }
+    }
+
+    /// Compares the measured end-effector position (base frame) with the last target sent;
+    /// a fault once it has been over the limit for the configured ticks in a row.
+    pub fn check(&mut self, measured: [f32; 3]) -> Result<(), TrackingFault> {
+        let Some(target) = self.target else {
+            return Ok(());
+        };
+        let error = (0..3)
+            .map(|i| (measured[i] - target[i]).powi(2))
+            .sum::<f32>()
+            .sqrt();
+        // NaN counts as over the limit: a position we cannot trust is not tracking.
+        if error <= self.max_error {
+            self.over = 0;
+            self.worst = 0.0;
+            return Ok(());
+        }
+        self.over += 1;
+        self.worst = if error.is_nan() {
+            error
+        } else {
+            self.worst.max(error)
+        };
+        if self.over >= self.ticks {
+            return Err(TrackingFault {
+                error_m: error,
+                worst_m: self.worst,
+                limit_m: self.max_error,
+                ticks: self.over,
+            });
+        }
+        Ok(())
+    }
+
+    /// Records the target of an action that was sent (position + its translation).
+    pub fn commanded(&mut self, ee_position: [f32; 3], delta: &[f32]) {
+        if delta.len() >= 3 {
+            self.target = Some(std::array::from_fn(|i| ee_position[i] + delta[i]));
+        }
+    }
+}
+
+/// Counts of each [`SafetyEvent`] kind over a run.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct SafetyCounts([u64; SafetyEvent::ALL.len()]);
+
+impl SafetyCounts {
+    /// Counts every event in `events`.
+    pub fn add(&mut self, events: SafetyEvents) {
+        for e in events.iter() {
+            self.0[e.index()] += 1;
+        }
+    }
+    /// How often `e` happened.
+    pub fn get(&self, e: SafetyEvent) -> u64 {
+        self.0[e.index()]
+    }
+    /// (event, count) for every kind, in declaration order.
+    pub fn iter(&self) -> impl Iterator<Item = (SafetyEvent, u64)> + '_ {
+        SafetyEvent::ALL.iter().map(|&e| (e, self.get(e)))
     }
 }
 
@@ -94,17 +212,50 @@ pub enum SafetyEvent {
     WrongLength,
 }
 
+impl SafetyEvent {
+    /// Every kind, in declaration order: the one table counters and reports use.
+    pub const ALL: [SafetyEvent; 5] = [
+        SafetyEvent::DeltaClipped,
+        SafetyEvent::WorkspaceClipped,
+        SafetyEvent::GripperClipped,
+        SafetyEvent::NonFinite,
+        SafetyEvent::WrongLength,
+    ];
+
+    /// Position in [`SafetyEvent::ALL`].
+    fn index(self) -> usize {
+        match self {
+            SafetyEvent::DeltaClipped => 0,
+            SafetyEvent::WorkspaceClipped => 1,
+            SafetyEvent::GripperClipped => 2,
+            SafetyEvent::NonFinite => 3,
+            SafetyEvent::WrongLength => 4,
+        }
+    }
+
+    /// Words for reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            SafetyEvent::DeltaClipped => "delta clipped",
+            SafetyEvent::WorkspaceClipped => "workspace clipped",
+            SafetyEvent::GripperClipped => "gripper clipped",
+            SafetyEvent::NonFinite => "non-finite",
+            SafetyEvent::WrongLength => "wrong length",
+        }
+    }
+}
+
 /// At most one event of each kind per action.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct SafetyEvents(u8);
 
 impl SafetyEvents {
     fn add(&mut self, e: SafetyEvent) {
-        self.0 |= 1 << e as u8;
+        self.0 |= 1 << e.index();
     }
     /// Whether `e` happened.
     pub fn contains(self, e: SafetyEvent) -> bool {
-        self.0 & (1 << e as u8) != 0
+        self.0 & (1 << e.index()) != 0
     }
     /// Whether nothing happened.
     pub fn is_empty(self) -> bool {
@@ -112,16 +263,9 @@ impl SafetyEvents {
     }
     /// The events, in declaration order.
     pub fn iter(self) -> impl Iterator<Item = SafetyEvent> {
-        use SafetyEvent::*;
-        [
-            DeltaClipped,
-            WorkspaceClipped,
-            GripperClipped,
-            NonFinite,
-            WrongLength,
-        ]
-        .into_iter()
-        .filter(move |e| self.contains(*e))
+        SafetyEvent::ALL
+            .into_iter()
+            .filter(move |e| self.contains(*e))
     }
 }
 
@@ -237,6 +381,49 @@ mod tests {
         }
         let (v, _) = check(&SafetyConfig::default(), &mut [0.0; 3], EE);
         assert_eq!(v, Verdict::Hold);
+    }
+
+    #[test]
+    fn an_arm_that_stays_off_its_target_faults_after_n_ticks() {
+        let cfg = SafetyConfig {
+            max_tracking_error: 0.05,
+            tracking_ticks: 3,
+            ..Default::default()
+        };
+        let mut t = TrackingMonitor::new(&cfg);
+        // Nothing commanded yet: nothing to compare with.
+        assert!(t.check([9.0, 9.0, 9.0]).is_ok());
+        t.commanded(EE, &[0.01, 0.0, 0.0]);
+        assert!(t.check([0.51, 0.0, 0.4]).is_ok());
+        // Two ticks far off, then back: the count restarts.
+        assert!(t.check([0.7, 0.0, 0.4]).is_ok());
+        assert!(t.check([0.7, 0.0, 0.4]).is_ok());
+        assert!(t.check([0.52, 0.0, 0.4]).is_ok());
+        assert!(t.check([0.7, 0.0, 0.4]).is_ok());
+        assert!(t.check([0.8, 0.0, 0.4]).is_ok());
+        let f = t.check([0.75, 0.0, 0.4]).unwrap_err();
+        assert_eq!(f.ticks, 3);
+        assert!(
+            (f.error_m - 0.24).abs() < 1e-5 && (f.worst_m - 0.29).abs() < 1e-5,
+            "{f:?}"
+        );
+        // A position that is not a number is not tracking either.
+        let mut t = TrackingMonitor::new(&cfg);
+        t.commanded(EE, &[0.0; 7]);
+        for _ in 0..2 {
+            assert!(t.check([f32::NAN; 3]).is_ok());
+        }
+        assert!(t.check([f32::NAN; 3]).is_err());
+    }
+
+    #[test]
+    fn counts_follow_the_one_table() {
+        let mut c = SafetyCounts::default();
+        let mut a = [f32::NAN; 7];
+        let (_, e) = check(&SafetyConfig::default(), &mut a, EE);
+        c.add(e);
+        assert_eq!(c.get(SafetyEvent::NonFinite), 1);
+        assert_eq!(c.iter().map(|(_, n)| n).sum::<u64>(), 1);
     }
 
     #[test]

@@ -95,13 +95,17 @@ impl Recorder {
         let (stop_tx, stop_rx) = crossbeam_channel::bounded(1);
         let flush_interval = options.flush_interval;
         let thread_sender = sender.clone();
-        let thread = std::thread::Builder::new()
-            .name("mowam-record".into())
-            .spawn(move || run(writer, rx, stop_rx, flush_interval, thread_sender))
-            .map_err(|source| RecordError::Io {
-                path: path.to_owned(),
-                source,
-            })?;
+        // A worker like any other: never on the control core, never real-time.
+        let thread = crate::rt::threads::spawn(
+            "mowam-record",
+            crate::rt::ThreadRole::Worker,
+            crate::rt::CorePlan::of_process(),
+            move || run(writer, rx, stop_rx, flush_interval, thread_sender),
+        )
+        .map_err(|source| RecordError::Io {
+            path: path.to_owned(),
+            source,
+        })?;
         Ok(Self {
             path: path.to_owned(),
             sender,

@@ -10,14 +10,21 @@ pub mod emulator;
 pub mod serial;
 pub mod sim;
 
+/// Longest action vector a command carries (bundle validation refuses longer ones).
+pub const MAX_ACTION_DIM: usize = 16;
+/// Longest state vector an [`ArmState`] carries (bundle validation refuses longer ones).
+pub const MAX_STATE_DIM: usize = 16;
+
 /// What the arm reports after each step.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ArmState {
     /// The bundle's state vector, raw units (up to 16 numbers; `len` used).
-    pub vector: [f32; 16],
+    pub vector: [f32; MAX_STATE_DIM],
     /// Used length of `vector`.
     pub len: usize,
-    /// End-effector position in the base frame (metres), for the safety layer.
+    /// End-effector position in the robot's base frame (metres), for the safety layer. Not
+    /// the state vector's position, which may be shifted into the policy's frame
+    /// (`[robot] state_frame_base`).
     pub ee_position: [f32; 3],
 }
 
@@ -34,7 +41,7 @@ pub enum Command {
     /// An action the safety layer passed (raw units; `len` used).
     Action {
         /// The action.
-        values: [f32; 16],
+        values: [f32; MAX_ACTION_DIM],
         /// Used length.
         len: usize,
     },

@@ -47,14 +47,17 @@ impl SimArmIo {
     }
 }
 
-fn state_of(arm: &SimArm) -> ArmState {
+/// The state a simulated arm (or a twin following real joints) reports: the policy's state
+/// vector, and the TCP position in the base frame for the safety layer.
+pub fn arm_state(arm: &SimArm) -> ArmState {
     let v = arm.state();
-    let mut vector = [0.0f32; 16];
+    let mut vector = [0.0f32; super::MAX_STATE_DIM];
     vector[..v.len()].copy_from_slice(&v);
+    let tcp = arm.tcp_pose().translation.vector;
     ArmState {
         vector,
         len: v.len(),
-        ee_position: [v[0], v[1], v[2]],
+        ee_position: [tcp.x as f32, tcp.y as f32, tcp.z as f32],
     }
 }
 
@@ -74,7 +77,7 @@ impl Arm for SimArmIo {
     }
 
     fn state(&self) -> ArmState {
-        state_of(&self.arm)
+        arm_state(&self.arm)
     }
 }
 

@@ -2,10 +2,10 @@
 //! the hand and fingers as boxes, and the objects.
 
 use super::hand::{self, Finger};
-use super::kinematics::{self as kin, JOINTS};
 use super::mesh::MeshKind;
 use super::render::Body;
 use super::scene::{ObjectShape, SceneObject, TABLE_CENTRE, TABLE_HALF, TABLE_THICKNESS};
+use crate::robot_model::kinematics::{self as kin, JOINTS};
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 
 const TABLE_COLOUR: [f32; 3] = [0.55, 0.4, 0.26];

@@ -2,9 +2,9 @@
 //! palm keypoints, and the hand body. The hand frame is [`kinematics::hand_pose`]: fingers
 //! open along ±y and point along +z.
 //!
-//! [`kinematics::hand_pose`]: super::kinematics::hand_pose
+//! [`kinematics::hand_pose`]: crate::robot_model::kinematics::hand_pose
 
-use super::kinematics::{PALM_OFFSET, TCP_OFFSET};
+use crate::robot_model::kinematics::{PALM_OFFSET, TCP_OFFSET};
 use nalgebra::{Isometry3, Point3, Translation3, Vector3};
 
 /// Widest opening between the fingers (m).

@@ -33,7 +33,6 @@ pub mod camera;
 mod config;
 mod error;
 pub mod hand;
-pub mod kinematics;
 pub mod mesh;
 mod motion;
 pub mod render;

@@ -7,7 +7,7 @@
 //! Objects do not collide with each other or with the arm links.
 
 use super::hand::{self, Finger};
-use super::kinematics::{PALM_OFFSET, TCP_OFFSET};
+use crate::robot_model::kinematics::{PALM_OFFSET, TCP_OFFSET};
 use nalgebra::{Isometry3, Point3, Rotation3, Translation3, UnitQuaternion, Vector2, Vector3};
 use rand::Rng;
 

@@ -4,7 +4,7 @@
 
 use super::arm::SimArm;
 use super::error::SimError;
-use super::kinematics::JOINTS;
+use crate::robot_model::kinematics::JOINTS;
 use nalgebra::Isometry3;
 
 /// Most objects a scene may have (so a snapshot has a fixed size).

@@ -5,7 +5,10 @@
 
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 
-use crate::sim::{camera::PinholeCamera, hand, kinematics::TCP_OFFSET, ViewKeypoints};
+use crate::{
+    robot_model::kinematics::TCP_OFFSET,
+    sim::{camera::PinholeCamera, hand, ViewKeypoints},
+};
 
 /// Keypoints `[left, right, palm]` per future step rebuilt from predicted motion
 /// `[H][10]` (pixels) and the keypoints now: the centre is integrated from its per-step

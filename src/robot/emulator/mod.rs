@@ -59,7 +59,10 @@ pub use faults::{Faults, Injected};
 pub use line::EmulatorPort;
 pub use report::{EmulatorEvent, EmulatorReport};
 
-use crate::sim::{hand, kinematics as kin, SimConfig, SimError};
+use crate::{
+    robot_model::kinematics as kin,
+    sim::{hand, SimConfig, SimError},
+};
 
 /// How the emulated controller runs.
 #[derive(Debug, Clone, PartialEq)]

@@ -20,7 +20,10 @@ use super::{
     report::{check_command, EmulatorEvent, EmulatorReport},
     Control, EmulatorConfig, EmulatorError,
 };
-use crate::sim::{hand, kinematics::JOINTS, SimArm};
+use crate::{
+    robot_model::kinematics::JOINTS,
+    sim::{hand, SimArm},
+};
 
 type Frame = Vec<u8>;
 

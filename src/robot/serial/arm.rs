@@ -20,11 +20,8 @@ use super::{
 };
 use crate::{
     robot::{Arm, ArmState, Cameras, Command, RobotError},
-    sim::{
-        hand,
-        kinematics::{self as kin, JOINTS},
-        SimArm, SimConfig, SimSnapshot, ACTION_DIM,
-    },
+    robot_model::kinematics::{self as kin, JOINTS},
+    sim::{hand, SimArm, SimConfig, SimSnapshot, ACTION_DIM},
 };
 
 /// The arm behind a serial controller, driven in joint space.
@@ -103,7 +100,7 @@ impl SerialArm {
         let link = SerialLink::open(config, recorder)?;
         let mut arm = Self {
             link,
-            state: state_of(&sim),
+            state: crate::robot::sim::arm_state(&sim),
             q: sim.joints(),
             twin: sim,
             snapshots: Arc::new(ArrayQueue::new(1)),
@@ -170,7 +167,7 @@ impl SerialArm {
             s.width = width;
             // Same sim, same object count: cannot fail.
             let _ = self.twin.restore(&s);
-            self.state = state_of(&self.twin);
+            self.state = crate::robot::sim::arm_state(&self.twin);
             self.snapshots.force_push(self.twin.snapshot());
         }
         Some(now_us)
@@ -217,18 +214,6 @@ impl SerialArm {
                 self.lead.as_millis()
             );
         }
-    }
-}
-
-/// The state vector and end-effector position exactly as the simulator's arm reports them.
-fn state_of(sim: &SimArm) -> ArmState {
-    let v = sim.state();
-    let mut vector = [0.0f32; 16];
-    vector[..v.len()].copy_from_slice(&v);
-    ArmState {
-        vector,
-        len: v.len(),
-        ee_position: [v[0], v[1], v[2]],
     }
 }
 

@@ -28,8 +28,8 @@ use super::{
     SerialError,
 };
 use crate::{
-    pipeline::{stats::DurationHistogram, Clock},
     record::{LinkEvent, Record, RecordSender},
+    rt::{Clock, DurationHistogram},
 };
 
 /// Longest one read waits, so heartbeats and supervision run on time.
@@ -363,10 +363,14 @@ impl SerialLink {
         });
         let (tx, rx) = mpsc::channel();
         let s = shared.clone();
-        let thread = thread::Builder::new()
-            .name("mowam-serial".into())
-            .spawn(move || link_main(&s, tx))
-            .map_err(SerialError::Thread)?;
+        // The link's own thread is a worker: off the control core, not real-time.
+        let thread = crate::rt::threads::spawn(
+            "mowam-serial",
+            crate::rt::ThreadRole::Worker,
+            crate::rt::CorePlan::of_process(),
+            move || link_main(&s, tx),
+        )
+        .map_err(SerialError::Thread)?;
         let first = rx.recv();
         let link = Self {
             shared,

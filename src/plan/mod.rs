@@ -1,0 +1,311 @@
+//! How a run is put together, decided in one place.
+//!
+//! ```text
+//!  RunRequest (flags + config file) ──► RunPlan::new ──► plan::start_up ──► episodes
+//!     bundle, robot, K, seed,             timing, pipeline,   ONNX Runtime,       (commands/run)
+//!     durations, overrides                safety, sim/twin,   placement, K budget,
+//!                                         mode, steps, cores  recording
+//! ```
+//!
+//! Every setting is resolved and checked by [`RunPlan::new`] before ONNX Runtime is loaded;
+//! `run`, `eval` and `profile` take their timing, pipeline spec and simulator configuration
+//! from the same functions here, so the commands cannot drift apart.
+
+mod robot;
+mod startup;
+
+use std::path::PathBuf;
+
+pub use robot::{Connected, RobotSpec};
+pub use startup::{profile_section, start_up, Recording, Started, BUDGET_CANDIDATES};
+
+use crate::{
+    bundle::{Bundle, Language, Manifest},
+    config::Config,
+    pipeline::{PipelineConfig, PipelineError, PipelineSpec, SafetyConfig, Timing, Transition},
+    rt::CorePlan,
+    sim::SimConfig,
+};
+
+/// Inference delay assumed in virtual time when nothing else is given (control steps).
+pub const DEFAULT_DELAY_STEPS: u32 = 2;
+
+/// What the user asked `run` for: flags over the config file.
+#[derive(Debug, Clone)]
+pub struct RunRequest {
+    /// Bundle directory.
+    pub model: PathBuf,
+    /// The robot to drive.
+    pub robot: RobotSpec,
+    /// Candidates per chunk.
+    pub candidates: usize,
+    /// Instruction text (default: the bundle's first).
+    pub instruction: Option<String>,
+    /// Episodes to run.
+    pub episodes: u32,
+    /// Seconds of control per episode (infinite: until stopped).
+    pub duration_s: f64,
+    /// Overrides `[pipeline] transition`.
+    pub transition: Option<Transition>,
+    /// MCAP file to record to (overrides `[record] path`).
+    pub record: Option<PathBuf>,
+    /// Virtual time, as fast as possible (evaluation) instead of real time.
+    pub fast: bool,
+    /// Inference delay in virtual time (overrides `[pipeline] simulated_delay_steps`).
+    pub delay_steps: Option<u32>,
+    /// Seed for noise and scenes.
+    pub seed: u64,
+    /// Print progress while running.
+    pub progress: bool,
+    /// Robot, safety, pipeline and record settings from the config file.
+    pub config: Config,
+    /// Pick K as the largest of [`BUDGET_CANDIDATES`] whose p99 chunk latency fits (ms).
+    pub latency_budget: Option<f64>,
+    /// Chrome/Perfetto trace of every stage.
+    pub trace: Option<PathBuf>,
+    /// Folder for ONNX Runtime's per-operator profiles.
+    pub ort_profile: Option<PathBuf>,
+}
+
+/// How time passes in a run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Mode {
+    /// Real time: four threads, the control thread on absolute deadlines.
+    RealTime,
+    /// Virtual time, single-threaded: a chunk requested at step `n` arrives at `n + delay`.
+    Virtual {
+        /// The fixed inference delay (control steps).
+        delay_steps: u32,
+    },
+}
+
+/// Control steps of one episode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Steps {
+    /// This many.
+    Count(u64),
+    /// Until stopped (SIGINT / SIGTERM).
+    Forever,
+}
+
+impl Steps {
+    /// As a step count (`u64::MAX` for ever).
+    pub fn count(self) -> u64 {
+        match self {
+            Steps::Count(n) => n,
+            Steps::Forever => u64::MAX,
+        }
+    }
+}
+
+impl std::fmt::Display for Steps {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Steps::Count(n) => write!(f, "{n}"),
+            Steps::Forever => f.write_str("until stopped"),
+        }
+    }
+}
+
+/// A run, fully decided: what every episode of `run` is built from.
+#[derive(Debug, Clone)]
+pub struct RunPlan {
+    /// The validated bundle.
+    pub bundle: Bundle,
+    /// The instruction's embedding.
+    pub language: Language,
+    /// The instruction's text.
+    pub instruction: String,
+    /// The robot.
+    pub robot: RobotSpec,
+    /// Timing, pipeline settings, safety limits, dims, view names and cores.
+    pub spec: PipelineSpec,
+    /// Control rate (Hz).
+    pub rate_hz: f64,
+    /// Candidates per chunk (set by the budget at start-up when one is given).
+    pub candidates: usize,
+    /// Noise seed; episode `e` resets the scene with `seed + e`.
+    pub seed: u64,
+    /// Episodes.
+    pub episodes: u32,
+    /// Steps per episode.
+    pub steps: Steps,
+    /// Real or virtual time.
+    pub mode: Mode,
+    /// The simulated scene (sim robot) or the twin that renders stand-in images (serial).
+    pub sim: SimConfig,
+    /// MCAP file and how often it stores images.
+    pub record: Option<(PathBuf, u32)>,
+    /// Print progress while running.
+    pub progress: bool,
+    /// `--latency-budget` (ms).
+    pub latency_budget: Option<f64>,
+    /// `--trace`.
+    pub trace: Option<PathBuf>,
+    /// `--ort-profile`.
+    pub ort_profile: Option<PathBuf>,
+}
+
+fn config_err(e: impl Into<String>) -> crate::Error {
+    PipelineError::Config(e.into()).into()
+}
+
+impl RunPlan {
+    /// Resolves and checks everything `req` asks for (bundle, instruction, rate, steps,
+    /// safety, pipeline, robot, simulator) without loading ONNX Runtime.
+    pub fn new(req: &RunRequest) -> Result<Self, crate::Error> {
+        let bundle = Bundle::open(&req.model)?;
+        let (language, instruction) =
+            crate::commands::instruction_language(&bundle, req.instruction.as_deref())?;
+        let c = &req.config;
+        let rate_hz = control_rate(&bundle.manifest, c.robot.rate_hz)?;
+        let steps = episode_steps(req, rate_hz)?;
+        let mut pipeline = c.pipeline.clone();
+        if let Some(t) = req.transition {
+            pipeline.transition = t;
+        }
+        let delay_steps = req
+            .delay_steps
+            .or(pipeline.simulated_delay_steps)
+            .unwrap_or(DEFAULT_DELAY_STEPS);
+        pipeline.simulated_delay_steps = Some(delay_steps);
+        let spec = pipeline_spec(&bundle, rate_hz, pipeline, c.safety)?;
+        let mode = if req.fast {
+            if !req.robot.follows_virtual_time() {
+                return Err(config_err(
+                    "--fast runs in virtual time, which a real controller cannot follow; drop --fast or use --robot sim",
+                ));
+            }
+            crate::pipeline::schedule::check_horizons(
+                delay_steps as usize,
+                spec.timing.execute,
+                spec.timing.horizon,
+            )
+            .map_err(|e| config_err(format!("--delay-steps {delay_steps}: {e}")))?;
+            Mode::Virtual { delay_steps }
+        } else {
+            Mode::RealTime
+        };
+        let sim = sim_config(&bundle, rate_hz, c.robot.sim_seed.unwrap_or(req.seed), c)?;
+        let record = req
+            .record
+            .clone()
+            .or_else(|| c.record.path.clone())
+            .map(|p| (p, c.record.image_every.unwrap_or(10)));
+        Ok(Self {
+            bundle,
+            language,
+            instruction,
+            robot: req.robot.clone(),
+            spec,
+            rate_hz,
+            candidates: req.candidates,
+            seed: req.seed,
+            episodes: req.episodes,
+            steps,
+            mode,
+            sim,
+            record,
+            progress: req.progress,
+            latency_budget: req.latency_budget,
+            trace: req.trace.clone(),
+            ort_profile: req.ort_profile.clone(),
+        })
+    }
+}
+
+/// The control rate: the config's, else the bundle's; must be a positive number of Hz whose
+/// period is a representable duration.
+pub fn control_rate(manifest: &Manifest, configured: Option<f64>) -> Result<f64, crate::Error> {
+    let rate = configured.unwrap_or(manifest.control.rate_hz);
+    // Below 1 mHz a period no longer means control; above 100 kHz no loop here keeps up.
+    if !(rate.is_finite() && (1e-3..=1e5).contains(&rate)) {
+        return Err(config_err(format!(
+            "robot.rate_hz is {rate}; give a control rate between 0.001 and 100000 Hz"
+        )));
+    }
+    Ok(rate)
+}
+
+/// Control period and chunk geometry of `manifest` at `rate_hz` (checked by [`control_rate`]).
+pub fn timing(manifest: &Manifest, rate_hz: f64) -> Timing {
+    Timing {
+        period: std::time::Duration::from_secs_f64(1.0 / rate_hz),
+        execute: manifest.control.execute,
+        horizon: manifest.action.horizon,
+    }
+}
+
+/// The pipeline spec of `bundle`: timing at `rate_hz`, the given settings, the process's
+/// core plan.
+pub fn pipeline_spec(
+    bundle: &Bundle,
+    rate_hz: f64,
+    config: PipelineConfig,
+    safety: SafetyConfig,
+) -> Result<PipelineSpec, crate::Error> {
+    safety.validate().map_err(config_err)?;
+    let m = &bundle.manifest;
+    Ok(PipelineSpec {
+        timing: timing(m, rate_hz),
+        config,
+        safety,
+        dims: bundle.dims,
+        views: m.observation.views.clone(),
+        motion_views: m.motion.views.clone(),
+        cores: CorePlan::of_process().clone(),
+    })
+}
+
+/// The simulator set up for `bundle` (its views and image size) with the config's cameras
+/// and state frame, checked.
+pub fn sim_config(
+    bundle: &Bundle,
+    rate_hz: f64,
+    seed: u64,
+    config: &Config,
+) -> Result<SimConfig, crate::Error> {
+    let m = &bundle.manifest;
+    let sim = SimConfig {
+        views: m.observation.views.clone(),
+        height: m.observation.height,
+        width: m.observation.width,
+        rate_hz,
+        seed,
+        cameras: config.cameras,
+        state_frame_base: config.robot.state_frame_base.unwrap_or_default(),
+        ..SimConfig::default()
+    };
+    sim.validate()
+        .map_err(|e| config_err(format!("robot config: {e}")))?;
+    Ok(sim)
+}
+
+fn episode_steps(req: &RunRequest, rate: f64) -> Result<Steps, crate::Error> {
+    if req.duration_s.is_nan() || req.duration_s <= 0.0 || req.episodes == 0 {
+        return Err(config_err(
+            "--duration must be positive (or `forever`) and --episodes at least 1",
+        ));
+    }
+    if req.duration_s.is_infinite() {
+        if req.fast {
+            return Err(config_err(
+                "--duration forever needs real time: in virtual time (--fast) the run would never end; give seconds",
+            ));
+        }
+        if req.episodes > 1 {
+            return Err(config_err(
+                "--duration forever runs one episode until stopped; drop --episodes",
+            ));
+        }
+        return Ok(Steps::Forever);
+    }
+    let steps = (req.duration_s * rate).round();
+    if !(1.0..1e15).contains(&steps) {
+        return Err(config_err(format!(
+            "--duration {} s at {rate} Hz is {steps} control steps; give at least one step and at most 1e15",
+            req.duration_s
+        )));
+    }
+    Ok(Steps::Count(steps as u64))
+}

@@ -1,0 +1,149 @@
+//! The robot a run drives: parsed once, connected once per episode.
+
+use std::{str::FromStr, sync::Arc};
+
+use serde::Deserialize;
+
+use super::RunPlan;
+#[cfg(unix)]
+use crate::robot::serial::{serial_pair, LinkMonitor, LinkRecorder, SerialConfig};
+use crate::{
+    pipeline::PipelineError,
+    record::RecordSender,
+    robot::{sim::sim_pair, Arm, Cameras},
+    rt::Clock,
+    tasks::{Task, Watch, WatchedArm},
+};
+
+/// Which robot: `sim` (the built-in simulated arm) or `serial:PATH[?key=value&…]` (an arm
+/// controller on a serial line, see [`SerialConfig::from_spec`]).
+#[derive(Debug, Clone, PartialEq)]
+pub enum RobotSpec {
+    /// The built-in simulated 7-DoF arm and its cameras.
+    Sim,
+    /// A controller speaking the firmware-bridge protocol; images come from a simulator twin
+    /// rendered at the measured joints until a camera source exists.
+    #[cfg(unix)]
+    Serial(SerialConfig),
+}
+
+impl FromStr for RobotSpec {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        if s == "sim" {
+            return Ok(Self::Sim);
+        }
+        match s.strip_prefix("serial:") {
+            #[cfg(unix)]
+            Some(spec) => SerialConfig::from_spec(spec)
+                .map(Self::Serial)
+                .map_err(|e| e.to_string()),
+            #[cfg(not(unix))]
+            Some(_) => Err("--robot serial:PATH needs a Unix host".into()),
+            None => Err(format!(
+                "robot {s:?}: expected `sim` or `serial:/dev/PATH[?baud=N&...]`"
+            )),
+        }
+    }
+}
+
+impl<'de> Deserialize<'de> for RobotSpec {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let s = String::deserialize(d)?;
+        s.parse().map_err(serde::de::Error::custom)
+    }
+}
+
+impl RobotSpec {
+    /// Whether the robot can follow virtual time (`--fast`): only the simulator can.
+    pub fn follows_virtual_time(&self) -> bool {
+        matches!(self, Self::Sim)
+    }
+
+    /// `the simulated arm` / `the controller at /dev/ttyACM0 (1000000 baud)`.
+    pub fn describe(&self) -> String {
+        match self {
+            Self::Sim => "the simulated arm".into(),
+            #[cfg(unix)]
+            Self::Serial(c) => format!("the controller at {} ({} baud)", c.path.display(), c.baud),
+        }
+    }
+
+    /// Where the images come from, when that is not obvious from the robot.
+    pub fn camera_note(&self) -> Option<&'static str> {
+        match self {
+            Self::Sim => None,
+            #[cfg(unix)]
+            Self::Serial(_) => Some("stand-in: the simulator rendered at the measured joints"),
+        }
+    }
+}
+
+/// One episode's robot, connected.
+pub struct Connected {
+    /// The arm side (robot I/O thread).
+    pub arm: Box<dyn Arm>,
+    /// The cameras (observation thread).
+    pub cameras: Box<dyn Cameras>,
+    /// The task's success watch, when the instruction is one of the simulator's tasks.
+    pub task: Option<(Task, Watch)>,
+    /// The serial link's counters and status.
+    #[cfg(unix)]
+    pub link: Option<LinkMonitor>,
+}
+
+impl RunPlan {
+    /// Connects the robot for episode `episode`: a simulator scene reset with the episode's
+    /// seed, or the serial controller (a fresh handshake) with its twin. `clock` and
+    /// `recorder` time-stamp and record link events.
+    pub fn connect(
+        &self,
+        episode: u32,
+        clock: &Arc<dyn Clock>,
+        recorder: Option<&RecordSender>,
+    ) -> Result<Connected, crate::Error> {
+        let seed = self.seed.wrapping_add(u64::from(episode));
+        match &self.robot {
+            RobotSpec::Sim => {
+                let _ = (clock, recorder);
+                let (io, cameras) = sim_pair(self.sim.clone(), seed)
+                    .map_err(|e| PipelineError::Config(e.to_string()))?;
+                // An instruction that is one of the sim's tasks gets its success test run.
+                let (arm, task): (Box<dyn Arm>, _) = match Task::parse(&self.instruction).ok() {
+                    Some(t) => {
+                        let (arm, watch) = WatchedArm::new(io, t)?;
+                        (Box::new(arm), Some((t, watch)))
+                    }
+                    None => (Box::new(io), None),
+                };
+                Ok(Connected {
+                    arm,
+                    cameras: Box::new(cameras),
+                    task,
+                    #[cfg(unix)]
+                    link: None,
+                })
+            }
+            #[cfg(unix)]
+            RobotSpec::Serial(config) => {
+                let link_recorder = recorder.map(|sender| LinkRecorder {
+                    sender: sender.clone(),
+                    clock: clock.clone(),
+                });
+                // Not reaching the controller at all is a request that cannot be met (exit 2);
+                // a link lost mid-run is a robot fault (exit 6).
+                let (arm, cameras) =
+                    serial_pair(config.clone(), self.sim.clone(), seed, link_recorder)
+                        .map_err(|e| PipelineError::Config(e.to_string()))?;
+                let link = arm.monitor();
+                Ok(Connected {
+                    arm: Box::new(arm),
+                    cameras: Box::new(cameras),
+                    task: None,
+                    link: Some(link),
+                })
+            }
+        }
+    }
+}

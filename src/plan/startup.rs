@@ -1,0 +1,175 @@
+//! Start-up of a planned run: ONNX Runtime, the placement check, `--latency-budget`'s choice
+//! of K, and the recording; and the profiling section that closes the run.
+
+use std::{fmt::Write, path::PathBuf, time::SystemTime};
+
+use super::{config_err, RunPlan};
+use crate::{
+    engine::{Engine, EngineConfig},
+    pipeline::{self, PipelineError},
+    policy::{Observation, Policy},
+    profiling::{self, ProfilingError},
+    record::{RecordOptions, Recorder},
+    robot::{sim::sim_pair, Arm},
+};
+
+/// Candidate counts `--latency-budget` chooses among (up to the bundle's limits).
+pub const BUDGET_CANDIDATES: [usize; 6] = [1, 2, 4, 8, 16, 32];
+
+/// What start-up produced.
+pub struct Started {
+    /// The loaded ONNX Runtime.
+    pub engine: Engine,
+    /// Report lines: where the graphs run, and K's budget choice.
+    pub lines: String,
+    /// The MCAP file, when one is asked for.
+    pub recording: Option<Recording>,
+    /// When the run started (ONNX Runtime profiles written after it belong to it).
+    pub started_at: SystemTime,
+}
+
+/// Loads ONNX Runtime, checks that every graph runs on the requested provider, lets the
+/// budget choose K (written into `plan`), and opens the recording.
+pub fn start_up(
+    plan: &mut RunPlan,
+    mut engine_config: EngineConfig,
+) -> Result<Started, crate::Error> {
+    let started_at = SystemTime::now();
+    if let Some(dir) = &plan.ort_profile {
+        std::fs::create_dir_all(dir).map_err(|source| ProfilingError::Write {
+            path: dir.clone(),
+            source,
+        })?;
+        engine_config.ort_profile_dir = Some(dir.clone());
+    }
+    let engine = Engine::load(engine_config)?;
+    let mut lines =
+        crate::commands::placement::startup_check(&plan.bundle, &engine, plan.candidates)?;
+    if let Some(line) = apply_budget(plan, &engine)? {
+        let _ = writeln!(lines, "{line}");
+    }
+    let recording = Recording::open(plan)?;
+    Ok(Started {
+        engine,
+        lines,
+        recording,
+        started_at,
+    })
+}
+
+/// The MCAP file a run writes (`--record` or `[record] path`).
+pub struct Recording {
+    path: PathBuf,
+    /// The writer; hand out senders with [`Recorder::sender`].
+    pub recorder: Recorder,
+}
+
+impl Recording {
+    /// Creates the file if the plan asks for one.
+    pub fn open(plan: &RunPlan) -> Result<Option<Self>, crate::Error> {
+        let Some((path, image_every)) = plan.record.clone() else {
+            return Ok(None);
+        };
+        let recorder = Recorder::create(
+            &path,
+            RecordOptions {
+                image_every,
+                ..RecordOptions::default()
+            },
+        )
+        .map_err(|e| config_err(e.to_string()))?;
+        Ok(Some(Self { path, recorder }))
+    }
+
+    /// Flushes and closes the file; returns the report line.
+    pub fn finish(self) -> Result<String, crate::Error> {
+        let stats = self
+            .recorder
+            .finish()
+            .map_err(|e| config_err(e.to_string()))?;
+        Ok(format!(
+            "recorded   {} ({} messages, {} dropped)\n",
+            self.path.display(),
+            stats.messages_per_topic.values().sum::<u64>(),
+            stats.dropped
+        ))
+    }
+}
+
+/// With `--latency-budget`, measures K on a simulated observation and sets the plan's K to
+/// the largest that fits; returns the line for the report.
+fn apply_budget(plan: &mut RunPlan, engine: &Engine) -> Result<Option<String>, crate::Error> {
+    let Some(budget) = plan.latency_budget else {
+        return Ok(None);
+    };
+    let profiler = profiling::global().ok_or_else(|| {
+        config_err("--latency-budget needs the stage profiler installed (mowam-run does)")
+    })?;
+    let mut policy = Policy::load(plan.bundle.clone(), engine)?;
+    let obs = first_observation(plan)?;
+    let (k, line) = crate::commands::profile::calibrate(
+        &mut policy,
+        &plan.language,
+        &obs,
+        &BUDGET_CANDIDATES,
+        budget,
+        profiler,
+    )?;
+    plan.candidates = k;
+    // The calibration's stage samples are not the run's.
+    profiler.take();
+    Ok(Some(line))
+}
+
+/// One observation of the plan's simulated scene (the budget and the placement check need a
+/// realistic input before the robot is connected).
+pub(crate) fn first_observation(plan: &RunPlan) -> Result<Observation, crate::Error> {
+    let (arm, mut cameras) =
+        sim_pair(plan.sim.clone(), plan.seed).map_err(|e| config_err(e.to_string()))?;
+    let d = plan.bundle.dims;
+    let mut images = ndarray::Array4::<u8>::zeros((d.views, d.height, d.width, 3));
+    Ok(pipeline::observe(&mut cameras, &arm.state(), &mut images).map_err(PipelineError::from)?)
+}
+
+/// The stage table of the whole run, the trace file and ONNX Runtime's operator profile.
+/// Sessions must have ended (their profiles are written when they are dropped).
+pub fn profile_section(
+    trace: Option<&std::path::Path>,
+    ort_profile: Option<&std::path::Path>,
+    started_at: SystemTime,
+) -> Result<String, crate::Error> {
+    let mut out = String::new();
+    if let Some(p) = profiling::global() {
+        let samples = p.samples();
+        if !samples.is_empty() {
+            let _ = writeln!(
+                out,
+                "\nstages (all episodes{})\n{}",
+                if p.dropped() > 0 {
+                    format!(", {} samples dropped", p.dropped())
+                } else {
+                    String::new()
+                },
+                profiling::format_table(&profiling::summarize(&samples))
+            );
+        }
+        if let Some(path) = trace {
+            profiling::write_chrome_trace(path, &samples, &p.thread_names(), p.dropped())?;
+            let _ = writeln!(out, "trace      {}", path.display());
+        }
+    } else if trace.is_some() {
+        return Err(config_err(
+            "--trace needs the stage profiler installed (mowam-run does)",
+        ));
+    }
+    if let Some(dir) = ort_profile {
+        let per_graph = profiling::ort_profile::collect_dir(dir, started_at)?;
+        let _ = writeln!(
+            out,
+            "\nONNX Runtime per-operator profile (files in {}), top 10 per graph:\n{}",
+            dir.display(),
+            profiling::ort_profile::format_top(&per_graph, 10)
+        );
+    }
+    Ok(out)
+}

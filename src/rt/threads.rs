@@ -1,0 +1,339 @@
+//! Thread placement: which cores and scheduling class every thread of a run gets.
+//!
+//! pthreads inherit their creator's scheduling policy and CPU mask, so a thread spawned from a
+//! pinned SCHED_FIFO thread would silently become real-time on the control core. Nothing here
+//! relies on inheritance: the [`CorePlan`] is taken once from the process's mask, and every
+//! thread the runtime starts (control, inference and ONNX Runtime's pool, observation, robot
+//! I/O, recorder) calls [`apply`] with its [`ThreadRole`] first, which sets both the class and
+//! the mask explicitly. [`census`] reads back what every thread of the process really has.
+
+use std::sync::OnceLock;
+
+/// SCHED_FIFO priority of the control thread.
+pub const CONTROL_PRIORITY: i32 = 80;
+
+/// How a thread is scheduled.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ThreadRole {
+    /// The control loop: SCHED_FIFO [`CONTROL_PRIORITY`], pinned to the control core alone.
+    Control,
+    /// Everything else (inference, ONNX Runtime's pool, capture, robot I/O, recording):
+    /// SCHED_OTHER, pinned to the cores that are not the control core.
+    Worker,
+}
+
+/// The split of the process's cores between the control thread and everything else.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct CorePlan {
+    /// The control thread's core; `None` with a single core (then it shares it).
+    pub control: Option<usize>,
+    /// Cores for every other thread (never empty).
+    pub others: Vec<usize>,
+}
+
+impl CorePlan {
+    /// Splits `cores` (the process's allowed cores): the last for control, the rest for the
+    /// others; one core is shared by all.
+    pub fn split(cores: &[usize]) -> Self {
+        match cores.split_last() {
+            Some((last, rest)) if !rest.is_empty() => Self {
+                control: Some(*last),
+                others: rest.to_vec(),
+            },
+            _ => Self {
+                control: None,
+                others: if cores.is_empty() {
+                    vec![0]
+                } else {
+                    cores.to_vec()
+                },
+            },
+        }
+    }
+
+    /// The plan for this process, taken from its mask the first time it is asked for (before
+    /// any thread of the runtime pinned itself) and the same ever after: a later episode can
+    /// never plan from a thread that an earlier one pinned.
+    pub fn of_process() -> &'static CorePlan {
+        static PLAN: OnceLock<CorePlan> = OnceLock::new();
+        PLAN.get_or_init(|| Self::split(&process_cores()))
+    }
+
+    /// The cores a thread of `role` may run on.
+    pub fn cores_for(&self, role: ThreadRole) -> Vec<usize> {
+        match (role, self.control) {
+            (ThreadRole::Control, Some(c)) => vec![c],
+            _ => self.others.clone(),
+        }
+    }
+
+    /// ONNX Runtime's affinity string for `threads` pool threads (`intra_op_num_threads - 1`:
+    /// the calling thread is not in the pool): one entry per thread, round-robin over the
+    /// non-control cores. ONNX Runtime numbers logical processors from 1.
+    pub fn ort_affinity(&self, threads: usize) -> String {
+        (0..threads)
+            .map(|i| (self.others[i % self.others.len()] + 1).to_string())
+            .collect::<Vec<_>>()
+            .join(";")
+    }
+}
+
+/// The cores the process may run on: the main thread's mask (thread id = process id), read
+/// once by [`CorePlan::of_process`] before the runtime pins anything.
+fn process_cores() -> Vec<usize> {
+    #[cfg(target_os = "linux")]
+    {
+        // SAFETY: `set` is a plain bit set that sched_getaffinity fills; its size is passed.
+        unsafe {
+            let mut set: libc::cpu_set_t = std::mem::zeroed();
+            if libc::sched_getaffinity(
+                libc::getpid(),
+                std::mem::size_of::<libc::cpu_set_t>(),
+                &mut set,
+            ) == 0
+            {
+                return (0..libc::CPU_SETSIZE as usize)
+                    .filter(|c| libc::CPU_ISSET(*c, &set))
+                    .collect();
+            }
+        }
+    }
+    (0..std::thread::available_parallelism().map_or(1, |n| n.get())).collect()
+}
+
+/// Pins the calling thread to `cores`.
+pub fn pin_current_thread(cores: &[usize]) -> Result<(), String> {
+    #[cfg(target_os = "linux")]
+    {
+        // SAFETY: as above; pid 0 is the calling thread.
+        unsafe {
+            let mut set: libc::cpu_set_t = std::mem::zeroed();
+            for c in cores {
+                libc::CPU_SET(*c, &mut set);
+            }
+            if libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) != 0 {
+                return Err(format!(
+                    "cannot pin to cores {cores:?}: {}",
+                    std::io::Error::last_os_error()
+                ));
+            }
+        }
+        Ok(())
+    }
+    #[cfg(not(target_os = "linux"))]
+    {
+        let _ = cores;
+        Err("thread pinning is only implemented on Linux".into())
+    }
+}
+
+/// What [`apply`] could not grant (empty when everything took effect).
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct RtStatus {
+    /// Warnings for settings that were not granted.
+    pub warnings: Vec<String>,
+    /// The core the control thread is pinned to.
+    pub control_core: Option<usize>,
+}
+
+/// Gives the calling thread the class and mask of `role` under `plan`, explicitly (whatever
+/// it inherited). For [`ThreadRole::Control`] also locks memory; what the OS refuses is
+/// reported, not fatal (a development machine has no real-time privileges).
+pub fn apply(role: ThreadRole, plan: &CorePlan) -> RtStatus {
+    let mut status = RtStatus::default();
+    #[cfg(target_os = "linux")]
+    {
+        let (policy, priority) = match role {
+            ThreadRole::Control => (libc::SCHED_FIFO, CONTROL_PRIORITY),
+            ThreadRole::Worker => (libc::SCHED_OTHER, 0),
+        };
+        // SAFETY: sched_param is a plain struct; pid 0 is the calling thread.
+        let rc = unsafe {
+            let param = libc::sched_param {
+                sched_priority: priority,
+            };
+            libc::sched_setscheduler(0, policy, &param)
+        };
+        if rc != 0 {
+            status.warnings.push(match role {
+                ThreadRole::Control => format!(
+                    "SCHED_FIFO {priority} not granted ({}); the control loop runs at normal priority (grant CAP_SYS_NICE or rtprio in limits.conf)",
+                    std::io::Error::last_os_error()
+                ),
+                ThreadRole::Worker => format!(
+                    "cannot make a worker thread SCHED_OTHER ({})",
+                    std::io::Error::last_os_error()
+                ),
+            });
+        }
+        // SAFETY: mlockall takes flags only.
+        if role == ThreadRole::Control
+            && unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) } != 0
+        {
+            status.warnings.push(format!(
+                "mlockall not granted ({}); pages may be swapped or faulted on the control path (raise memlock)",
+                std::io::Error::last_os_error()
+            ));
+        }
+    }
+    #[cfg(not(target_os = "linux"))]
+    status
+        .warnings
+        .push("real-time scheduling is only implemented on Linux".into());
+    if role == ThreadRole::Control && plan.control.is_none() {
+        status
+            .warnings
+            .push("only one core available: the control thread shares it with inference".into());
+    }
+    match pin_current_thread(&plan.cores_for(role)) {
+        Ok(()) if role == ThreadRole::Control => status.control_core = plan.control,
+        Ok(()) => {}
+        Err(e) => status.warnings.push(e),
+    }
+    status
+}
+
+/// Spawns a named thread that takes `role` under `plan` before running `f`.
+pub fn spawn<T: Send + 'static>(
+    name: &str,
+    role: ThreadRole,
+    plan: &CorePlan,
+    f: impl FnOnce() -> T + Send + 'static,
+) -> std::io::Result<std::thread::JoinHandle<T>> {
+    let plan = plan.clone();
+    std::thread::Builder::new()
+        .name(name.to_string())
+        .spawn(move || {
+            let status = apply(role, &plan);
+            for w in &status.warnings {
+                tracing::debug!("{w}");
+            }
+            f()
+        })
+}
+
+/// One thread of the process as the kernel schedules it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ThreadInfo {
+    /// Thread name (`comm`, at most 15 bytes).
+    pub name: String,
+    /// Scheduling policy is SCHED_FIFO or SCHED_RR.
+    pub realtime: bool,
+    /// Cores it may run on.
+    pub cores: Vec<usize>,
+}
+
+/// Every thread of this process with its class and mask (Linux; empty elsewhere).
+pub fn census() -> Vec<ThreadInfo> {
+    let mut out = Vec::new();
+    let Ok(tasks) = std::fs::read_dir("/proc/self/task") else {
+        return out;
+    };
+    for task in tasks.flatten() {
+        let dir = task.path();
+        let (Ok(status), Ok(stat)) = (
+            std::fs::read_to_string(dir.join("status")),
+            std::fs::read_to_string(dir.join("stat")),
+        ) else {
+            continue; // the thread ended meanwhile
+        };
+        let field = |k: &str| {
+            status
+                .lines()
+                .find_map(|l| l.strip_prefix(k))
+                .map(|v| v.trim().to_string())
+                .unwrap_or_default()
+        };
+        out.push(ThreadInfo {
+            name: field("Name:"),
+            realtime: matches!(stat_policy(&stat), Some(1 | 2)),
+            cores: parse_core_list(&field("Cpus_allowed_list:")),
+        });
+    }
+    out
+}
+
+/// Field 41 (`policy`) of `/proc/.../stat`, counted after the parenthesised name (which may
+/// itself hold spaces and parentheses).
+fn stat_policy(stat: &str) -> Option<u32> {
+    let rest = &stat[stat.rfind(')')? + 1..];
+    // After ')' the first field is number 3 (state); policy is number 41.
+    rest.split_whitespace()
+        .nth(41 - 3)
+        .and_then(|v| v.parse().ok())
+}
+
+/// `0-2,5` → `[0, 1, 2, 5]`.
+pub fn parse_core_list(list: &str) -> Vec<usize> {
+    let mut out = Vec::new();
+    for part in list.split(',').map(str::trim).filter(|p| !p.is_empty()) {
+        match part.split_once('-') {
+            Some((a, b)) => {
+                if let (Ok(a), Ok(b)) = (a.parse::<usize>(), b.parse::<usize>()) {
+                    out.extend(a..=b);
+                }
+            }
+            None => out.extend(part.parse::<usize>().ok()),
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_last_core_is_for_control_and_one_core_is_shared() {
+        let p = CorePlan::split(&[0, 1, 2, 3]);
+        assert_eq!((p.control, p.others.clone()), (Some(3), vec![0, 1, 2]));
+        assert_eq!(p.cores_for(ThreadRole::Control), vec![3]);
+        assert_eq!(p.cores_for(ThreadRole::Worker), vec![0, 1, 2]);
+        let one = CorePlan::split(&[5]);
+        assert_eq!((one.control, one.others.clone()), (None, vec![5]));
+        assert_eq!(one.cores_for(ThreadRole::Control), vec![5]);
+    }
+
+    #[test]
+    fn ort_affinity_is_one_based_and_round_robin() {
+        let p = CorePlan::split(&[0, 1, 2]);
+        assert_eq!(p.ort_affinity(3), "1;2;1");
+        assert_eq!(p.ort_affinity(0), "");
+    }
+
+    #[test]
+    fn core_lists_and_stat_policy_parse() {
+        assert_eq!(parse_core_list("0-2,5"), vec![0, 1, 2, 5]);
+        assert_eq!(parse_core_list("3"), vec![3]);
+        let me = std::fs::read_to_string("/proc/thread-self/stat").unwrap();
+        assert_eq!(stat_policy(&me), Some(0), "a test thread is SCHED_OTHER");
+        // A name with a space and a parenthesis does not shift the fields.
+        let fake = format!(
+            "12 (a b) c) {}",
+            (3..=45)
+                .map(|i| i.to_string())
+                .collect::<Vec<_>>()
+                .join(" ")
+        );
+        assert_eq!(stat_policy(&fake), Some(41));
+    }
+
+    #[test]
+    fn a_spawned_worker_gets_its_mask_whatever_its_parent_has() {
+        let plan = CorePlan::of_process().clone();
+        let got = spawn("mowam-t-worker", ThreadRole::Worker, &plan, || {
+            let me = std::fs::read_to_string("/proc/thread-self/status").unwrap();
+            let list = me
+                .lines()
+                .find_map(|l| l.strip_prefix("Cpus_allowed_list:"))
+                .unwrap()
+                .trim()
+                .to_string();
+            parse_core_list(&list)
+        })
+        .unwrap()
+        .join()
+        .unwrap();
+        assert_eq!(got, plan.others);
+    }
+}
