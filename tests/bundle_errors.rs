@@ -154,6 +154,30 @@ fn manifest_fields_that_disagree() {
 }
 
 #[test]
+fn action_and_state_longer_than_the_runtime_carries() {
+    let (_t, b) = copy_tiny();
+    edit_manifest(&b, |t| {
+        let ones = |n: usize| format!("[{}]", vec!["1.0"; n].join(", "));
+        let zeros = |n: usize| format!("[{}]", vec!["0.0"; n].join(", "));
+        t.replacen("dim = 7", "dim = 17", 1)
+            .replacen(
+                "offset = [0.002, -0.001, 0.0, 0.0, 0.0, 0.0, 0.0]",
+                &format!("offset = {}", zeros(17)),
+                1,
+            )
+            .replacen(
+                "scale = [0.05, 0.05, 0.05, 0.12, 0.12, 0.12, 1.0]",
+                &format!("scale = {}", ones(17)),
+                1,
+            )
+    });
+    inspect_fails(
+        &b,
+        &["mowam.toml: action.dim: is 17; this runtime carries at most 16 action values per step"],
+    );
+}
+
+#[test]
 fn graph_input_with_a_wrong_dim() {
     let (_t, b) = mutated("wrong-dim");
     inspect_fails(

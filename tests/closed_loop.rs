@@ -14,8 +14,12 @@ use mowam::{
 };
 
 fn setup(transition: Transition) -> (Producer, SimConfig, Bundle) {
+    setup_with(&tiny(), transition)
+}
+
+fn setup_with(dir: &std::path::Path, transition: Transition) -> (Producer, SimConfig, Bundle) {
     let engine = Engine::load(EngineConfig::default()).expect("ONNX Runtime (scripts/setup.sh)");
-    let bundle = Bundle::open(tiny()).unwrap();
+    let bundle = Bundle::open(dir).unwrap();
     let lang = bundle.instructions[0].language.clone();
     let m = bundle.manifest.clone();
     let policy = Policy::load(bundle.clone(), &engine).unwrap();
@@ -44,6 +48,8 @@ fn permissive() -> SafetyConfig {
         workspace_max: [1e3; 3],
         gripper_min: -1e3,
         gripper_max: 1e3,
+        // The tiny policy asks for more than the arm can follow; this test is not about that.
+        max_tracking_error: 1e3,
         ..SafetyConfig::default()
     }
 }
@@ -332,9 +338,7 @@ fn fast_runs_repeat_exactly_on_a_loaded_machine() {
                 "3",
                 "-k",
                 "2",
-                "--model",
             ])
-            .arg(tiny())
             .arg("--record")
             .arg(&path));
         assert_eq!(code, 0, "{err}");
@@ -388,4 +392,68 @@ fn a_graph_that_fails_mid_run_exits_5_holding_and_keeps_the_recording() {
         .filter(|m| m.topic == "/mowam/action")
         .collect();
     assert!(actions.len() > 5, "it failed mid-run, after chunks played");
+}
+
+/// The simulated arm with its joints locked: it takes commands and never moves (a collision,
+/// or a controller that stopped following).
+struct StuckArm(mowam::robot::sim::SimArmIo);
+
+impl mowam::robot::Arm for StuckArm {
+    fn apply(&mut self, _: &Command) -> Result<(), mowam::robot::RobotError> {
+        self.0.apply(&Command::Hold)
+    }
+    fn state(&self) -> mowam::robot::ArmState {
+        self.0.state()
+    }
+}
+
+#[test]
+fn an_arm_that_does_not_follow_is_held_and_reported() {
+    let (mut producer, sim, bundle) = setup(Transition::Switch);
+    let (arm, mut cams) = sim_pair(sim.clone(), 0).unwrap();
+    // The default limits: 0.1 m for 10 ticks.
+    let spec = spec(&bundle, PipelineConfig::default(), SafetyConfig::default());
+    let mut sent_after_fault = 0;
+    let mut stuck = StuckArm(arm);
+    let e = run_fast(
+        &mut producer,
+        &mut stuck,
+        &mut cams,
+        &spec,
+        2,
+        200,
+        None,
+        |_, _, cmd, _| {
+            if matches!(cmd, Command::Action { .. }) {
+                sent_after_fault += 1;
+            }
+        },
+        || false,
+    )
+    .unwrap_err();
+    assert!(
+        matches!(e, mowam::pipeline::PipelineError::Tracking(f) if f.ticks == 10 && f.error_m > 0.1),
+        "{e}"
+    );
+    assert!(e.to_string().contains("left holding"), "{e}");
+    assert!(sent_after_fault > 0, "actions were sent before the fault");
+    // The same limits with an arm that follows (the trained mini policy asks for motion the
+    // arm can make; the tiny one drives it into its joint limits): no fault.
+    let (mut producer, sim, bundle) =
+        setup_with(&repo().join("models/mowam-mini"), Transition::Inpaint);
+    let spec = self::spec(&bundle, PipelineConfig::default(), SafetyConfig::default());
+    let (mut free, mut cams) = sim_pair(sim, 0).unwrap();
+    let report = run_fast(
+        &mut producer,
+        &mut free,
+        &mut cams,
+        &spec,
+        2,
+        200,
+        None,
+        |_, _, _, _| {},
+        || false,
+    )
+    .unwrap();
+    assert!(report.tracking_error_m < 0.01, "{report:?}");
 }

@@ -80,7 +80,11 @@ fn pipeline(
                 max_observation_age: Duration::from_secs(3600),
                 ..PipelineConfig::default()
             },
-            safety: SafetyConfig::default(),
+            // The tiny policy asks for more motion than the arm follows; not under test here.
+            safety: SafetyConfig {
+                max_tracking_error: 1e3,
+                ..SafetyConfig::default()
+            },
             dims,
             views: m.observation.views.clone(),
             motion_views: m.motion.views.clone(),

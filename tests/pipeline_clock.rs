@@ -100,7 +100,11 @@ fn rig(max_observation_age: Duration) -> Rig {
                 max_observation_age,
                 ..PipelineConfig::default()
             },
-            safety: SafetyConfig::default(),
+            // The tiny policy asks for more motion than the arm follows; not under test here.
+            safety: SafetyConfig {
+                max_tracking_error: 1e3,
+                ..SafetyConfig::default()
+            },
             dims,
             views: m.observation.views.clone(),
             motion_views: m.motion.views.clone(),

@@ -2,6 +2,7 @@
 //! exactly one real-time thread (the control thread, alone on its core), no inference, pool,
 //! capture or robot thread may run on the control core, and no deadline is missed. Read from
 //! the run's own per-episode thread census (`threads` line), taken while the episode runs.
+//! The default bundle (MoWAM-mini) and settings, as a user runs them.
 
 mod common;
 
@@ -63,9 +64,7 @@ fn check_every_episode(extra: &[&str]) {
             "3",
             "--duration",
             "2",
-            "--model",
         ])
-        .arg(tiny())
         .args(extra));
     assert_eq!(code, 0, "{err}");
     let eps = episodes(&out);
@@ -144,9 +143,7 @@ fn onnx_runtime_pool_threads_stay_off_the_control_core_whatever_intra_threads_sa
             "1",
             "--intra-threads",
             "3",
-            "--model",
-        ])
-        .arg(tiny()));
+        ]));
     assert_eq!(code, 0, "{err}");
     assert!(
         out.contains("mowam-ort-pool"),

@@ -28,6 +28,24 @@ pub fn run(
     engine_config: EngineConfig,
     stop: Arc<AtomicBool>,
 ) -> Result<String, crate::Error> {
+    Ok(run_with_reports(req, engine_config, stop)?.summary)
+}
+
+/// What a run produced: the summary and each episode's report.
+#[derive(Debug)]
+pub struct RunOutcome {
+    /// The text `mowam-run run` prints.
+    pub summary: String,
+    /// One report per episode that ran, in order.
+    pub reports: Vec<RunReport>,
+}
+
+/// [`run`], keeping each episode's report (for benchmarks and tools that read numbers).
+pub fn run_with_reports(
+    req: &RunRequest,
+    engine_config: EngineConfig,
+    stop: Arc<AtomicBool>,
+) -> Result<RunOutcome, crate::Error> {
     let mut plan = RunPlan::new(req)?;
     let started = plan::start_up(&mut plan, engine_config)?;
     let plan = &plan;
@@ -63,6 +81,7 @@ pub fn run(
     let mut successes = 0u32;
     let mut episodes = 0u32;
     let mut task_name = None;
+    let mut reports = Vec::new();
     let ran = (|| -> Result<(), crate::Error> {
         for episode in 0..plan.episodes {
             if stop.load(Ordering::Relaxed) {
@@ -124,6 +143,7 @@ pub fn run(
                 task_name = Some(t);
             }
             episodes += 1;
+            reports.push(report);
         }
         Ok(())
     })();
@@ -149,7 +169,10 @@ pub fn run(
     if stop.load(Ordering::Relaxed) {
         let _ = writeln!(out, "stopped    by interrupt; the arm was left holding");
     }
-    Ok(out)
+    Ok(RunOutcome {
+        summary: out,
+        reports,
+    })
 }
 
 fn producer(plan: &RunPlan, engine: &crate::engine::Engine) -> Result<Producer, crate::Error> {

@@ -57,7 +57,7 @@ impl ControlCore {
             request_margin: config.request_margin,
             executor: Executor::new(config.transition, config.blend_steps),
             tracker: schedule::LatencyTracker::new(),
-            tracking: TrackingMonitor::new(&safety),
+            tracking: TrackingMonitor::new(&safety, timing.period),
             counts: SafetyCounts::default(),
             action: vec![0.0; action_dim],
             outstanding: false,
@@ -103,7 +103,9 @@ impl ControlCore {
             self.outstanding = true;
         }
         let play = self.executor.tick(step, &mut self.action);
-        if self.fault.is_none() {
+        if !state.delivering {
+            self.tracking.pause();
+        } else if self.fault.is_none() {
             if let Err(f) = self.tracking.check(state.ee_position) {
                 self.fault = Some(f);
             }
@@ -144,7 +146,9 @@ impl ControlCore {
         self.counts.add(events);
         match verdict {
             safety::Verdict::Send => {
-                self.tracking.commanded(state.ee_position, &values[..len]);
+                if state.delivering {
+                    self.tracking.commanded(state.ee_position, &values[..len]);
+                }
                 (Command::Action { values, len }, events)
             }
             safety::Verdict::Hold => (Command::Hold, events),
@@ -164,6 +168,11 @@ impl ControlCore {
     /// Executor counters.
     pub(crate) fn counters(&self) -> ExecutorCounters {
         self.executor.counters()
+    }
+
+    /// Largest distance between the measured and the commanded position so far (m).
+    pub(crate) fn tracking_error(&self) -> f32 {
+        self.tracking.largest_error()
     }
 
     /// Safety events so far.

@@ -144,6 +144,8 @@ pub struct RunReport {
     pub jitter: stats::DurationHistogram,
     /// Safety events by kind.
     pub safety: SafetyCounts,
+    /// Largest distance between the measured and the commanded end-effector position (m).
+    pub tracking_error_m: f32,
     /// Observations too old to use.
     pub stale_observations: u64,
     /// Commands the robot I/O side did not take in time.
@@ -204,6 +206,11 @@ impl RunReport {
             .map(|(e, c)| format!("{} {c}", e.name()))
             .collect();
         let _ = writeln!(s, "safety events    {}", safety.join(", "));
+        let _ = writeln!(
+            s,
+            "tracking         largest {:.3} m between measured and commanded position",
+            self.tracking_error_m
+        );
         let _ = writeln!(
             s,
             "observations     {} too old to use; commands dropped {}",
@@ -376,6 +383,7 @@ pub fn run_fast(
     report.steps = ran;
     report.executor = core.counters();
     report.safety = core.safety_counts();
+    report.tracking_error_m = core.tracking_error();
     report.delay_p95_steps = core.delay_p95();
     report.wall = started.elapsed();
     Ok(report)

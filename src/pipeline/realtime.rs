@@ -498,6 +498,7 @@ impl Pipeline {
             deadline_misses: c.deadline_misses,
             jitter: c.jitter.clone(),
             safety: c.core.safety_counts(),
+            tracking_error_m: c.core.tracking_error(),
             stale_observations: s.stale.load(Ordering::Relaxed),
             commands_dropped: s.commands_dropped.load(Ordering::Relaxed),
             wall,

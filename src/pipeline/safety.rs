@@ -101,14 +101,26 @@ impl SafetyConfig {
 }
 
 /// Watches that the arm follows its commands. Allocation-free (control thread).
+///
+/// The commanded position integrates the translations that were sent, from the measured
+/// position at the first one; it leaks back toward the measured position with a time constant
+/// of [`TRACKING_TIME_CONSTANT`], so small, benign tracking errors (an arm that undershoots
+/// each step a little) cannot add up over a long run, while an arm that does not move at all
+/// falls behind by about its commanded speed times that constant.
 #[derive(Debug, Clone)]
 pub struct TrackingMonitor {
     max_error: f32,
     ticks: u32,
+    leak: f32,
+    workspace: ([f32; 3], [f32; 3]),
     over: u32,
     worst: f32,
+    largest: f32,
     target: Option<[f32; 3]>,
 }
+
+/// How fast the commanded position forgets old tracking errors (seconds).
+pub const TRACKING_TIME_CONSTANT: f32 = 1.0;
 
 /// The arm did not follow: it stayed farther than the limit for the configured ticks.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -124,27 +136,37 @@ pub struct TrackingFault {
 }
 
 impl TrackingMonitor {
-    /// A monitor with the limits of `config`; nothing is checked before the first command.
-    pub fn new(config: &SafetyConfig) -> Self {
+    /// A monitor with the limits of `config` for a loop of `period`; nothing is checked
+    /// before the first command.
+    pub fn new(config: &SafetyConfig, period: std::time::Duration) -> Self {
         Self {
             max_error: config.max_tracking_error,
             ticks: config.tracking_ticks.max(1),
+            leak: (period.as_secs_f32() / TRACKING_TIME_CONSTANT).clamp(0.0, 1.0),
+            workspace: (config.workspace_min, config.workspace_max),
             over: 0,
             worst: 0.0,
+            largest: 0.0,
             target: None,
         }
     }
 
-    /// Compares the measured end-effector position (base frame) with the last target sent;
-    /// a fault once it has been over the limit for the configured ticks in a row.
+    /// Compares the measured end-effector position (base frame) with the commanded one; a
+    /// fault once it has been over the limit for the configured ticks in a row.
     pub fn check(&mut self, measured: [f32; 3]) -> Result<(), TrackingFault> {
-        let Some(target) = self.target else {
+        let Some(target) = self.target.as_mut() else {
             return Ok(());
         };
         let error = (0..3)
             .map(|i| (measured[i] - target[i]).powi(2))
             .sum::<f32>()
             .sqrt();
+        if measured.iter().all(|v| v.is_finite()) {
+            for (t, m) in target.iter_mut().zip(measured) {
+                *t += self.leak * (m - *t);
+            }
+        }
+        self.largest = self.largest.max(error);
         // NaN counts as over the limit: a position we cannot trust is not tracking.
         if error <= self.max_error {
             self.over = 0;
@@ -168,11 +190,29 @@ impl TrackingMonitor {
         Ok(())
     }
 
-    /// Records the target of an action that was sent (position + its translation).
+    /// Records an action that was sent from `ee_position`: its translation moves the target.
     pub fn commanded(&mut self, ee_position: [f32; 3], delta: &[f32]) {
         if delta.len() >= 3 {
-            self.target = Some(std::array::from_fn(|i| ee_position[i] + delta[i]));
+            let from = self.target.unwrap_or(ee_position);
+            // The arm is never expected outside the workspace box, whatever was integrated.
+            let (lo, hi) = self.workspace;
+            self.target = Some(std::array::from_fn(|i| {
+                (from[i] + delta[i]).clamp(lo[i], hi[i])
+            }));
         }
+    }
+
+    /// Stops comparing until the next command (commands are not reaching the arm); the
+    /// commanded position restarts from the measured one then.
+    pub fn pause(&mut self) {
+        self.target = None;
+        self.over = 0;
+        self.worst = 0.0;
+    }
+
+    /// The largest distance between measured and commanded position so far (m).
+    pub fn largest_error(&self) -> f32 {
+        self.largest
     }
 }
 
@@ -390,7 +430,7 @@ mod tests {
             tracking_ticks: 3,
             ..Default::default()
         };
-        let mut t = TrackingMonitor::new(&cfg);
+        let mut t = TrackingMonitor::new(&cfg, std::time::Duration::ZERO);
         // Nothing commanded yet: nothing to compare with.
         assert!(t.check([9.0, 9.0, 9.0]).is_ok());
         t.commanded(EE, &[0.01, 0.0, 0.0]);
@@ -407,8 +447,27 @@ mod tests {
             (f.error_m - 0.24).abs() < 1e-5 && (f.worst_m - 0.29).abs() < 1e-5,
             "{f:?}"
         );
+        // An arm that never moves falls behind the translations it was sent.
+        let period = std::time::Duration::from_millis(50);
+        let mut t = TrackingMonitor::new(&cfg, period);
+        let faulted = (0..40).find(|_| {
+            let f = t.check(EE).is_err();
+            t.commanded(EE, &[0.01, 0.0, 0.0]);
+            f
+        });
+        assert!(faulted.is_some_and(|n| n > 3), "{faulted:?}");
+        // An arm that follows a little short every step never does: the error leaks away.
+        let mut t = TrackingMonitor::new(&cfg, period);
+        let mut at = EE;
+        for i in 0..4000 {
+            let dir = if (i / 20) % 2 == 0 { 1.0 } else { -1.0 };
+            t.check(at).unwrap();
+            t.commanded(at, &[0.01 * dir, 0.0, 0.0]);
+            at[0] += 0.009 * dir;
+        }
+        assert!(t.largest_error() < 0.03, "{}", t.largest_error());
         // A position that is not a number is not tracking either.
-        let mut t = TrackingMonitor::new(&cfg);
+        let mut t = TrackingMonitor::new(&cfg, std::time::Duration::ZERO);
         t.commanded(EE, &[0.0; 7]);
         for _ in 0..2 {
             assert!(t.check([f32::NAN; 3]).is_ok());

@@ -24,7 +24,7 @@ pub enum RobotSpec {
     /// A controller speaking the firmware-bridge protocol; images come from a simulator twin
     /// rendered at the measured joints until a camera source exists.
     #[cfg(unix)]
-    Serial(SerialConfig),
+    Serial(Box<SerialConfig>),
 }
 
 impl FromStr for RobotSpec {
@@ -37,7 +37,7 @@ impl FromStr for RobotSpec {
         match s.strip_prefix("serial:") {
             #[cfg(unix)]
             Some(spec) => SerialConfig::from_spec(spec)
-                .map(Self::Serial)
+                .map(|c| Self::Serial(Box::new(c)))
                 .map_err(|e| e.to_string()),
             #[cfg(not(unix))]
             Some(_) => Err("--robot serial:PATH needs a Unix host".into()),
@@ -134,7 +134,7 @@ impl RunPlan {
                 // Not reaching the controller at all is a request that cannot be met (exit 2);
                 // a link lost mid-run is a robot fault (exit 6).
                 let (arm, cameras) =
-                    serial_pair(config.clone(), self.sim.clone(), seed, link_recorder)
+                    serial_pair((**config).clone(), self.sim.clone(), seed, link_recorder)
                         .map_err(|e| PipelineError::Config(e.to_string()))?;
                 let link = arm.monitor();
                 Ok(Connected {

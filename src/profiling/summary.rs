@@ -27,14 +27,7 @@ pub struct StageSummary {
     pub total_ms: f64,
 }
 
-/// Nearest-rank percentile of sorted values (`p` in 0..=1).
-pub fn percentile(sorted: &[f64], p: f64) -> f64 {
-    if sorted.is_empty() {
-        return f64::NAN;
-    }
-    let rank = (p * sorted.len() as f64).ceil() as usize;
-    sorted[rank.clamp(1, sorted.len()) - 1]
-}
+pub use crate::rt::stats::percentile;
 
 /// The distribution of `values` (ms) under `stage`'s name.
 pub fn summarize_values(stage: &'static str, values: &mut [f64]) -> StageSummary {

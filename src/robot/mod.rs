@@ -26,6 +26,10 @@ pub struct ArmState {
     /// the state vector's position, which may be shifted into the policy's frame
     /// (`[robot] state_frame_base`).
     pub ee_position: [f32; 3],
+    /// Commands reach the arm and this state is current. False while a link to the
+    /// controller is down (the controller holds the arm on its own watchdog): the tracking
+    /// check pauses then, because nothing that is commanded can be followed.
+    pub delivering: bool,
 }
 
 impl ArmState {

@@ -58,6 +58,7 @@ pub fn arm_state(arm: &SimArm) -> ArmState {
         vector,
         len: v.len(),
         ee_position: [tcp.x as f32, tcp.y as f32, tcp.z as f32],
+        delivering: true,
     }
 }
 
@@ -91,5 +92,29 @@ impl Cameras for SimCameras {
         self.current
             .render(out)
             .map_err(|e| RobotError(format!("simulator render: {e}")))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_safety_layer_sees_the_base_frame_whatever_the_state_frame() {
+        let shifted = SimConfig {
+            state_frame_base: [1.0, -2.0, 0.5],
+            ..SimConfig::default()
+        };
+        let (plain, _) = sim_pair(SimConfig::default(), 4).unwrap();
+        let (moved, _) = sim_pair(shifted, 4).unwrap();
+        let (a, b) = (plain.state(), moved.state());
+        // The policy's state is shifted into its frame...
+        for (i, d) in [1.0f32, -2.0, 0.5].iter().enumerate() {
+            assert!((b.vector[i] - a.vector[i] - d).abs() < 1e-5, "{a:?} {b:?}");
+        }
+        // ...the position the workspace box is checked against is not.
+        assert_eq!(a.ee_position, b.ee_position);
+        let tcp = plain.sim().tcp_pose().translation.vector;
+        assert!((f64::from(a.ee_position[0]) - tcp.x).abs() < 1e-6);
     }
 }

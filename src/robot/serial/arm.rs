@@ -292,7 +292,10 @@ impl Arm for SerialArm {
     }
 
     fn state(&self) -> ArmState {
-        self.state
+        ArmState {
+            delivering: self.link.status() == LinkStatus::Up,
+            ..self.state
+        }
     }
 }
 

@@ -1,0 +1,163 @@
+//! Real time under load, every episode: 100 Hz control on the simulated arm while inference
+//! (K = 2, and a CPU hog pinned to the same cores) keeps every non-control core busy, three episodes
+//! in one run. Per episode it prints the control period error (wake-up lateness) p50/p99/max
+//! and the deadline misses, against a baseline run in the same process (same bundle and rate,
+//! K = 1, no hog), and checks the targets: p99 ≤ 1 ms and no deadline miss in any episode.
+//!
+//!     cargo bench --bench control_rt
+//!
+//! Without `--bench` (as `cargo test --all-targets` runs it) one short episode of each kind
+//! checks that the bench still works, with no targets.
+
+use std::{
+    path::PathBuf,
+    sync::{
+        atomic::{AtomicBool, Ordering},
+        Arc,
+    },
+    time::Duration,
+};
+
+use mowam::{
+    commands::run::{run_with_reports, RunRequest},
+    config::Config,
+    engine::EngineConfig,
+    pipeline::RunReport,
+    plan::RobotSpec,
+    rt::{threads, CorePlan, ThreadRole},
+};
+
+fn repo() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn machine() -> String {
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|c| {
+            c.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split(':').nth(1))
+                .map(|s| s.trim().to_string())
+        })
+        .unwrap_or_else(|| "unknown CPU".into());
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    format!("{cpu}, {cores} cores")
+}
+
+fn episodes(k: usize, count: u32, seconds: f64) -> Vec<RunReport> {
+    let mut config = Config::default();
+    config.robot.rate_hz = Some(100.0);
+    // The tiny policy asks for more motion than the arm can follow (the tracking check would
+    // rightly stop it); what is measured here is the control loop's timing, not the policy.
+    config.safety.max_tracking_error = 1e3;
+    let req = RunRequest {
+        model: repo().join("models/mowam-tiny"),
+        robot: RobotSpec::Sim,
+        candidates: k,
+        instruction: None,
+        episodes: count,
+        duration_s: seconds,
+        transition: None,
+        record: None,
+        fast: false,
+        delay_steps: None,
+        seed: 0,
+        progress: false,
+        config,
+        latency_budget: None,
+        trace: None,
+        ort_profile: None,
+    };
+    run_with_reports(
+        &req,
+        EngineConfig::default(),
+        Arc::new(AtomicBool::new(false)),
+    )
+    .expect("run (ONNX Runtime from scripts/setup.sh)")
+    .reports
+}
+
+/// Busy threads on the non-control cores, SCHED_OTHER like inference, until dropped.
+struct Hog(Arc<AtomicBool>, Vec<std::thread::JoinHandle<()>>);
+
+impl Hog {
+    fn start() -> Self {
+        let stop = Arc::new(AtomicBool::new(false));
+        let plan = CorePlan::of_process();
+        let threads = plan
+            .others
+            .iter()
+            .map(|_| {
+                let stop = stop.clone();
+                threads::spawn("bench-hog", ThreadRole::Worker, plan, move || {
+                    let mut x = 1u64;
+                    while !stop.load(Ordering::Relaxed) {
+                        x = std::hint::black_box(x.wrapping_mul(6364136223846793005) ^ 7);
+                    }
+                })
+                .expect("hog thread")
+            })
+            .collect();
+        Self(stop, threads)
+    }
+}
+
+impl Drop for Hog {
+    fn drop(&mut self) {
+        self.0.store(true, Ordering::Relaxed);
+        for t in self.1.drain(..) {
+            let _ = t.join();
+        }
+    }
+}
+
+fn us(d: Duration) -> f64 {
+    d.as_secs_f64() * 1e6
+}
+
+fn main() {
+    let full = std::env::args().any(|a| a == "--bench");
+    let (count, seconds) = if full { (3, 10.0) } else { (1, 0.5) };
+    println!(
+        "control_rt: 100 Hz on the simulated arm, mowam-tiny, {count} episode(s) x {seconds} s (machine: {})",
+        machine()
+    );
+    let baseline = episodes(1, count, seconds);
+    let loaded = {
+        let _hog = Hog::start();
+        // The hog keeps the inference cores saturated whatever K costs; K = 2 also runs the
+        // verifier. (A debug build in test mode is too slow for more than one candidate.)
+        episodes(if full { 2 } else { 1 }, count, seconds)
+    };
+    let p99_base: Vec<Duration> = baseline.iter().map(|r| r.jitter.quantile(0.99)).collect();
+    let mut ok = true;
+    println!(
+        "episode  kind      p50 µs   p99 µs   max µs  misses  chunk p50 ms  p99 / baseline p99"
+    );
+    for (kind, reports) in [("baseline", &baseline), ("loaded", &loaded)] {
+        for (i, r) in reports.iter().enumerate() {
+            let p99 = r.jitter.quantile(0.99);
+            let mut lat = r.latencies_ms.clone();
+            lat.sort_by(f64::total_cmp);
+            let ratio = us(p99) / us(p99_base[i.min(p99_base.len() - 1)]).max(1.0);
+            println!(
+                "{i:>7}  {kind:<8} {:>7.0}  {:>7.0}  {:>7.0}  {:>6}  {:>12.1}  {ratio:>8.2}x",
+                us(r.jitter.quantile(0.5)),
+                us(p99),
+                us(r.jitter.max()),
+                r.deadline_misses,
+                mowam::rt::stats::percentile(&lat, 0.5),
+            );
+            if kind == "loaded" && (p99 > Duration::from_millis(1) || r.deadline_misses > 0) {
+                ok = false;
+            }
+        }
+    }
+    if full {
+        println!(
+            "targets (every loaded episode: p99 period error <= 1 ms, 0 deadline misses): {}",
+            if ok { "MET" } else { "NOT MET" }
+        );
+    }
+}
