@@ -23,6 +23,8 @@
 //!
 //! The bundle contract is documented in `docs/bundle-format.md`.
 
+#![warn(missing_docs, unreachable_pub, clippy::undocumented_unsafe_blocks)]
+
 pub mod bundle;
 pub mod commands;
 pub mod config;

@@ -237,7 +237,7 @@ fn serial_robots_and_bad_settings_are_clear_errors() {
 
 #[test]
 fn ctrl_c_stops_the_run_holding_and_keeps_the_recording() {
-    use std::io::{BufRead, Read};
+    use std::io::Read;
     let tmp = tempfile::tempdir().unwrap();
     let rec = tmp.path().join("interrupted.mcap");
     let mut child = mowam_run()
@@ -249,25 +249,8 @@ fn ctrl_c_stops_the_run_holding_and_keeps_the_recording() {
         .unwrap();
     // Wait for the run's own progress line to say the loop is under way (however long
     // start-up takes on this machine), not for a fixed time.
-    let mut stderr = std::io::BufReader::new(child.stderr.take().unwrap());
-    let mut seen = String::new();
-    loop {
-        let mut line = String::new();
-        assert!(
-            stderr.read_line(&mut line).unwrap() > 0,
-            "the run ended before it made progress:\n{seen}"
-        );
-        seen.push_str(&line);
-        let done = line
-            .trim()
-            .strip_prefix("step")
-            .and_then(|r| r.trim().split('/').next())
-            .and_then(|n| n.trim().parse::<u64>().ok());
-        if done.is_some_and(|n| n >= 10) {
-            assert!(line.contains("/until stopped"), "{line}");
-            break;
-        }
-    }
+    let (mut stderr, seen) = wait_for_progress(&mut child, 10);
+    assert!(seen.contains("/until stopped"), "{seen}");
     // SAFETY: sending a signal to our own child process.
     assert_eq!(unsafe { libc::kill(child.id() as i32, libc::SIGINT) }, 0);
     let mut rest = String::new();
@@ -330,15 +313,7 @@ fn fast_runs_repeat_exactly_on_a_loaded_machine() {
     let record = |name: &str| {
         let path = tmp.path().join(name);
         let (code, out, err) = run(mowam_run()
-            .args([
-                "run",
-                "--fast",
-                "--quiet",
-                "--duration",
-                "3",
-                "-k",
-                "2",
-            ])
+            .args(["run", "--fast", "--quiet", "--duration", "3", "-k", "2"])
             .arg("--record")
             .arg(&path));
         assert_eq!(code, 0, "{err}");

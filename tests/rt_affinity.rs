@@ -57,14 +57,7 @@ fn episodes(out: &str) -> Vec<(Groups, Groups, u64)> {
 fn check_every_episode(extra: &[&str]) {
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     let (code, out, err) = run(mowam_run()
-        .args([
-            "run",
-            "--quiet",
-            "--episodes",
-            "3",
-            "--duration",
-            "2",
-        ])
+        .args(["run", "--quiet", "--episodes", "3", "--duration", "2"])
         .args(extra));
     assert_eq!(code, 0, "{err}");
     let eps = episodes(&out);
@@ -135,15 +128,8 @@ fn every_episode_keeps_one_real_time_thread_and_a_free_control_core() {
 #[test]
 fn onnx_runtime_pool_threads_stay_off_the_control_core_whatever_intra_threads_says() {
     // More intra-op threads than this machine has cores: ONNX Runtime really makes a pool.
-    let (code, out, err) = run(mowam_run()
-        .args([
-            "run",
-            "--quiet",
-            "--duration",
-            "1",
-            "--intra-threads",
-            "3",
-        ]));
+    let (code, out, err) =
+        run(mowam_run().args(["run", "--quiet", "--duration", "1", "--intra-threads", "3"]));
     assert_eq!(code, 0, "{err}");
     assert!(
         out.contains("mowam-ort-pool"),

@@ -94,21 +94,23 @@ fn run_drives_the_emulated_controller_over_a_pty() {
 #[test]
 fn killing_the_controller_mid_run_stops_with_a_clear_message() {
     let (mut emulator, path) = Emulator::start();
-    let run_child = mowam_run()
-        .args(["run", "--duration", "20", "--quiet", "--robot"])
+    let mut run_child = mowam_run()
+        .args(["run", "--duration", "20", "--robot"])
         .arg(format!("serial:{path}?give_up_ms=1000"))
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
         .expect("spawn run");
     emulator.wait_for("session 1 opened");
-    // Let the loop get going, then pull the plug on the controller process.
-    std::thread::sleep(Duration::from_millis(1500));
+    // Once the loop is under way (its progress line says so), pull the plug on the controller.
+    let (mut rest, seen) = wait_for_progress(&mut run_child, 20);
     let killed = Instant::now();
     drop(emulator);
+    let mut tail = String::new();
+    std::io::Read::read_to_string(&mut rest, &mut tail).unwrap();
     let out = run_child.wait_with_output().unwrap();
     let stopped = killed.elapsed();
-    let stderr = String::from_utf8_lossy(&out.stderr);
+    let stderr = seen + &tail;
     let code = out.status.code().unwrap_or(-1);
     println!("exit {code} {stopped:?} after the kill:\n{stderr}");
     assert!(code != 0 && code != 101, "exit {code}: {stderr}");

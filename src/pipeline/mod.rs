@@ -89,7 +89,7 @@ impl Default for PipelineConfig {
 mod millis {
     use serde::{Deserialize, Deserializer};
     use std::time::Duration;
-    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Duration, D::Error> {
+    pub(super) fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Duration, D::Error> {
         let ms = f64::deserialize(d)?;
         if !(ms.is_finite() && ms > 0.0) {
             return Err(serde::de::Error::custom(format!(

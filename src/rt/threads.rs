@@ -166,10 +166,11 @@ pub fn apply(role: ThreadRole, plan: &CorePlan) -> RtStatus {
                 ),
             });
         }
-        // SAFETY: mlockall takes flags only.
-        if role == ThreadRole::Control
-            && unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) } != 0
-        {
+        let locked = role != ThreadRole::Control || {
+            // SAFETY: mlockall takes flags only.
+            unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) == 0 }
+        };
+        if !locked {
             status.warnings.push(format!(
                 "mlockall not granted ({}); pages may be swapped or faulted on the control path (raise memlock)",
                 std::io::Error::last_os_error()

@@ -115,3 +115,32 @@ pub fn refresh_checksum(bundle: &Path, file: &str) {
             .join("\n")
     });
 }
+
+/// Reads a running `mowam-run run`'s stderr (started without `--quiet`, stderr piped) until its
+/// progress line reports at least `steps` control steps: an event, however long start-up
+/// takes on this machine. Returns the reader (keep draining it) and what was read.
+#[allow(dead_code)]
+pub fn wait_for_progress(
+    child: &mut std::process::Child,
+    steps: u64,
+) -> (std::io::BufReader<std::process::ChildStderr>, String) {
+    use std::io::BufRead;
+    let mut stderr = std::io::BufReader::new(child.stderr.take().expect("stderr piped"));
+    let mut seen = String::new();
+    loop {
+        let mut line = String::new();
+        assert!(
+            stderr.read_line(&mut line).unwrap() > 0,
+            "the run ended before it made progress:\n{seen}"
+        );
+        seen.push_str(&line);
+        let done = line
+            .trim()
+            .strip_prefix("step")
+            .and_then(|r| r.trim().split('/').next())
+            .and_then(|n| n.trim().parse::<u64>().ok());
+        if done.is_some_and(|n| n >= steps) {
+            return (stderr, seen);
+        }
+    }
+}
