@@ -112,6 +112,18 @@ impl Drop for Hog {
     }
 }
 
+/// Time the hypervisor gave this VM's CPUs to someone else so far (ms; 0 on bare metal).
+fn steal_ms() -> f64 {
+    std::fs::read_to_string("/proc/stat")
+        .ok()
+        .and_then(|s| {
+            let cpu = s.lines().find(|l| l.starts_with("cpu "))?.to_string();
+            cpu.split_whitespace().nth(8)?.parse::<f64>().ok()
+        })
+        // USER_HZ is 100 on Linux: ticks of 10 ms.
+        .map_or(0.0, |ticks| ticks * 10.0)
+}
+
 fn us(d: Duration) -> f64 {
     d.as_secs_f64() * 1e6
 }
@@ -123,13 +135,16 @@ fn main() {
         "control_rt: 100 Hz on the simulated arm, mowam-tiny, {count} episode(s) x {seconds} s (machine: {})",
         machine()
     );
+    let steal0 = steal_ms();
     let baseline = episodes(1, count, seconds);
+    let steal1 = steal_ms();
     let loaded = {
         let _hog = Hog::start();
         // The hog keeps the inference cores saturated whatever K costs; K = 2 also runs the
         // verifier. (A debug build in test mode is too slow for more than one candidate.)
         episodes(if full { 2 } else { 1 }, count, seconds)
     };
+    let steal2 = steal_ms();
     let p99_base: Vec<Duration> = baseline.iter().map(|r| r.jitter.quantile(0.99)).collect();
     let mut ok = true;
     println!(
@@ -154,6 +169,11 @@ fn main() {
             }
         }
     }
+    println!(
+        "CPU time stolen by the hypervisor: {:.0} ms during the baseline, {:.0} ms during the loaded run",
+        steal1 - steal0,
+        steal2 - steal1
+    );
     if full {
         println!(
             "targets (every loaded episode: p99 period error <= 1 ms, 0 deadline misses): {}",
