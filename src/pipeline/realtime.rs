@@ -439,10 +439,13 @@ impl Pipeline {
     }
 
     /// Runs the control loop on its own real-time thread (`mowam-control`, SCHED_FIFO on the
-    /// control core) for `steps` steps or until `stop`; the calling thread's class and mask
-    /// are never touched. Returns the steps run.
+    /// control core) for `steps` steps or until `stop`. The calling thread's class is never
+    /// touched; like every other thread of the process it is moved off the control core.
+    /// Returns the steps run.
     pub fn run(&mut self, steps: u64, stop: &AtomicBool) -> Result<u64, PipelineError> {
         let plan = self.control.spec.cores.clone();
+        // Threads this crate did not start (a library's, the caller's) leave the control core too.
+        threads::keep_off_control_core(&plan);
         let control = &mut self.control;
         let (ran, status, census) = std::thread::scope(|scope| {
             std::thread::Builder::new()

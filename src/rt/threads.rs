@@ -127,6 +127,64 @@ pub fn pin_current_thread(cores: &[usize]) -> Result<(), String> {
     }
 }
 
+/// Moves every thread of the process that may run on the control core onto the other cores
+/// (threads started by libraries, and the main thread, which waits while an episode runs).
+/// Call before the control thread starts; returns how many threads were moved.
+pub fn keep_off_control_core(plan: &CorePlan) -> usize {
+    let Some(control) = plan.control else {
+        return 0;
+    };
+    let Ok(tasks) = std::fs::read_dir("/proc/self/task") else {
+        return 0;
+    };
+    let mut moved = 0;
+    for task in tasks.flatten() {
+        let Some(tid) = task
+            .file_name()
+            .to_str()
+            .and_then(|t| t.parse::<i32>().ok())
+        else {
+            continue;
+        };
+        let allowed = std::fs::read_to_string(task.path().join("status"))
+            .ok()
+            .and_then(|s| {
+                s.lines()
+                    .find_map(|l| l.strip_prefix("Cpus_allowed_list:"))
+                    .map(parse_core_list)
+            })
+            .unwrap_or_default();
+        if allowed.contains(&control) && pin_thread(tid, &plan.others).is_ok() {
+            moved += 1;
+        }
+    }
+    moved
+}
+
+/// Pins thread `tid` of this process to `cores`.
+fn pin_thread(tid: i32, cores: &[usize]) -> Result<(), String> {
+    #[cfg(target_os = "linux")]
+    {
+        // SAFETY: `set` is a plain bit set filled here; its size is passed; `tid` names a
+        // thread of this process (an id that ended meanwhile only makes the call fail).
+        unsafe {
+            let mut set: libc::cpu_set_t = std::mem::zeroed();
+            for c in cores {
+                libc::CPU_SET(*c, &mut set);
+            }
+            if libc::sched_setaffinity(tid, std::mem::size_of::<libc::cpu_set_t>(), &set) != 0 {
+                return Err(std::io::Error::last_os_error().to_string());
+            }
+        }
+        Ok(())
+    }
+    #[cfg(not(target_os = "linux"))]
+    {
+        let _ = (tid, cores);
+        Err("thread pinning is only implemented on Linux".into())
+    }
+}
+
 /// What [`apply`] could not grant (empty when everything took effect).
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
 pub struct RtStatus {
