@@ -228,6 +228,10 @@ pub enum LinkEvent {
     FrameRejected,
     /// The other side missed a heartbeat.
     HeartbeatMissed,
+    /// State feedback that cannot be used (non-finite, wrong joint count).
+    BadFeedback,
+    /// The controller reported a fault.
+    Fault,
 }
 
 impl LinkEvent {
@@ -239,6 +243,8 @@ impl LinkEvent {
             Self::Reconnected => "reconnected",
             Self::FrameRejected => "frame_rejected",
             Self::HeartbeatMissed => "heartbeat_missed",
+            Self::BadFeedback => "bad_feedback",
+            Self::Fault => "fault",
         }
     }
 }

@@ -59,6 +59,8 @@ pub use faults::{Faults, Injected};
 pub use line::EmulatorPort;
 pub use report::{EmulatorEvent, EmulatorReport};
 
+use firmware_bridge::controller_to_host::FaultCode;
+
 use crate::{
     robot_model::kinematics as kin,
     sim::{hand, SimConfig, SimError},
@@ -173,7 +175,22 @@ enum Control {
     Unplug(Duration),
     Reboot(Duration),
     Faults(Faults),
+    RaiseFault(FaultCode, u32),
+    Feedback(FeedbackFault),
     Stop,
+}
+
+/// Damage the emulator does to its own state feedback (a failing sensor or firmware), to
+/// test what the host does with feedback it cannot use.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum FeedbackFault {
+    /// Feedback as measured.
+    #[default]
+    None,
+    /// The first joint's position is NaN.
+    NonFinite,
+    /// One joint fewer than the handshake said.
+    MissingJoint,
 }
 
 /// A running emulated controller. Stops when dropped.
@@ -245,6 +262,17 @@ impl ControllerEmulator {
     /// Changes the injected faults from now on.
     pub fn set_faults(&self, faults: Faults) {
         let _ = self.control.send(Control::Faults(faults));
+    }
+
+    /// Raises a fault in the controller's state machine now, as its firmware would (it
+    /// latches until the next Hello).
+    pub fn raise_fault(&self, code: FaultCode, detail: u32) {
+        let _ = self.control.send(Control::RaiseFault(code, detail));
+    }
+
+    /// Damages every state feedback from now on (or stops doing so).
+    pub fn set_feedback_fault(&self, fault: FeedbackFault) {
+        let _ = self.control.send(Control::Feedback(fault));
     }
 
     /// The report so far.

@@ -18,7 +18,7 @@ use super::{
     faults::Injector,
     line::Line,
     report::{check_command, EmulatorEvent, EmulatorReport},
-    Control, EmulatorConfig, EmulatorError,
+    Control, EmulatorConfig, EmulatorError, FeedbackFault,
 };
 use crate::{
     robot_model::kinematics::JOINTS,
@@ -49,6 +49,8 @@ pub(super) struct Runner {
     /// Joints at the previous tick, for the measured velocities.
     previous_q: [f64; JOINTS],
     mode: Mode,
+    /// Damage done to outgoing state feedback (tests of the host).
+    feedback_fault: FeedbackFault,
 }
 
 fn lock(m: &Mutex<EmulatorReport>) -> MutexGuard<'_, EmulatorReport> {
@@ -97,6 +99,7 @@ impl Runner {
             last_tick_us: None,
             previous_q,
             mode: Mode::AwaitingHello,
+            feedback_fault: FeedbackFault::None,
         })
     }
 
@@ -140,6 +143,11 @@ impl Runner {
                         self.faults_in.faults = f;
                         self.faults_out.faults = f;
                     }
+                    Control::RaiseFault(code, detail) => {
+                        let now_us = self.now_us();
+                        self.controller.raise_fault(now_us, code, detail);
+                    }
+                    Control::Feedback(f) => self.feedback_fault = f,
                 }
             }
             let now = Instant::now();
@@ -319,6 +327,26 @@ impl Runner {
         if !self.line.is_plugged() {
             return;
         }
+        let damaged;
+        let msg = match (msg, self.feedback_fault) {
+            (ControllerMessage::State(fb), f) if f != FeedbackFault::None => {
+                let mut fb = fb.clone();
+                match f {
+                    FeedbackFault::NonFinite => {
+                        if let Some(j) = fb.joints.first_mut() {
+                            j.position = f32::NAN;
+                        }
+                    }
+                    FeedbackFault::MissingJoint => {
+                        fb.joints.pop();
+                    }
+                    FeedbackFault::None => {}
+                }
+                damaged = ControllerMessage::State(fb);
+                &damaged
+            }
+            _ => msg,
+        };
         if self.faults_out.drop_frame() {
             lock(&self.report).injected_out = self.faults_out.done;
             return;

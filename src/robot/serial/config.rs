@@ -42,6 +42,12 @@ pub struct SerialConfig {
     pub limits: Option<Limits>,
     /// The controller must report this many joints; `None` accepts any.
     pub expected_joints: Option<u8>,
+    /// How many times a latched controller fault may be cleared automatically (a fresh
+    /// Hello) in one run. 0, the default: a fault stops the run, the arm held, for a person.
+    pub recover_faults: u32,
+    /// State feedback that cannot be used (non-finite values, a joint count other than the
+    /// handshake's) for this long stops the run; until then the host commands Hold.
+    pub bad_feedback_timeout: Duration,
 }
 
 impl SerialConfig {
@@ -61,12 +67,15 @@ impl SerialConfig {
             max_lead: Duration::from_millis(250),
             limits: None,
             expected_joints: None,
+            recover_faults: 0,
+            bad_feedback_timeout: Duration::from_millis(200),
         }
     }
 
     /// Parses `PATH[?key=value&...]`, the part after `serial:` in `--robot serial:...`.
     ///
-    /// Keys: `baud`, `timeout_ms` (link timeout), `give_up_ms`, `heartbeat_ms`, `lead_ms`.
+    /// Keys: `baud`, `timeout_ms` (link timeout), `give_up_ms`, `heartbeat_ms`, `lead_ms`,
+    /// `recover_faults` (automatic fault recoveries allowed, default 0), `bad_feedback_ms`.
     /// Example: `/dev/ttyUSB0?baud=1000000&give_up_ms=5000`.
     pub fn from_spec(spec: &str) -> Result<Self, SerialError> {
         let fail = |message: String| SerialError::Spec {
@@ -97,9 +106,14 @@ impl SerialConfig {
                 "give_up_ms" => config.give_up_after = ms,
                 "heartbeat_ms" => config.heartbeat_period = ms,
                 "lead_ms" => config.lead = ms,
+                "recover_faults" => {
+                    config.recover_faults = u32::try_from(number)
+                        .map_err(|_| fail(format!("recover_faults={number} is too large")))?
+                }
+                "bad_feedback_ms" => config.bad_feedback_timeout = ms,
                 _ => {
                     return Err(fail(format!(
-                        "unknown key {key:?}; known: baud, timeout_ms, give_up_ms, heartbeat_ms, lead_ms"
+                        "unknown key {key:?}; known: baud, timeout_ms, give_up_ms, heartbeat_ms, lead_ms, recover_faults, bad_feedback_ms"
                     )))
                 }
             }
@@ -120,6 +134,7 @@ impl SerialConfig {
             ("handshake_timeout", self.handshake_timeout),
             ("retry_interval", self.retry_interval),
             ("write_timeout", self.write_timeout),
+            ("bad_feedback_timeout", self.bad_feedback_timeout),
         ] {
             if d.is_zero() {
                 return bad(field, "must be positive".into());

@@ -76,6 +76,12 @@ link_counters! {
     heartbeats_missed,
     /// Fault messages (or faulted feedback) from the controller.
     controller_faults,
+    /// Latched faults cleared automatically with a fresh Hello (`recover_faults`).
+    faults_recovered,
+    /// State feedback with a non-finite position, velocity or gripper value (not used).
+    feedback_non_finite,
+    /// State feedback with a joint count other than the handshake's (not used).
+    feedback_wrong_joints,
     /// Times the link was declared lost.
     losses,
     /// Times it came back with a fresh handshake.
@@ -140,6 +146,8 @@ impl LinkStats {
             + self.send_errors
             + self.heartbeats_missed
             + self.controller_faults
+            + self.feedback_non_finite
+            + self.feedback_wrong_joints
             + self.losses
             > 0
     }
@@ -164,8 +172,8 @@ impl fmt::Display for LinkStats {
         write!(
             f,
             "{} rejected (crc {}, cobs {}, short {}, long {}, peer {}), {} naks ({} late), {} send errors, \
-             {} state gaps, {} heartbeats missed, {} faults, lost {} times, reconnected {} times, \
-             {} commands dropped while down",
+             {} state gaps, {} unusable states (non-finite {}, wrong joint count {}), {} heartbeats missed, \
+             {} faults ({} recovered), lost {} times, reconnected {} times, {} commands dropped while down",
             r.total(),
             r.crc,
             r.cobs,
@@ -176,8 +184,12 @@ impl fmt::Display for LinkStats {
             self.naks_late,
             self.send_errors,
             self.feedback_gaps,
+            self.feedback_non_finite + self.feedback_wrong_joints,
+            self.feedback_non_finite,
+            self.feedback_wrong_joints,
             self.heartbeats_missed,
             self.controller_faults,
+            self.faults_recovered,
             self.losses,
             self.reconnects,
             self.commands_dropped

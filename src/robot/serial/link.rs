@@ -13,7 +13,9 @@ use std::{
 
 use crossbeam_queue::ArrayQueue;
 use firmware_bridge::{
-    controller_to_host::{ControllerHello, ControllerMessage, Mode, NakReason, StateFeedback},
+    controller_to_host::{
+        ControllerHello, ControllerMessage, FaultCode, Mode, NakReason, StateFeedback,
+    },
     encode_frame,
     host_to_controller::{Heartbeat, Hello, HostMessage, HostMessageType},
     Decoder,
@@ -736,22 +738,94 @@ enum Served {
     Lost {
         reason: String,
         port_broken: bool,
-        fault: bool,
+        /// The controller faulted (a latched fault: code, detail).
+        fault: Option<(FaultCode, u32)>,
     },
+    /// The run cannot go on (unusable feedback that persisted): fail, stop feeding the
+    /// watchdog.
+    Failed(String),
+}
+
+/// What a fault code means, for the message that stops the run.
+fn fault_meaning(code: FaultCode) -> String {
+    match code {
+        FaultCode::NONE => "no fault code was reported".into(),
+        FaultCode::WATCHDOG_TIMEOUT => {
+            "watchdog timeout: no setpoint or heartbeat reached the controller in time".into()
+        }
+        FaultCode::INVALID_MEASUREMENT => {
+            "invalid measurement: the firmware measured a non-finite or wrongly sized state".into()
+        }
+        c if c.is_firmware() => format!(
+            "firmware fault {:#06x}: see the controller firmware's documentation",
+            c.0
+        ),
+        c => format!("code {:#06x}, reserved by this protocol version", c.0),
+    }
+}
+
+/// Why a state feedback cannot be used, if it cannot.
+fn unusable(fb: &StateFeedback, joint_count: Option<u8>) -> Option<(&'static str, bool)> {
+    if let Some(n) = joint_count {
+        if fb.joints.len() != usize::from(n) {
+            return Some(("a joint count other than the handshake's", true));
+        }
+    }
+    let finite = fb.gripper.is_finite()
+        && fb
+            .joints
+            .iter()
+            .all(|j| j.position.is_finite() && j.velocity.is_finite());
+    (!finite).then_some(("a non-finite position, velocity or gripper value", false))
 }
 
 /// Runs an enabled session until it is lost or the link is closed.
 fn serve(shared: &Shared, rx: &mut Rx, sup: &mut Supervisor) -> Served {
+    let joint_count = lock(&shared.hello).map(|h| h.joint_count);
+    // Since when every state feedback has been unusable (None: the last one was fine).
+    let mut bad_since: Option<Duration> = None;
+    let mut bad_why = "";
+    // A Nak `Faulted`, or faulted feedback, can overtake the Fault message that carries the
+    // code and detail: wait for it, at most a link timeout (a latched fault must never be
+    // mistaken for a lost session, whose fresh Hello would clear it).
+    let mut pending_fault: Option<(Duration, FaultCode)> = None;
     loop {
         if shared.stop.load(Ordering::SeqCst) {
             return Served::Stopped;
         }
-        let duties = sup.poll(shared.epoch.elapsed());
+        let now = shared.epoch.elapsed();
+        if let Some((at, code)) = pending_fault {
+            if now.saturating_sub(at) >= shared.config.link_timeout {
+                return Served::Lost {
+                    reason: format!(
+                        "the controller is faulted (code {}, no Fault message)",
+                        code.0
+                    ),
+                    port_broken: false,
+                    fault: Some((code, 0)),
+                };
+            }
+        }
+        if let Some(since) = bad_since {
+            let timeout = shared.config.bad_feedback_timeout;
+            if now.saturating_sub(since) >= timeout {
+                return Served::Failed(format!(
+                    "the controller's state feedback has been unusable for {} ms ({bad_why}; {} non-finite, \
+                     {} with a wrong joint count so far); the host commanded Hold and stopped feeding \
+                     the watchdog, so the controller holds the arm. Check the controller's sensors and \
+                     firmware, then restart",
+                    now.saturating_sub(since).as_millis(),
+                    shared.counters.feedback_non_finite.load(Ordering::Relaxed),
+                    shared.counters.feedback_wrong_joints.load(Ordering::Relaxed),
+                ));
+            }
+        }
+        let duties = sup.poll(now);
         if let Some(reason) = duties.lost {
             return Served::Lost {
                 reason: reason.to_string(),
                 port_broken: false,
-                fault: false,
+                fault: None,
             };
         }
         if duties.heartbeat_missed {
@@ -762,58 +836,87 @@ fn serve(shared: &Shared, rx: &mut Rx, sup: &mut Supervisor) -> Served {
             // A failed heartbeat is counted; supervision notices if they keep failing.
             let _ = shared.send(&HostMessage::Heartbeat(Heartbeat { counter }), false);
         }
-        let mut lost: Option<(String, bool)> = None;
+        let mut lost: Option<(String, Option<(FaultCode, u32)>)> = None;
+        let mut went_bad = false;
         let epoch = shared.epoch;
         let read = rx.pump(shared, &mut |m| match m {
             ControllerMessage::State(fb) => {
+                // The controller is alive and talking, whatever it measured.
                 sup.feedback(epoch.elapsed(), fb.last_heartbeat);
+                match unusable(fb, joint_count) {
+                    Some((why, wrong_count)) => {
+                        let counter = if wrong_count {
+                            &shared.counters.feedback_wrong_joints
+                        } else {
+                            &shared.counters.feedback_non_finite
+                        };
+                        let n = LinkCounters::bump(counter);
+                        shared.event(LinkEvent::BadFeedback, n);
+                        bad_why = why;
+                        if bad_since.is_none() {
+                            bad_since = Some(epoch.elapsed());
+                            went_bad = true;
+                        }
+                    }
+                    None => bad_since = None,
+                }
                 match fb.mode {
                     Mode::Faulted => {
-                        lost.get_or_insert((
-                            format!("the controller faulted (code {})", fb.fault.0),
-                            true,
-                        ));
+                        let at = pending_fault.map_or(epoch.elapsed(), |(at, _)| at);
+                        pending_fault = Some((at, fb.fault));
                     }
                     Mode::Disabled | Mode::AwaitingHello => {
                         lost.get_or_insert((
                             "the controller left the enabled session".into(),
-                            false,
+                            None,
                         ));
                     }
                     Mode::Tracking | Mode::Holding => {}
                 }
             }
             ControllerMessage::Fault(f) => {
-                lost.get_or_insert((
+                // The Fault message carries the detail: it wins over faulted feedback.
+                lost = Some((
                     format!(
                         "the controller faulted (code {}, detail {})",
                         f.code.0, f.detail
                     ),
-                    true,
+                    Some((f.code, f.detail)),
                 ));
             }
             ControllerMessage::Nak(n) => match n.reason {
                 NakReason::NoSession => {
                     lost.get_or_insert((
                         "the controller has no session (it restarted)".into(),
-                        false,
+                        None,
                     ));
                 }
-                NakReason::NotEnabled | NakReason::Faulted => {
+                NakReason::Faulted => {
+                    pending_fault.get_or_insert((epoch.elapsed(), FaultCode::NONE));
+                }
+                NakReason::NotEnabled => {
                     lost.get_or_insert((
                         format!("the controller is not enabled ({:?})", n.reason),
-                        false,
+                        None,
                     ));
                 }
                 _ => {}
             },
             ControllerMessage::Ack(_) | ControllerMessage::Hello(_) => {}
         });
+        if went_bad {
+            // Nothing measured can be trusted: the arm holds until feedback is usable again.
+            tracing::warn!(
+                "unusable state feedback from the controller on {} ({bad_why}); commanding Hold",
+                shared.path
+            );
+            let _ = shared.send(&HostMessage::Hold, false);
+        }
         if let Err(e) = read {
             return Served::Lost {
                 reason: format!("the device failed: {e}"),
                 port_broken: true,
-                fault: false,
+                fault: None,
             };
         }
         if let Some((reason, fault)) = lost {
@@ -941,17 +1044,52 @@ fn link_main(shared: &Shared, ready: mpsc::Sender<Result<(), SerialError>>) {
         let Some(port) = rx.as_mut() else { continue };
         match serve(shared, port, &mut sup) {
             Served::Stopped => break,
+            Served::Failed(why) => {
+                shared.fail(why);
+                return;
+            }
             Served::Lost {
                 reason,
                 port_broken,
                 fault,
             } => {
+                if let Some((code, detail)) = fault {
+                    let n = LinkCounters::bump(&shared.counters.controller_faults);
+                    shared.event(LinkEvent::Fault, n);
+                    let recovered = shared.counters.faults_recovered.load(Ordering::Relaxed);
+                    if recovered >= u64::from(config.recover_faults) {
+                        // A latched fault asks for a person: no Hello (which would clear it),
+                        // no more commands; the controller keeps the arm held.
+                        shared.fail(format!(
+                            "the controller on {} faulted and latched it: {} (detail {detail}). \
+                             The arm is held by the controller; mowam sends it nothing more. Find \
+                             and clear the cause, then restart the run{}",
+                            shared.path,
+                            fault_meaning(code),
+                            if config.recover_faults == 0 {
+                                " (or allow automatic recovery with ?recover_faults=N)".to_string()
+                            } else {
+                                format!(
+                                    "; {recovered} automatic recoveries (recover_faults={}) are used up",
+                                    config.recover_faults
+                                )
+                            }
+                        ));
+                        return;
+                    }
+                    LinkCounters::bump(&shared.counters.faults_recovered);
+                    tracing::warn!(
+                        "controller fault on {} ({}): clearing it with a fresh Hello as recover_faults={} allows ({} of {})",
+                        shared.path,
+                        fault_meaning(code),
+                        config.recover_faults,
+                        recovered + 1,
+                        config.recover_faults
+                    );
+                }
                 shared.set_status(LinkStatus::Lost, port_broken);
                 if port_broken {
                     rx = None;
-                }
-                if fault {
-                    LinkCounters::bump(&shared.counters.controller_faults);
                 }
                 let n = LinkCounters::bump(&shared.counters.losses);
                 shared.event(LinkEvent::Lost, n);
