@@ -157,3 +157,47 @@ fn non_finite_feedback_holds_then_stops_feeding_the_watchdog() {
 fn feedback_with_a_missing_joint_holds_then_stops_feeding_the_watchdog() {
     unusable_feedback(FeedbackFault::MissingJoint, |s| s.feedback_wrong_joints);
 }
+
+/// Unplugged (the device is gone) or silent (a controller that does not answer the
+/// handshake): either way the run gives up `give_up_ms` after the loss was declared.
+fn gives_up_on_time(silent: bool) {
+    let give_up = Duration::from_secs(2);
+    let mut rig = rig(Faults::NONE, None, |c| c.give_up_after = give_up);
+    let emulator = &rig.emulator;
+    let link = rig.arm.link().monitor();
+    let mut unplugged = false;
+    let mut lost_at: Option<Instant> = None;
+    let d = drive(&mut rig.arm, 20_000 * MS, circle, |t| {
+        if !unplugged && t > 500 * MS {
+            if silent {
+                emulator.reboot(Duration::from_secs(60));
+            } else {
+                emulator.unplug(Duration::from_secs(60));
+            }
+            unplugged = true;
+        }
+        if unplugged && lost_at.is_none() && link.status() != LinkStatus::Up {
+            lost_at = Some(Instant::now());
+        }
+    });
+    let failed_at = Instant::now();
+    let (_, why) = d.error.expect("the link gives up");
+    assert!(why.contains("did not come back"), "{why}");
+    let waited = failed_at - lost_at.expect("the loss was seen");
+    println!("gave up {waited:?} after the loss (give_up_ms {give_up:?})");
+    // ±10 % of the documented time, counted from the loss being declared.
+    assert!(
+        waited >= give_up.mul_f64(0.9) && waited <= give_up.mul_f64(1.1),
+        "gave up {waited:?} after the loss, documented {give_up:?}"
+    );
+}
+
+#[test]
+fn an_unplugged_link_gives_up_on_time() {
+    gives_up_on_time(false);
+}
+
+#[test]
+fn a_silent_controller_gives_up_on_time() {
+    gives_up_on_time(true);
+}

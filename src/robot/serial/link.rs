@@ -160,6 +160,9 @@ struct Shared {
     clock_offset_us: AtomicI64,
     /// Host time of the last offset update (µs since `epoch`).
     clock_updated_us: AtomicU64,
+    /// When the link thread gives up (µs on `epoch`; `u64::MAX` while the link is up), so a
+    /// handshake in progress never runs past it.
+    give_up_at_us: AtomicU64,
 }
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
@@ -191,6 +194,11 @@ impl Shared {
     fn fail(&self, why: String) {
         lock(&self.failure).get_or_insert(why);
         self.set_status(LinkStatus::Failed, true);
+    }
+
+    /// Whether the give-up time has passed (a handshake must stop trying).
+    fn past_give_up(&self) -> bool {
+        self.now_us() >= self.give_up_at_us.load(Ordering::Relaxed)
     }
 
     fn now_us(&self) -> u64 {
@@ -362,6 +370,7 @@ impl SerialLink {
             last_outage_us: AtomicU64::new(0),
             clock_offset_us: AtomicI64::new(NO_OFFSET),
             clock_updated_us: AtomicU64::new(0),
+            give_up_at_us: AtomicU64::new(u64::MAX),
         });
         let (tx, rx) = mpsc::channel();
         let s = shared.clone();
@@ -603,6 +612,14 @@ enum HandshakeError {
     Stopped,
 }
 
+/// The handshake stopped because the link's give-up time came.
+fn gave_up(what: &str) -> HandshakeError {
+    HandshakeError::Retry {
+        reason: format!("no answer to {what} before the give-up time"),
+        port_broken: false,
+    }
+}
+
 /// Sends `msg` up to [`HANDSHAKE_TRIES`] times, each time reading for `handshake_timeout`
 /// until `answer` recognises the reply.
 fn exchange<T>(
@@ -624,6 +641,9 @@ fn exchange<T>(
         while got.is_none() && Instant::now() < deadline {
             if shared.stop.load(Ordering::SeqCst) {
                 return Err(HandshakeError::Stopped);
+            }
+            if shared.past_give_up() {
+                return Err(gave_up(what));
             }
             rx.pump(shared, &mut |m| {
                 if got.is_none() {
@@ -711,6 +731,9 @@ fn handshake(
     let deadline = Instant::now() + shared.config.handshake_timeout * HANDSHAKE_TRIES;
     let mut enabled = false;
     while !enabled {
+        if shared.past_give_up() {
+            return Err(gave_up("the first feedback after Enable"));
+        }
         if Instant::now() > deadline {
             return Err(HandshakeError::Retry {
                 reason: "no state feedback after Enable".into(),
@@ -988,6 +1011,8 @@ fn link_main(shared: &Shared, ready: mpsc::Sender<Result<(), SerialError>>) {
             continue;
         };
         session = session.wrapping_add(1).max(1);
+        let give_up_at = sup.give_up_at().map_or(u64::MAX, |t| t.as_micros() as u64);
+        shared.give_up_at_us.store(give_up_at, Ordering::Relaxed);
         match handshake(shared, port, session) {
             Ok(_) => {}
             Err(HandshakeError::Stopped) => break,
@@ -1021,6 +1046,7 @@ fn link_main(shared: &Shared, ready: mpsc::Sender<Result<(), SerialError>>) {
             }
         }
         sup.up(shared.epoch.elapsed());
+        shared.give_up_at_us.store(u64::MAX, Ordering::Relaxed);
         shared.set_status(LinkStatus::Up, false);
         match (ready.take(), lost_at.take()) {
             (Some(tx), _) => {

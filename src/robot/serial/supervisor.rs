@@ -143,6 +143,11 @@ impl Supervisor {
         !self.up && now.saturating_sub(self.down_since) > self.t.give_up_after
     }
 
+    /// When the link gives up if it stays down (`None` while up).
+    pub(crate) fn give_up_at(&self) -> Option<Duration> {
+        (!self.up).then(|| self.down_since + self.t.give_up_after)
+    }
+
     /// How long the link has been down (zero while up).
     pub(crate) fn down_for(&self, now: Duration) -> Duration {
         if self.up {
