@@ -31,20 +31,6 @@ fn repo() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
 }
 
-fn machine() -> String {
-    let cpu = std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|c| {
-            c.lines()
-                .find(|l| l.starts_with("model name"))
-                .and_then(|l| l.split(':').nth(1))
-                .map(|s| s.trim().to_string())
-        })
-        .unwrap_or_else(|| "unknown CPU".into());
-    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    format!("{cpu}, {cores} cores")
-}
-
 fn episodes(k: usize, count: u32, seconds: f64) -> Vec<RunReport> {
     let mut config = Config::default();
     config.robot.rate_hz = Some(100.0);
@@ -133,7 +119,7 @@ fn main() {
     let (count, seconds) = if full { (3, 10.0) } else { (1, 0.5) };
     println!(
         "control_rt: 100 Hz on the simulated arm, mowam-tiny, {count} episode(s) x {seconds} s (machine: {})",
-        machine()
+        mowam::profiling::sweep::machine_description()
     );
     let steal0 = steal_ms();
     let baseline = episodes(1, count, seconds);

@@ -66,13 +66,7 @@ pub fn run(
     let rate = crate::plan::control_rate(&m, None)?;
     let sim_config =
         crate::plan::sim_config(&bundle, rate, req.seed, &crate::config::Config::default())?;
-    if let Some(dir) = &req.ort_profile {
-        std::fs::create_dir_all(dir).map_err(|source| ProfilingError::Write {
-            path: dir.clone(),
-            source,
-        })?;
-        engine_config.ort_profile_dir = Some(dir.clone());
-    }
+    crate::plan::profile_operators_into(&mut engine_config, req.ort_profile.as_deref())?;
 
     let engine = Engine::load(engine_config)?;
     let mut policy = Policy::load(bundle.clone(), &engine)?;

@@ -17,7 +17,9 @@ mod startup;
 use std::path::PathBuf;
 
 pub use robot::{Connected, RobotSpec};
-pub use startup::{profile_section, start_up, Recording, Started, BUDGET_CANDIDATES};
+pub use startup::{
+    profile_operators_into, profile_section, start_up, Recording, Started, BUDGET_CANDIDATES,
+};
 
 use crate::{
     bundle::{Bundle, Language, Manifest},

@@ -35,13 +35,7 @@ pub fn start_up(
     mut engine_config: EngineConfig,
 ) -> Result<Started, crate::Error> {
     let started_at = SystemTime::now();
-    if let Some(dir) = &plan.ort_profile {
-        std::fs::create_dir_all(dir).map_err(|source| ProfilingError::Write {
-            path: dir.clone(),
-            source,
-        })?;
-        engine_config.ort_profile_dir = Some(dir.clone());
-    }
+    profile_operators_into(&mut engine_config, plan.ort_profile.as_deref())?;
     let engine = Engine::load(engine_config)?;
     let mut lines =
         crate::commands::placement::startup_check(&plan.bundle, &engine, plan.candidates)?;
@@ -55,6 +49,21 @@ pub fn start_up(
         recording,
         started_at,
     })
+}
+
+/// `--ort-profile DIR`: creates the folder and has every session profile its operators there.
+pub fn profile_operators_into(
+    engine_config: &mut EngineConfig,
+    dir: Option<&std::path::Path>,
+) -> Result<(), crate::Error> {
+    if let Some(dir) = dir {
+        std::fs::create_dir_all(dir).map_err(|source| ProfilingError::Write {
+            path: dir.to_path_buf(),
+            source,
+        })?;
+        engine_config.ort_profile_dir = Some(dir.to_path_buf());
+    }
+    Ok(())
 }
 
 /// The MCAP file a run writes (`--record` or `[record] path`).

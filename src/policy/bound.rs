@@ -258,14 +258,7 @@ impl Backend for Binding<'_> {
                 .bind_output_to_device(name, &self.bound.host)
                 .map_err(|e| bind_err(label, name, e))?;
         }
-        let values = session
-            .session
-            .run_binding(binding)
-            .map_err(|e| run_err(label, e))?;
-        Ok(Outputs {
-            graph: label,
-            values,
-        })
+        run_bound(session, label, binding)
     }
 
     fn advance(
@@ -395,14 +388,7 @@ impl Backend for Binding<'_> {
             .bind_output_to_device("score", &self.bound.host)
             .map_err(|e| bind_err(label, "score", e))?;
         let binding = self.verifying.insert(binding);
-        let values = session
-            .session
-            .run_binding(binding)
-            .map_err(|e| run_err(label, e))?;
-        Ok(Outputs {
-            graph: label,
-            values,
-        })
+        run_bound(session, label, binding)
     }
 }
 
@@ -454,4 +440,20 @@ fn to_host(
             expected: format!("float32 {shape:?} on the host"),
         })?
         .to_owned())
+}
+
+/// Runs `session` on `binding`; its outputs under the graph's label.
+fn run_bound<'s>(
+    session: &'s mut GraphSession,
+    label: &'s str,
+    binding: &'s IoBinding,
+) -> Result<Outputs<'s>, PolicyError> {
+    let values = session
+        .session
+        .run_binding(binding)
+        .map_err(|e| run_err(label, e))?;
+    Ok(Outputs {
+        graph: label,
+        values,
+    })
 }
