@@ -151,6 +151,8 @@ struct Shared {
     counters: LinkCounters,
     rtt: Mutex<DurationHistogram>,
     stop: AtomicBool,
+    /// The host is ending the session itself (Disable on its way): what follows is not a loss.
+    closing: AtomicBool,
     recorder: Option<LinkRecorder>,
     warnings: Vec<String>,
     /// Loss to recovery of the latest outage (µs; 0 before any).
@@ -365,6 +367,7 @@ impl SerialLink {
             counters: LinkCounters::default(),
             rtt: Mutex::new(DurationHistogram::new()),
             stop: AtomicBool::new(false),
+            closing: AtomicBool::new(false),
             recorder,
             warnings,
             last_outage_us: AtomicU64::new(0),
@@ -476,7 +479,9 @@ impl SerialLink {
 
     fn shutdown(&mut self) {
         if let Some(t) = self.thread.take() {
-            // The clean end of a run: motion off, then the port closed.
+            // The clean end of a run: motion off, then the port closed. The controller's
+            // answer (feedback saying Disabled) must not read as a lost session.
+            self.shared.closing.store(true, Ordering::SeqCst);
             let _ = self.shared.send(&HostMessage::Disable, true);
             self.shared.stop.store(true, Ordering::SeqCst);
             let _ = t.join();
@@ -943,6 +948,9 @@ fn serve(shared: &Shared, rx: &mut Rx, sup: &mut Supervisor) -> Served {
             };
         }
         if let Some((reason, fault)) = lost {
+            if shared.closing.load(Ordering::SeqCst) && fault.is_none() {
+                return Served::Stopped;
+            }
             return Served::Lost {
                 reason,
                 port_broken: false,
