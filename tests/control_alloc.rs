@@ -89,6 +89,7 @@ fn pipeline(
             views: m.observation.views.clone(),
             motion_views: m.motion.views.clone(),
             cores: mowam::rt::CorePlan::of_process().clone(),
+            robot_role: mowam::rt::ThreadRole::Worker,
         },
         make,
         Box::new(arm),

@@ -109,6 +109,7 @@ fn rig(max_observation_age: Duration) -> Rig {
             views: m.observation.views.clone(),
             motion_views: m.motion.views.clone(),
             cores: mowam::rt::CorePlan::of_process().clone(),
+            robot_role: mowam::rt::ThreadRole::Worker,
         },
         make,
         Box::new(arm),

@@ -88,6 +88,19 @@ fn run_drives_the_emulated_controller_over_a_pty() {
         "{out}"
     );
     assert!(out.contains("setpoint→state"), "{out}");
+    // The link and the thread sending its setpoints keep real time beside the control thread,
+    // on the control core; inference stays off it.
+    if !err.contains("not granted") {
+        let threads = out
+            .lines()
+            .find_map(|l| l.trim().strip_prefix("threads"))
+            .unwrap_or_else(|| panic!("no threads line:\n{out}"));
+        let (rt, other) = threads.split_once(" | other: ").unwrap();
+        for name in ["mowam-control", "mowam-robot", "mowam-serial"] {
+            assert!(rt.contains(name), "{name} real-time: {threads}");
+        }
+        assert!(other.contains("mowam-infer"), "{threads}");
+    }
     println!("{out}");
 }
 

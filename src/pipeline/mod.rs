@@ -54,6 +54,10 @@ pub struct PipelineSpec {
     pub motion_views: Vec<String>,
     /// Which cores the control thread and everything else run on.
     pub cores: CorePlan,
+    /// How the robot I/O thread is scheduled: [`ThreadRole::Io`] for a real controller
+    /// (its setpoints share the link with the heartbeats), [`ThreadRole::Worker`] for the
+    /// simulator.
+    pub robot_role: crate::rt::ThreadRole,
 }
 
 /// How the loop runs. The `[pipeline]` table of the robot config.

@@ -219,7 +219,7 @@ impl Pipeline {
         // Robot I/O: applies commands as they come, publishes state.
         let robot = {
             let s = shared.clone();
-            threads::spawn("mowam-robot", ThreadRole::Worker, &spec.cores, move || {
+            threads::spawn("mowam-robot", spec.robot_role, &spec.cores, move || {
                 while !s.stop.load(Ordering::Relaxed) {
                     while let Some(cmd) = s.commands.pop() {
                         let _io = crate::stage_span!("robot_io").entered();

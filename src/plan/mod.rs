@@ -171,7 +171,8 @@ impl RunPlan {
             .or(pipeline.simulated_delay_steps)
             .unwrap_or(DEFAULT_DELAY_STEPS);
         pipeline.simulated_delay_steps = Some(delay_steps);
-        let spec = pipeline_spec(&bundle, rate_hz, pipeline, c.safety)?;
+        let mut spec = pipeline_spec(&bundle, rate_hz, pipeline, c.safety)?;
+        spec.robot_role = req.robot.io_role();
         let mode = if req.fast {
             if !req.robot.follows_virtual_time() {
                 return Err(config_err(
@@ -256,6 +257,7 @@ pub fn pipeline_spec(
         views: m.observation.views.clone(),
         motion_views: m.motion.views.clone(),
         cores: CorePlan::of_process().clone(),
+        robot_role: crate::rt::ThreadRole::Worker,
     })
 }
 

@@ -70,6 +70,16 @@ impl RobotSpec {
         }
     }
 
+    /// How the robot I/O thread is scheduled: a real controller keeps real time (its
+    /// setpoints and the link's heartbeats must not wait behind inference).
+    pub fn io_role(&self) -> crate::rt::ThreadRole {
+        match self {
+            Self::Sim => crate::rt::ThreadRole::Worker,
+            #[cfg(unix)]
+            Self::Serial(_) => crate::rt::ThreadRole::Io,
+        }
+    }
+
     /// Where the images come from, when that is not obvious from the robot.
     pub fn camera_note(&self) -> Option<&'static str> {
         match self {

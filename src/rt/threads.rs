@@ -11,14 +11,21 @@ use std::sync::OnceLock;
 
 /// SCHED_FIFO priority of the control thread.
 pub const CONTROL_PRIORITY: i32 = 80;
+/// SCHED_FIFO priority of robot I/O that must keep time (a controller link): below the
+/// control thread, above everything that is not real-time.
+pub const IO_PRIORITY: i32 = 70;
 
 /// How a thread is scheduled.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ThreadRole {
     /// The control loop: SCHED_FIFO [`CONTROL_PRIORITY`], pinned to the control core alone.
     Control,
-    /// Everything else (inference, ONNX Runtime's pool, capture, robot I/O, recording):
-    /// SCHED_OTHER, pinned to the cores that are not the control core.
+    /// I/O with a real controller that must keep time whatever inference does (the serial
+    /// link's reader and writer, the robot thread that sends its setpoints): SCHED_FIFO
+    /// [`IO_PRIORITY`], on the control core, where no inference thread may run.
+    Io,
+    /// Everything else (inference, ONNX Runtime's pool, capture, the simulated robot,
+    /// recording): SCHED_OTHER, pinned to the cores that are not the control core.
     Worker,
 }
 
@@ -62,7 +69,7 @@ impl CorePlan {
     /// The cores a thread of `role` may run on.
     pub fn cores_for(&self, role: ThreadRole) -> Vec<usize> {
         match (role, self.control) {
-            (ThreadRole::Control, Some(c)) => vec![c],
+            (ThreadRole::Control | ThreadRole::Io, Some(c)) => vec![c],
             _ => self.others.clone(),
         }
     }
@@ -128,8 +135,9 @@ pub fn pin_current_thread(cores: &[usize]) -> Result<(), String> {
 }
 
 /// Moves every thread of the process that may run on the control core onto the other cores
-/// (threads started by libraries, and the main thread, which waits while an episode runs).
-/// Call before the control thread starts; returns how many threads were moved.
+/// (threads started by libraries, and the main thread, which waits while an episode runs),
+/// except real-time threads, which took their place with a role ([`ThreadRole::Io`]). Call
+/// before the control thread starts; returns how many threads were moved.
 pub fn keep_off_control_core(plan: &CorePlan) -> usize {
     let Some(control) = plan.control else {
         return 0;
@@ -146,6 +154,13 @@ pub fn keep_off_control_core(plan: &CorePlan) -> usize {
         else {
             continue;
         };
+        let realtime = std::fs::read_to_string(task.path().join("stat"))
+            .ok()
+            .and_then(|s| stat_policy(&s))
+            .is_some_and(|p| p == 1 || p == 2);
+        if realtime {
+            continue;
+        }
         let allowed = std::fs::read_to_string(task.path().join("status"))
             .ok()
             .and_then(|s| {
@@ -203,6 +218,7 @@ pub fn apply(role: ThreadRole, plan: &CorePlan) -> RtStatus {
     {
         let (policy, priority) = match role {
             ThreadRole::Control => (libc::SCHED_FIFO, CONTROL_PRIORITY),
+            ThreadRole::Io => (libc::SCHED_FIFO, IO_PRIORITY),
             ThreadRole::Worker => (libc::SCHED_OTHER, 0),
         };
         // SAFETY: sched_param is a plain struct; pid 0 is the calling thread.
@@ -214,9 +230,10 @@ pub fn apply(role: ThreadRole, plan: &CorePlan) -> RtStatus {
         };
         if rc != 0 {
             status.warnings.push(match role {
-                ThreadRole::Control => format!(
-                    "SCHED_FIFO {priority} not granted ({}); the control loop runs at normal priority (grant CAP_SYS_NICE or rtprio in limits.conf)",
-                    std::io::Error::last_os_error()
+                ThreadRole::Control | ThreadRole::Io => format!(
+                    "SCHED_FIFO {priority} not granted ({}); the {} runs at normal priority (grant CAP_SYS_NICE or rtprio in limits.conf)",
+                    std::io::Error::last_os_error(),
+                    if role == ThreadRole::Control { "control loop" } else { "controller link" }
                 ),
                 ThreadRole::Worker => format!(
                     "cannot make a worker thread SCHED_OTHER ({})",

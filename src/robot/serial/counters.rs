@@ -90,6 +90,9 @@ link_counters! {
     handshake_failures,
     /// Pipeline commands dropped because the link was down.
     commands_dropped,
+    /// Largest time between two frames sent while the link was up (µs): what the
+    /// controller's watchdog has to tolerate.
+    max_send_gap_us,
 }
 
 impl LinkCounters {
@@ -173,7 +176,8 @@ impl fmt::Display for LinkStats {
             f,
             "{} rejected (crc {}, cobs {}, short {}, long {}, peer {}), {} naks ({} late), {} send errors, \
              {} state gaps, {} unusable states (non-finite {}, wrong joint count {}), {} heartbeats missed, \
-             {} faults ({} recovered), lost {} times, reconnected {} times, {} commands dropped while down",
+             {} faults ({} recovered), lost {} times, reconnected {} times, {} commands dropped while down, \
+             largest gap between frames sent {:.1} ms",
             r.total(),
             r.crc,
             r.cobs,
@@ -192,7 +196,8 @@ impl fmt::Display for LinkStats {
             self.faults_recovered,
             self.losses,
             self.reconnects,
-            self.commands_dropped
+            self.commands_dropped,
+            self.max_send_gap_us as f64 / 1e3
         )
     }
 }

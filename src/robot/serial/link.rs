@@ -165,6 +165,9 @@ struct Shared {
     /// When the link thread gives up (µs on `epoch`; `u64::MAX` while the link is up), so a
     /// handshake in progress never runs past it.
     give_up_at_us: AtomicU64,
+    /// When the last frame went out while the link was up (µs on `epoch`; 0: none yet in
+    /// this session), for the largest gap between frames sent.
+    last_sent_us: AtomicU64,
 }
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
@@ -224,6 +227,15 @@ impl Shared {
             return Err(SendError::Io(e));
         }
         let c = &self.counters;
+        if self.status() == LinkStatus::Up {
+            // The controller's watchdog sees the gaps between frames: keep the largest.
+            let now = self.now_us();
+            let last = self.last_sent_us.swap(now, Ordering::Relaxed);
+            if last != 0 {
+                c.max_send_gap_us
+                    .fetch_max(now.saturating_sub(last), Ordering::Relaxed);
+            }
+        }
         LinkCounters::bump(&c.frames_sent);
         c.bytes_sent
             .fetch_add(frame.len() as u64, Ordering::Relaxed);
@@ -374,13 +386,15 @@ impl SerialLink {
             clock_offset_us: AtomicI64::new(NO_OFFSET),
             clock_updated_us: AtomicU64::new(0),
             give_up_at_us: AtomicU64::new(u64::MAX),
+            last_sent_us: AtomicU64::new(0),
         });
         let (tx, rx) = mpsc::channel();
         let s = shared.clone();
-        // The link's own thread is a worker: off the control core, not real-time.
+        // Heartbeats must never wait behind inference: the link keeps real time beside the
+        // control thread (below it), on the core no inference thread may use.
         let thread = crate::rt::threads::spawn(
             "mowam-serial",
-            crate::rt::ThreadRole::Worker,
+            crate::rt::ThreadRole::Io,
             crate::rt::CorePlan::of_process(),
             move || link_main(&s, tx),
         )
@@ -1055,6 +1069,8 @@ fn link_main(shared: &Shared, ready: mpsc::Sender<Result<(), SerialError>>) {
         }
         sup.up(shared.epoch.elapsed());
         shared.give_up_at_us.store(u64::MAX, Ordering::Relaxed);
+        // Gaps are measured within a session, not across an outage.
+        shared.last_sent_us.store(0, Ordering::Relaxed);
         shared.set_status(LinkStatus::Up, false);
         match (ready.take(), lost_at.take()) {
             (Some(tx), _) => {
