@@ -11,10 +11,7 @@
 
 use std::{
     path::PathBuf,
-    sync::{
-        atomic::{AtomicBool, Ordering},
-        Arc,
-    },
+    sync::{atomic::AtomicBool, Arc},
     time::Duration,
 };
 
@@ -24,8 +21,12 @@ use mowam::{
     engine::EngineConfig,
     pipeline::RunReport,
     plan::RobotSpec,
-    rt::{threads, CorePlan, ThreadRole},
+    rt::CorePlan,
 };
+
+#[path = "support/hog.rs"]
+mod hog;
+use hog::Hog;
 
 fn repo() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -64,40 +65,6 @@ fn episodes(k: usize, count: u32, seconds: f64) -> Vec<RunReport> {
     .reports
 }
 
-/// Busy threads on the non-control cores, SCHED_OTHER like inference, until dropped.
-struct Hog(Arc<AtomicBool>, Vec<std::thread::JoinHandle<()>>);
-
-impl Hog {
-    fn start() -> Self {
-        let stop = Arc::new(AtomicBool::new(false));
-        let plan = CorePlan::of_process();
-        let threads = plan
-            .others
-            .iter()
-            .map(|_| {
-                let stop = stop.clone();
-                threads::spawn("bench-hog", ThreadRole::Worker, plan, move || {
-                    let mut x = 1u64;
-                    while !stop.load(Ordering::Relaxed) {
-                        x = std::hint::black_box(x.wrapping_mul(6364136223846793005) ^ 7);
-                    }
-                })
-                .expect("hog thread")
-            })
-            .collect();
-        Self(stop, threads)
-    }
-}
-
-impl Drop for Hog {
-    fn drop(&mut self) {
-        self.0.store(true, Ordering::Relaxed);
-        for t in self.1.drain(..) {
-            let _ = t.join();
-        }
-    }
-}
-
 /// Time the hypervisor gave this VM's CPUs to someone else so far (ms; 0 on bare metal).
 fn steal_ms() -> f64 {
     std::fs::read_to_string("/proc/stat")
@@ -125,7 +92,7 @@ fn main() {
     let baseline = episodes(1, count, seconds);
     let steal1 = steal_ms();
     let loaded = {
-        let _hog = Hog::start();
+        let _hog = Hog::start(Some(CorePlan::of_process()));
         // The hog keeps the inference cores saturated whatever K costs; K = 2 also runs the
         // verifier. (A debug build in test mode is too slow for more than one candidate.)
         episodes(if full { 2 } else { 1 }, count, seconds)

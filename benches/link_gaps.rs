@@ -11,10 +11,7 @@
 
 use std::{
     path::PathBuf,
-    sync::{
-        atomic::{AtomicBool, Ordering},
-        Arc,
-    },
+    sync::{atomic::AtomicBool, Arc},
 };
 
 use mowam::{
@@ -28,43 +25,16 @@ use mowam::{
     },
 };
 
+#[path = "support/hog.rs"]
+mod hog;
+use hog::Hog;
+
 fn repo() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
 }
 
-/// Busy threads on every core (not pinned: a load the OS spreads), until dropped.
-struct Hog(Arc<AtomicBool>, Vec<std::thread::JoinHandle<()>>);
-
-impl Hog {
-    fn start() -> Self {
-        let stop = Arc::new(AtomicBool::new(false));
-        let n = std::thread::available_parallelism().map_or(1, |n| n.get());
-        let threads = (0..n)
-            .map(|_| {
-                let stop = stop.clone();
-                std::thread::spawn(move || {
-                    let mut x = 1u64;
-                    while !stop.load(Ordering::Relaxed) {
-                        x = std::hint::black_box(x.wrapping_mul(6364136223846793005) ^ 7);
-                    }
-                })
-            })
-            .collect();
-        Self(stop, threads)
-    }
-}
-
-impl Drop for Hog {
-    fn drop(&mut self) {
-        self.0.store(true, Ordering::Relaxed);
-        for t in self.1.drain(..) {
-            let _ = t.join();
-        }
-    }
-}
-
 /// One run; returns (largest send gap ms, losses, deadline misses, the link line).
-fn run(seconds: f64) -> (f64, u64, u64, String) {
+fn run(seconds: f64, k: usize) -> (f64, u64, u64, String) {
     let tmp = tempfile::tempdir().expect("temp dir");
     let path = tmp.path().join("mowam-arm");
     let emulator = ControllerEmulator::start(
@@ -77,7 +47,7 @@ fn run(seconds: f64) -> (f64, u64, u64, String) {
     let req = RunRequest {
         model: repo().join("models/mowam-mini"),
         robot: RobotSpec::Serial(Box::new(SerialConfig::new(&path))),
-        candidates: 4,
+        candidates: k,
         instruction: None,
         episodes: 1,
         duration_s: seconds,
@@ -128,14 +98,16 @@ fn main() {
     let full = std::env::args().any(|a| a == "--bench");
     let seconds = if full { 60.0 } else { 2.0 };
     let hold_ms = panda_hard_limits().watchdog.hold_after_us as f64 / 1e3;
+    // A debug build in test mode is too slow for four candidates on a loaded machine.
+    let k = if full { 4 } else { 1 };
     println!(
-        "link_gaps: run --robot serial (emulated controller on a pty), mowam-mini K = 4, {seconds} s each (machine: {})",
+        "link_gaps: run --robot serial (emulated controller on a pty), mowam-mini K = {k}, {seconds} s each (machine: {})",
         mowam::profiling::sweep::machine_description()
     );
-    let quiet = run(seconds);
+    let quiet = run(seconds, k);
     let loaded = {
-        let _hog = Hog::start();
-        run(seconds)
+        let _hog = Hog::start(None);
+        run(seconds, k)
     };
     println!("kind      largest send gap ms  watchdog hold ms  losses  deadline misses");
     for (kind, (gap, losses, misses, _)) in [("baseline", &quiet), ("hog", &loaded)] {
