@@ -20,7 +20,6 @@ use mowam::{
     config::Config,
     engine::EngineConfig,
     pipeline::RunReport,
-    plan::RobotSpec,
     rt::CorePlan,
 };
 
@@ -39,22 +38,11 @@ fn episodes(k: usize, count: u32, seconds: f64) -> Vec<RunReport> {
     // rightly stop it); what is measured here is the control loop's timing, not the policy.
     config.safety.max_tracking_error = 1e3;
     let req = RunRequest {
-        model: repo().join("models/mowam-tiny"),
-        robot: RobotSpec::Sim,
         candidates: k,
-        instruction: None,
         episodes: count,
         duration_s: seconds,
-        transition: None,
-        record: None,
-        fast: false,
-        delay_steps: None,
-        seed: 0,
-        progress: false,
         config,
-        latency_budget: None,
-        trace: None,
-        ort_profile: None,
+        ..RunRequest::new(repo().join("models/mowam-tiny"))
     };
     run_with_reports(
         &req,

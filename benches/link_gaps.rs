@@ -16,7 +16,6 @@ use std::{
 
 use mowam::{
     commands::run::{run_with_reports, RunRequest},
-    config::Config,
     engine::EngineConfig,
     plan::RobotSpec,
     robot::{
@@ -45,22 +44,10 @@ fn run(seconds: f64, k: usize) -> (f64, u64, u64, String) {
     )
     .expect("emulator on a pty");
     let req = RunRequest {
-        model: repo().join("models/mowam-mini"),
         robot: RobotSpec::Serial(Box::new(SerialConfig::new(&path))),
         candidates: k,
-        instruction: None,
-        episodes: 1,
         duration_s: seconds,
-        transition: None,
-        record: None,
-        fast: false,
-        delay_steps: None,
-        seed: 0,
-        progress: false,
-        config: Config::default(),
-        latency_budget: None,
-        trace: None,
-        ort_profile: None,
+        ..RunRequest::new(repo().join("models/mowam-mini"))
     };
     let outcome = run_with_reports(
         &req,

@@ -47,7 +47,6 @@ fn pipeline(
     let engine = Engine::load(EngineConfig::default()).expect("ONNX Runtime (scripts/setup.sh)");
     let bundle = Bundle::open(tiny()).unwrap();
     let m = bundle.manifest.clone();
-    let dims = bundle.dims;
     let lang = bundle.instructions[0].language.clone();
     let b = bundle.clone();
     let make: MakeProducer =
@@ -74,22 +73,22 @@ fn pipeline(
     let p = Pipeline::start(
         PipelineSpec {
             timing,
-            config: PipelineConfig {
-                transition,
-                // Virtual time outruns the camera thread here; freshness is not under test.
-                max_observation_age: Duration::from_secs(3600),
-                ..PipelineConfig::default()
-            },
-            // The tiny policy asks for more motion than the arm follows; not under test here.
-            safety: SafetyConfig {
-                max_tracking_error: 1e3,
-                ..SafetyConfig::default()
-            },
-            dims,
-            views: m.observation.views.clone(),
-            motion_views: m.motion.views.clone(),
-            cores: mowam::rt::CorePlan::of_process().clone(),
-            robot_role: mowam::rt::ThreadRole::Worker,
+            ..mowam::plan::pipeline_spec(
+                &bundle,
+                m.control.rate_hz,
+                PipelineConfig {
+                    transition,
+                    // Virtual time outruns the camera thread here; freshness is not under test.
+                    max_observation_age: Duration::from_secs(3600),
+                    ..PipelineConfig::default()
+                },
+                // The tiny policy asks for more motion than the arm follows; not under test.
+                SafetyConfig {
+                    max_tracking_error: 1e3,
+                    ..SafetyConfig::default()
+                },
+            )
+            .unwrap()
         },
         make,
         Box::new(arm),

@@ -62,7 +62,6 @@ fn rig(max_observation_age: Duration) -> Rig {
     let engine = Engine::load(EngineConfig::default()).expect("ONNX Runtime (scripts/setup.sh)");
     let bundle = Bundle::open(tiny()).unwrap();
     let m = bundle.manifest.clone();
-    let dims = bundle.dims;
     let lang = bundle.instructions[0].language.clone();
     let b = bundle.clone();
     let make: MakeProducer =
@@ -96,20 +95,20 @@ fn rig(max_observation_age: Duration) -> Rig {
     let pipeline = Pipeline::start(
         PipelineSpec {
             timing,
-            config: PipelineConfig {
-                max_observation_age,
-                ..PipelineConfig::default()
-            },
-            // The tiny policy asks for more motion than the arm follows; not under test here.
-            safety: SafetyConfig {
-                max_tracking_error: 1e3,
-                ..SafetyConfig::default()
-            },
-            dims,
-            views: m.observation.views.clone(),
-            motion_views: m.motion.views.clone(),
-            cores: mowam::rt::CorePlan::of_process().clone(),
-            robot_role: mowam::rt::ThreadRole::Worker,
+            ..mowam::plan::pipeline_spec(
+                &bundle,
+                m.control.rate_hz,
+                PipelineConfig {
+                    max_observation_age,
+                    ..PipelineConfig::default()
+                },
+                // The tiny policy asks for more motion than the arm follows; not under test.
+                SafetyConfig {
+                    max_tracking_error: 1e3,
+                    ..SafetyConfig::default()
+                },
+            )
+            .unwrap()
         },
         make,
         Box::new(arm),

@@ -69,6 +69,32 @@ pub struct RunRequest {
     pub ort_profile: Option<PathBuf>,
 }
 
+impl RunRequest {
+    /// A request for `model` with `mowam-run run`'s defaults: the simulated arm, one
+    /// candidate, the bundle's first instruction, one 10 s episode in real time, seed 0, no
+    /// recording, profiling or budget, no progress line, the default config.
+    pub fn new(model: impl Into<PathBuf>) -> Self {
+        Self {
+            model: model.into(),
+            robot: RobotSpec::Sim,
+            candidates: 1,
+            instruction: None,
+            episodes: 1,
+            duration_s: 10.0,
+            transition: None,
+            record: None,
+            fast: false,
+            delay_steps: None,
+            seed: 0,
+            progress: false,
+            config: Config::default(),
+            latency_budget: None,
+            trace: None,
+            ort_profile: None,
+        }
+    }
+}
+
 /// How time passes in a run.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Mode {
