@@ -31,7 +31,7 @@ pub enum Error {
 }
 
 impl Error {
-    /// Exit code: 6 robot fault (the arm was left holding), 2 bad input or request, 3 invalid bundle, 4 ONNX Runtime or provider
+    /// Exit code: 6 robot fault (the arm was left holding, or no usable controller answered), 2 bad input or request, 3 invalid bundle, 4 ONNX Runtime or provider
     /// unavailable, 5 inference failed (a graph errored or produced NaN).
     pub fn exit_code(&self) -> i32 {
         use crate::policy::PolicyError as P;

@@ -138,3 +138,19 @@ fn killing_the_controller_mid_run_stops_with_a_clear_message() {
     );
     assert!(stopped < Duration::from_secs(10), "{stopped:?}");
 }
+
+/// A controller that never answers is a robot fault at start-up as it is mid-run: exit 6,
+/// naming the device and how long the host tried.
+#[test]
+fn no_controller_at_start_up_is_a_robot_fault() {
+    let tmp = tempfile::tempdir().unwrap();
+    let missing = tmp.path().join("no-such-arm");
+    let (code, out, err) = run(mowam_run()
+        .args(["run", "--duration", "1", "--quiet", "--robot"])
+        .arg(format!("serial:{}?give_up_ms=300", missing.display())));
+    assert_eq!(code, 6, "stdout:\n{out}\nstderr:\n{err}");
+    assert!(
+        err.contains("no controller answered") && err.contains("no-such-arm"),
+        "{err}"
+    );
+}

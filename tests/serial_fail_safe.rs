@@ -9,10 +9,19 @@ mod serial_harness;
 
 use std::time::{Duration, Instant};
 
-use firmware_bridge::controller_to_host::{FaultCode, Mode};
-use mowam::robot::{
-    emulator::{Faults, FeedbackFault},
-    serial::LinkStatus,
+use firmware_bridge::{
+    controller_to_host::{FaultCode, Mode, StatusFlags},
+    Limits,
+};
+use mowam::{
+    pipeline::SafetyConfig,
+    robot::{
+        emulator::{
+            panda_hard_limits, ControllerEmulator, EmulatorConfig, EmulatorPort, Faults,
+            FeedbackFault,
+        },
+        serial::{host_limits, LinkStatus, SerialConfig, SerialLink},
+    },
 };
 use serial_harness::*;
 
@@ -200,4 +209,194 @@ fn an_unplugged_link_gives_up_on_time() {
 #[test]
 fn a_silent_controller_gives_up_on_time() {
     gives_up_on_time(true);
+}
+
+/// An emulator on a pty with these hard limits.
+fn emulator_with(hard: Limits) -> (tempfile::TempDir, ControllerEmulator, std::path::PathBuf) {
+    let tmp = tempfile::tempdir().unwrap();
+    let path = tmp.path().join("mowam-arm");
+    let config = EmulatorConfig {
+        tick_hz: 500.0,
+        feedback_period: 10 * MS,
+        hard_limits: hard,
+        ..EmulatorConfig::default()
+    };
+    let port = EmulatorPort::Pty {
+        link: Some(path.clone()),
+    };
+    let emulator = ControllerEmulator::start(config, port).expect("emulator on a pty");
+    (tmp, emulator, path)
+}
+
+/// Waits for feedback of the link's current session; its flags.
+fn session_flags(link: &mut SerialLink) -> Option<StatusFlags> {
+    let until = Instant::now() + Duration::from_secs(10);
+    while Instant::now() < until {
+        let session = link.session();
+        if let Some(fb) = link.latest().filter(|f| f.session == session) {
+            if fb.state.mode == Mode::Tracking || fb.state.mode == Mode::Holding {
+                return Some(fb.state.flags);
+            }
+        }
+        std::thread::sleep(5 * MS);
+    }
+    None
+}
+
+#[test]
+fn the_configured_limits_are_sent_at_every_handshake_within_the_hard_limits() {
+    let mut hard = panda_hard_limits();
+    hard.joints[0].max_velocity = 1.0; // the firmware is stricter than the host's model
+    let (_tmp, emulator, path) = emulator_with(hard.clone());
+    let mut config = SerialConfig::new(&path);
+    config.give_up_after = Duration::from_secs(5);
+    let mut wanted = host_limits(&SafetyConfig::default(), 10.0);
+    wanted.joints[1].max = 1.0; // the host is stricter than the firmware
+    config.limits = Some(wanted.clone());
+    let mut link = SerialLink::open(config, None).expect("connect");
+
+    let learned = link.limits().expect("limits learned at the handshake");
+    assert_eq!(learned.hard, hard, "GetLimits reported the hard limits");
+    let sent = &learned.in_force;
+    assert_eq!(
+        sent.joints[0].max_velocity, 1.0,
+        "the hard limit where stricter"
+    );
+    assert_eq!(sent.joints[1].max, 1.0, "the host's limit where stricter");
+    assert_eq!(sent.workspace.min, SafetyConfig::default().workspace_min);
+    assert_eq!(
+        sent.watchdog, hard.watchdog,
+        "the firmware's watchdog times"
+    );
+    sent.validate_within(&hard).unwrap();
+    let flags = session_flags(&mut link).expect("enabled feedback");
+    assert!(flags.contains(StatusFlags::HOST_LIMITS), "{flags:?}");
+
+    // A new session (the controller rebooted: its limits are the hard ones again) gets them
+    // again before it is enabled.
+    let first = link.session();
+    emulator.reboot(50 * MS);
+    assert!(
+        eventually(Duration::from_secs(10), || link.session() != first
+            && link.status() == LinkStatus::Up),
+        "reconnected: {}",
+        link.stats()
+    );
+    let flags = session_flags(&mut link).expect("enabled feedback after the reconnect");
+    assert!(
+        flags.contains(StatusFlags::HOST_LIMITS),
+        "limits sent again: {flags:?}"
+    );
+    drop(link);
+    let report = emulator.stop();
+    assert!(report.sessions >= 2, "{report:?}");
+}
+
+#[test]
+fn limits_that_leave_nothing_to_move_in_stop_before_enable() {
+    let (_tmp, emulator, path) = emulator_with(panda_hard_limits());
+    let mut config = SerialConfig::new(&path);
+    let mut wanted = host_limits(&SafetyConfig::default(), 10.0);
+    // Joint 2 wanted entirely above the firmware's range.
+    wanted.joints[2].min = 3.0;
+    wanted.joints[2].max = 3.5;
+    config.limits = Some(wanted);
+    let e = SerialLink::open(config, None).err().expect("refused");
+    let text = e.to_string();
+    assert!(e.is_robot_side(), "{e:?}");
+    assert!(
+        text.contains("joint 2 max") && text.contains("empty range"),
+        "names the field: {text}"
+    );
+    let report = emulator.stop();
+    assert!(
+        report.modes.iter().all(|(_, m)| *m != Mode::Tracking),
+        "never enabled: {:?}",
+        report.modes
+    );
+}
+
+/// A controller of another protocol version answers every frame with its own Nak: the host
+/// names both versions at once instead of waiting out its give-up time.
+#[test]
+fn a_controller_of_another_protocol_version_is_named_at_once() {
+    use serialport::SerialPort;
+    use std::io::{Read, Write};
+    let (mut master, slave) = serialport::TTYPort::pair().expect("pty");
+    let slave_path = slave.name().expect("pty name");
+    let payload = [1u8, 0x85, 0x01, 0, 0, 0, 0, 16]; // a version-1 Nak VersionMismatch
+    let mut frame = [0u8; 64];
+    let n = firmware_bridge::frame::frame_payload(&payload, &mut frame).unwrap();
+    let frame = frame[..n].to_vec();
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let stop_peer = stop.clone();
+    master.set_timeout(20 * MS).unwrap();
+    let peer = std::thread::spawn(move || {
+        let mut buf = [0u8; 256];
+        while !stop_peer.load(std::sync::atomic::Ordering::Relaxed) {
+            if let Ok(n) = master.read(&mut buf) {
+                for _ in buf[..n].iter().filter(|&&b| b == 0) {
+                    let _ = master.write_all(&frame);
+                }
+            }
+        }
+    });
+    let mut config = SerialConfig::new(&slave_path);
+    config.give_up_after = Duration::from_secs(30);
+    let started = Instant::now();
+    let e = SerialLink::open(config, None).err().expect("refused");
+    let took = started.elapsed();
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    peer.join().unwrap();
+    drop(slave);
+    let text = e.to_string();
+    assert!(
+        text.contains("protocol version 1") && text.contains("version 2"),
+        "{text}"
+    );
+    assert!(e.is_robot_side());
+    assert!(
+        took < Duration::from_secs(10),
+        "at once, not at give-up: {took:?}"
+    );
+}
+
+/// The host's own Disable at the end of a run ends the session it opened; the controller's
+/// answer (feedback saying Disabled, arriving while the link thread is still reading) must
+/// never count as a lost link. Feedback every millisecond makes that answer as quick as it
+/// gets; every one of many closes must be clean and must reach the controller.
+#[test]
+fn the_hosts_own_disable_at_shutdown_is_never_a_lost_link() {
+    let tmp = tempfile::tempdir().unwrap();
+    let path = tmp.path().join("mowam-arm");
+    let config = EmulatorConfig {
+        tick_hz: 1000.0,
+        feedback_period: MS,
+        ..EmulatorConfig::default()
+    };
+    let port = EmulatorPort::Pty {
+        link: Some(path.clone()),
+    };
+    let emulator = ControllerEmulator::start(config, port).expect("emulator on a pty");
+    for cycle in 1..=25u32 {
+        let mut config = SerialConfig::new(&path);
+        config.give_up_after = Duration::from_secs(5);
+        let mut link = SerialLink::open(config, None).expect("connect");
+        assert!(session_flags(&mut link).is_some(), "cycle {cycle}: enabled");
+        let stats = link.close();
+        assert_eq!(stats.losses, 0, "cycle {cycle}: {stats}");
+        assert_eq!(stats.reconnects, 0, "cycle {cycle}: {stats}");
+        assert!(
+            eventually(Duration::from_secs(5), || emulator
+                .report()
+                .modes
+                .last()
+                .is_some_and(|(_, m)| *m == Mode::Disabled)),
+            "cycle {cycle}: the Disable reached the controller: {:?}",
+            emulator.report().modes.last()
+        );
+    }
+    let report = emulator.stop();
+    assert_eq!(report.sessions, 25, "one Hello per run, none after a close");
+    assert_safe(&report);
 }

@@ -4,19 +4,23 @@
 //!
 //! | type | message | body |
 //! |---|---|---|
-//! | `0x81` | [`ControllerHello`] | `session: u32, capabilities: u16, joint_count: u8, setpoint_capacity: u8, tick_period_us: u32` |
+//! | `0x81` | [`ControllerHello`] | `session: u32, capabilities: u16, joint_count: u8, setpoint_capacity: u8, tick_period_us: u32, feedback_period_us: u32` |
 //! | `0x82` | [`StateFeedback`] | `seq: u32, controller_time_us: u64, mode: u8, flags: u16, fault: u16, last_setpoint_seq: u32, last_heartbeat: u32, gripper: f32, n: u8, n × (position: f32, velocity: f32)` |
 //! | `0x83` | [`Fault`] | `code: u16, controller_time_us: u64, detail: u32` |
 //! | `0x84` | [`Ack`] | `of: u8` |
-//! | `0x85` | [`Nak`] | `of: u8, seq: u32, reason: u8` |
+//! | `0x85` | [`Nak`] | `of: u8, seq: u32 (the setpoint's seq, or a detail), reason: u8` |
+//! | `0x86` | [`LimitsReport`] | `which: u8`, then the ConfigureLimits body |
 
 use core::fmt;
 
 use crate::error::DecodeError;
 use crate::frame::{split_header, Message};
 use crate::host_to_controller::HostMessageType;
+#[cfg(doc)]
+use crate::limits::LimitsError;
+use crate::limits::{Limits, LimitsKind};
 use crate::types::JointState;
-use crate::wire::{Reader, Writer};
+use crate::wire::{limits_len, Reader, Writer};
 use crate::{HEADER_LEN, MAX_JOINTS, MAX_PAYLOAD, PROTOCOL_VERSION};
 
 /// Message type bytes, controller → host.
@@ -33,6 +37,8 @@ pub enum ControllerMessageType {
     Ack = 0x84,
     /// [`ControllerMessage::Nak`].
     Nak = 0x85,
+    /// [`ControllerMessage::Limits`] (protocol version 2).
+    Limits = 0x86,
 }
 
 impl ControllerMessageType {
@@ -44,6 +50,7 @@ impl ControllerMessageType {
             0x83 => Self::Fault,
             0x84 => Self::Ack,
             0x85 => Self::Nak,
+            0x86 => Self::Limits,
             _ => return None,
         })
     }
@@ -288,6 +295,9 @@ pub struct ControllerHello {
     pub setpoint_capacity: u8,
     /// The controller's tick period (µs), i.e. its interpolation rate.
     pub tick_period_us: u32,
+    /// How often state feedback is sent (µs; a multiple of the tick period), so the host
+    /// can size its timeouts (protocol version 2).
+    pub feedback_period_us: u32,
 }
 
 /// Periodic state report.
@@ -339,10 +349,21 @@ pub struct Ack {
 pub struct Nak {
     /// Type byte of the refused frame (may be one this controller does not know).
     pub of: u8,
-    /// The setpoint's sequence number for refused setpoints, else 0.
+    /// The setpoint's sequence number for refused setpoints; for
+    /// [`NakReason::InvalidLimits`] the [`LimitsError::detail`] of the first problem;
+    /// else 0.
     pub seq: u32,
     /// Why.
     pub reason: NakReason,
+}
+
+/// The controller's limits, in answer to a host's GetLimits.
+#[derive(Clone, Debug, PartialEq)]
+pub struct LimitsReport {
+    /// Which limits these are.
+    pub which: LimitsKind,
+    /// The limits.
+    pub limits: Limits,
 }
 
 /// Everything the controller can send to the host.
@@ -358,17 +379,27 @@ pub enum ControllerMessage {
     Ack(Ack),
     /// A message was refused.
     Nak(Nak),
+    /// The limits the host asked for.
+    Limits(LimitsReport),
 }
 
-const HELLO_BODY: usize = 4 + 2 + 1 + 1 + 4;
+const HELLO_BODY: usize = 4 + 2 + 1 + 1 + 4 + 4;
 const fn state_body(n: usize) -> usize {
     4 + 8 + 1 + 2 + 2 + 4 + 4 + 4 + 1 + 8 * n
 }
 const FAULT_BODY: usize = 2 + 8 + 4;
 
-/// The largest controller → host payload (a full [`StateFeedback`]).
-pub const MAX_PAYLOAD_LEN: usize = HEADER_LEN + state_body(MAX_JOINTS);
-const _: () = assert!(state_body(MAX_JOINTS) > HELLO_BODY && state_body(MAX_JOINTS) > FAULT_BODY);
+const fn limits_report_body(n: usize) -> usize {
+    1 + limits_len(n)
+}
+
+/// The largest controller → host payload (a [`LimitsReport`] for [`MAX_JOINTS`] joints).
+pub const MAX_PAYLOAD_LEN: usize = HEADER_LEN + limits_report_body(MAX_JOINTS);
+const _: () = assert!(
+    limits_report_body(MAX_JOINTS) > state_body(MAX_JOINTS)
+        && limits_report_body(MAX_JOINTS) > HELLO_BODY
+        && limits_report_body(MAX_JOINTS) > FAULT_BODY
+);
 
 impl ControllerMessage {
     /// This message's type.
@@ -379,6 +410,7 @@ impl ControllerMessage {
             Self::Fault(_) => ControllerMessageType::Fault,
             Self::Ack(_) => ControllerMessageType::Ack,
             Self::Nak(_) => ControllerMessageType::Nak,
+            Self::Limits(_) => ControllerMessageType::Limits,
         }
     }
 
@@ -390,6 +422,7 @@ impl ControllerMessage {
                 w.u8(h.joint_count);
                 w.u8(h.setpoint_capacity);
                 w.u32(h.tick_period_us);
+                w.u32(h.feedback_period_us);
             }
             Self::State(s) => {
                 w.u32(s.seq);
@@ -417,6 +450,10 @@ impl ControllerMessage {
                 w.u32(n.seq);
                 w.u8(n.reason as u8);
             }
+            Self::Limits(l) => {
+                w.u8(l.which as u8);
+                w.limits(&l.limits);
+            }
         }
     }
 
@@ -429,9 +466,14 @@ impl ControllerMessage {
             ControllerMessageType::Hello => Self::Hello(ControllerHello {
                 session: r.u32()?,
                 capabilities: Capabilities::from_bits(r.u16()?).ok_or(invalid)?,
-                joint_count: r.u8()?,
+                // A count, like every joint count: 1..=MAX_JOINTS (a controller has joints).
+                joint_count: match r.joint_count()? {
+                    0 => return Err(invalid),
+                    n => n as u8,
+                },
                 setpoint_capacity: r.u8()?,
                 tick_period_us: r.u32()?,
+                feedback_period_us: r.u32()?,
             }),
             ControllerMessageType::State => {
                 let seq = r.u32()?;
@@ -474,6 +516,10 @@ impl ControllerMessage {
                 of: r.u8()?,
                 seq: r.u32()?,
                 reason: NakReason::from_u8(r.u8()?).ok_or(invalid)?,
+            }),
+            ControllerMessageType::Limits => Self::Limits(LimitsReport {
+                which: LimitsKind::from_u8(r.u8()?).ok_or(invalid)?,
+                limits: r.limits()?,
             }),
         })
     }
@@ -546,7 +592,7 @@ mod tests {
         };
         assert_eq!(
             encode_payload(&ControllerMessage::State(s)).len(),
-            MAX_PAYLOAD_LEN
+            HEADER_LEN + state_body(MAX_JOINTS)
         );
     }
 

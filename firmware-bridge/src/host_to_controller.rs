@@ -13,12 +13,13 @@
 //! | `0x06` | [`Setpoint`] with [`Target::Joint`] | `seq: u32, target_time_us: u64, gripper: f32, n: u8, position: [f32; n]` |
 //! | `0x07` | [`Setpoint`] with [`Target::Cartesian`] | `seq: u32, target_time_us: u64, gripper: f32, position: [f32; 3], orientation: [f32; 4]` |
 //! | `0x08` | ConfigureLimits ([`Limits`]) | `n: u8, n × (min, max, max_velocity: f32), gripper (min, max, max_velocity: f32), workspace_min: [f32; 3], workspace_max: [f32; 3], max_linear_speed: f32, max_angular_speed: f32, hold_after_us: u32, fault_after_us: u32` |
+//! | `0x09` | GetLimits ([`LimitsKind`]) | `which: u8` (0 hard limits, 1 the limits in force) |
 
 use crate::error::DecodeError;
 use crate::frame::{split_header, Message};
-use crate::limits::{AxisLimit, Limits, Watchdog, Workspace};
+use crate::limits::{Limits, LimitsKind};
 use crate::types::{JointVector, Pose, Target};
-use crate::wire::{Reader, Writer};
+use crate::wire::{limits_len, Reader, Writer};
 use crate::{HEADER_LEN, MAX_JOINTS, MAX_PAYLOAD, PROTOCOL_VERSION};
 
 /// Message type bytes, host → controller.
@@ -41,6 +42,8 @@ pub enum HostMessageType {
     CartesianSetpoint = 0x07,
     /// [`HostMessage::ConfigureLimits`].
     ConfigureLimits = 0x08,
+    /// [`HostMessage::GetLimits`] (protocol version 2).
+    GetLimits = 0x09,
 }
 
 impl HostMessageType {
@@ -55,6 +58,7 @@ impl HostMessageType {
             0x06 => Self::JointSetpoint,
             0x07 => Self::CartesianSetpoint,
             0x08 => Self::ConfigureLimits,
+            0x09 => Self::GetLimits,
             _ => return None,
         })
     }
@@ -109,6 +113,8 @@ pub enum HostMessage {
     Setpoint(Setpoint),
     /// Tighten the limits (only while disabled); see [`Limits`].
     ConfigureLimits(Limits),
+    /// Ask for the hard limits or the limits in force; answered by a Limits report.
+    GetLimits(LimitsKind),
 }
 
 /// Body lengths; each is checked exactly on decode.
@@ -120,8 +126,9 @@ const fn joint_setpoint_body(n: usize) -> usize {
 }
 const CARTESIAN_SETPOINT_BODY: usize = SETPOINT_COMMON + 4 * 7;
 const fn limits_body(n: usize) -> usize {
-    1 + 12 * n + 12 + 24 + 8 + 8
+    limits_len(n)
 }
+const GET_LIMITS_BODY: usize = 1;
 
 /// The largest host → controller payload (a full [`Limits`] message).
 pub const MAX_PAYLOAD_LEN: usize = HEADER_LEN + {
@@ -136,8 +143,11 @@ pub const MAX_PAYLOAD_LEN: usize = HEADER_LEN + {
     }
 };
 
-const _: () =
-    assert!(limits_body(MAX_JOINTS) > HELLO_BODY && limits_body(MAX_JOINTS) > HEARTBEAT_BODY);
+const _: () = assert!(
+    limits_body(MAX_JOINTS) > HELLO_BODY
+        && limits_body(MAX_JOINTS) > HEARTBEAT_BODY
+        && limits_body(MAX_JOINTS) > GET_LIMITS_BODY
+);
 
 impl HostMessage {
     /// This message's type.
@@ -157,6 +167,7 @@ impl HostMessage {
                 ..
             }) => HostMessageType::CartesianSetpoint,
             Self::ConfigureLimits(_) => HostMessageType::ConfigureLimits,
+            Self::GetLimits(_) => HostMessageType::GetLimits,
         }
     }
 
@@ -180,18 +191,8 @@ impl HostMessage {
                     }
                 }
             }
-            Self::ConfigureLimits(l) => {
-                w.u8(l.joints.len() as u8);
-                for axis in l.joints.iter().chain(core::iter::once(&l.gripper)) {
-                    w.f32s(&[axis.min, axis.max, axis.max_velocity]);
-                }
-                w.f32s(&l.workspace.min);
-                w.f32s(&l.workspace.max);
-                w.f32(l.max_linear_speed);
-                w.f32(l.max_angular_speed);
-                w.u32(l.watchdog.hold_after_us);
-                w.u32(l.watchdog.fault_after_us);
-            }
+            Self::ConfigureLimits(l) => w.limits(l),
+            Self::GetLimits(kind) => w.u8(*kind as u8),
         }
     }
 
@@ -228,35 +229,10 @@ impl HostMessage {
                     gripper,
                 })
             }
-            HostMessageType::ConfigureLimits => {
-                let n = r.joint_count()?;
-                let axis = |r: &mut Reader<'_>| -> Result<AxisLimit, DecodeError> {
-                    Ok(AxisLimit {
-                        min: r.f32()?,
-                        max: r.f32()?,
-                        max_velocity: r.f32()?,
-                    })
-                };
-                let mut joints = heapless::Vec::new();
-                for _ in 0..n {
-                    let _ = joints.push(axis(r)?);
-                }
-                let gripper = axis(r)?;
-                Self::ConfigureLimits(Limits {
-                    joints,
-                    gripper,
-                    workspace: Workspace {
-                        min: r.f32x3()?,
-                        max: r.f32x3()?,
-                    },
-                    max_linear_speed: r.f32()?,
-                    max_angular_speed: r.f32()?,
-                    watchdog: Watchdog {
-                        hold_after_us: r.u32()?,
-                        fault_after_us: r.u32()?,
-                    },
-                })
-            }
+            HostMessageType::ConfigureLimits => Self::ConfigureLimits(r.limits()?),
+            HostMessageType::GetLimits => Self::GetLimits(
+                LimitsKind::from_u8(r.u8()?).ok_or(DecodeError::InvalidField { msg_type: ty })?,
+            ),
         })
     }
 }

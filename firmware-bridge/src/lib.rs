@@ -9,8 +9,8 @@
 //!  raw      = payload ‖ crc32c(payload):u32 LE        (CRC-32C / Castagnoli)
 //!  frame    = COBS(raw) ‖ 0x00                        (≤ MAX_FRAME bytes)
 //!
-//!   host ── Hello, Enable, Disable, Hold, Heartbeat, Setpoint, ConfigureLimits ──▶ controller
-//!   host ◀── Hello, StateFeedback, Fault, Ack, Nak ──────────────────────────────  controller
+//!   host ── Hello, Enable, Disable, Hold, Heartbeat, Setpoint, ConfigureLimits, GetLimits ──▶ controller
+//!   host ◀── Hello, StateFeedback, Fault, Ack, Nak, Limits ─────────────────────────────────  controller
 //! ```
 //!
 //! Layers, bottom up: [`crc`] and [`cobs`]; [`frame`] (framing, and the streaming
@@ -40,14 +40,14 @@ pub use controller_to_host::ControllerMessage;
 pub use error::DecodeError;
 pub use frame::{decode_frame, encode_frame, encode_frame_into, Decoder, FrameDecoder, Message};
 pub use host_to_controller::HostMessage;
-pub use limits::Limits;
+pub use limits::{Limits, LimitsError, LimitsKind};
 pub use types::{JointState, JointVector, Pose, Space, Target};
 
 /// The protocol version, sent as the first payload byte of every frame. Any change to
 /// the bytes on the wire (layouts, type numbers, enum values, flags, CRC) needs a new
 /// version; frames of another version are refused with
 /// [`DecodeError::VersionMismatch`].
-pub const PROTOCOL_VERSION: u8 = 1;
+pub const PROTOCOL_VERSION: u8 = 2;
 
 /// The most joints a message can carry. The actual count is in each message that has
 /// joints and must equal the controller's count from its hello.

@@ -1,6 +1,7 @@
 //! Little-endian field cursors shared by the message modules (crate-private).
 
 use crate::error::DecodeError;
+use crate::limits::{AxisLimit, Limits, Watchdog, Workspace};
 
 /// Appends little-endian fields to a fixed buffer.
 ///
@@ -56,6 +57,22 @@ impl<'a> Writer<'a> {
         for &v in vs {
             self.f32(v);
         }
+    }
+
+    /// A limits block: `n: u8`, `n` joint axes and the gripper axis as `(min, max,
+    /// max_velocity)`, the workspace box, the two speeds and the watchdog times (the body
+    /// of ConfigureLimits, and of a Limits report after its kind byte).
+    pub(crate) fn limits(&mut self, l: &Limits) {
+        self.u8(l.joints.len() as u8);
+        for axis in l.joints.iter().chain(core::iter::once(&l.gripper)) {
+            self.f32s(&[axis.min, axis.max, axis.max_velocity]);
+        }
+        self.f32s(&l.workspace.min);
+        self.f32s(&l.workspace.max);
+        self.f32(l.max_linear_speed);
+        self.f32(l.max_angular_speed);
+        self.u32(l.watchdog.hold_after_us);
+        self.u32(l.watchdog.fault_after_us);
     }
 
     /// The number of bytes written, or `None` if a write did not fit.
@@ -132,6 +149,37 @@ impl<'a> Reader<'a> {
         Ok(n)
     }
 
+    fn axis(&mut self) -> Result<AxisLimit, DecodeError> {
+        Ok(AxisLimit {
+            min: self.f32()?,
+            max: self.f32()?,
+            max_velocity: self.f32()?,
+        })
+    }
+
+    /// A limits block (see [`Writer::limits`]); values are not validated here.
+    pub(crate) fn limits(&mut self) -> Result<Limits, DecodeError> {
+        let n = self.joint_count()?;
+        let mut joints = heapless::Vec::new();
+        for _ in 0..n {
+            let _ = joints.push(self.axis()?); // n <= MAX_JOINTS, checked above
+        }
+        Ok(Limits {
+            joints,
+            gripper: self.axis()?,
+            workspace: Workspace {
+                min: self.f32x3()?,
+                max: self.f32x3()?,
+            },
+            max_linear_speed: self.f32()?,
+            max_angular_speed: self.f32()?,
+            watchdog: Watchdog {
+                hold_after_us: self.u32()?,
+                fault_after_us: self.u32()?,
+            },
+        })
+    }
+
     /// Succeeds only if the whole body was consumed.
     pub(crate) fn finish(self) -> Result<(), DecodeError> {
         if self.buf.is_empty() {
@@ -140,4 +188,9 @@ impl<'a> Reader<'a> {
             Err(self.bad_length())
         }
     }
+}
+
+/// Body length of a limits block with `n` joints.
+pub(crate) const fn limits_len(n: usize) -> usize {
+    1 + 12 * n + 12 + 24 + 8 + 8
 }

@@ -6,11 +6,11 @@ mod common;
 use common::*;
 use firmware_bridge::controller::{ConfigError, ControllerConfig};
 use firmware_bridge::controller_to_host::{
-    Ack, Capabilities, ControllerHello, ControllerMessage, FaultCode, Mode, Nak, NakReason,
-    StatusFlags,
+    Ack, Capabilities, ControllerHello, ControllerMessage, FaultCode, LimitsReport, Mode, Nak,
+    NakReason, StatusFlags,
 };
 use firmware_bridge::host_to_controller::{Hello, HostMessageType};
-use firmware_bridge::limits::LimitsError;
+use firmware_bridge::limits::{LimitField, LimitsError, LimitsKind, LimitsProblem};
 use firmware_bridge::{
     encode_frame, Command, Controller, DecodeError, Decoder, HostMessage, JointState, Measured,
 };
@@ -24,7 +24,10 @@ fn config_is_validated() {
     bad.joint_count = 3;
     assert_eq!(
         Controller::new(bad).err(),
-        Some(ConfigError::Limits(LimitsError::JointCount))
+        Some(ConfigError::Limits(LimitsError {
+            problem: LimitsProblem::JointCount,
+            field: LimitField::JointCount
+        }))
     );
     let bad = config(Capabilities::GRIPPER);
     assert_eq!(Controller::new(bad).err(), Some(ConfigError::Capabilities));
@@ -32,7 +35,10 @@ fn config_is_validated() {
     bad.hard_limits.joints[0].min = 5.0;
     assert_eq!(
         Controller::new(bad).err(),
-        Some(ConfigError::Limits(LimitsError::EmptyRange))
+        Some(ConfigError::Limits(LimitsError {
+            problem: LimitsProblem::EmptyRange,
+            field: LimitField::JointMax(0)
+        }))
     );
 }
 
@@ -79,6 +85,7 @@ fn hello_answers_with_capabilities_and_opens_a_disabled_session() {
             joint_count: 2,
             setpoint_capacity: 32,
             tick_period_us: 1000,
+            feedback_period_us: 10_000,
         }))
     );
     assert_eq!(rig.c.mode(), Mode::Disabled);
@@ -292,17 +299,41 @@ fn limits_can_only_be_tightened_while_disabled_and_reset_with_hello() {
         Some(NakReason::NotDisabled)
     );
     rig.send(&HostMessage::Disable);
+    // A refusal says what and where, in the nak's detail.
+    let refusal = |reply: Option<ControllerMessage>| match reply {
+        Some(ControllerMessage::Nak(Nak {
+            of: 0x08,
+            seq,
+            reason: NakReason::InvalidLimits,
+        })) => LimitsError::from_detail(seq),
+        other => panic!("expected an InvalidLimits nak, got {other:?}"),
+    };
     let mut loose = hard_limits();
     loose.max_linear_speed = 10.0;
     assert_eq!(
-        nak_reason(rig.send(&HostMessage::ConfigureLimits(loose))),
-        Some(NakReason::InvalidLimits)
+        refusal(rig.send(&HostMessage::ConfigureLimits(loose))),
+        Some(LimitsError {
+            problem: LimitsProblem::ExceedsHardLimits,
+            field: LimitField::LinearSpeed
+        })
     );
     let mut inconsistent = hard_limits();
     inconsistent.watchdog.hold_after_us = inconsistent.watchdog.fault_after_us;
     assert_eq!(
-        nak_reason(rig.send(&HostMessage::ConfigureLimits(inconsistent))),
-        Some(NakReason::InvalidLimits)
+        refusal(rig.send(&HostMessage::ConfigureLimits(inconsistent))),
+        Some(LimitsError {
+            problem: LimitsProblem::Watchdog,
+            field: LimitField::FaultAfter
+        })
+    );
+    let mut wide = hard_limits();
+    wide.joints[1].min -= 1.0;
+    assert_eq!(
+        refusal(rig.send(&HostMessage::ConfigureLimits(wide))),
+        Some(LimitsError {
+            problem: LimitsProblem::ExceedsHardLimits,
+            field: LimitField::JointMin(1)
+        })
     );
     assert_eq!(
         rig.send(&HostMessage::ConfigureLimits(tight.clone())),
@@ -311,6 +342,22 @@ fn limits_can_only_be_tightened_while_disabled_and_reset_with_hello() {
         }))
     );
     assert_eq!(rig.c.limits(), &tight);
+    // The host can read back both sets, in any mode of a session.
+    let report = |rig: &mut Rig, which| rig.send(&HostMessage::GetLimits(which));
+    assert_eq!(
+        report(&mut rig, LimitsKind::InForce),
+        Some(ControllerMessage::Limits(LimitsReport {
+            which: LimitsKind::InForce,
+            limits: tight.clone()
+        }))
+    );
+    assert_eq!(
+        report(&mut rig, LimitsKind::Hard),
+        Some(ControllerMessage::Limits(LimitsReport {
+            which: LimitsKind::Hard,
+            limits: hard_limits()
+        }))
+    );
     rig.send(&HostMessage::Enable);
     let t = rig.now;
     rig.send(&joint_setpoint(1, t + 200_000, &[1.0, -0.2]));
@@ -324,6 +371,13 @@ fn limits_can_only_be_tightened_while_disabled_and_reset_with_hello() {
 
     rig.hello();
     assert_eq!(rig.c.limits(), &hard_limits());
+    assert_eq!(
+        rig.send(&HostMessage::GetLimits(LimitsKind::InForce)),
+        Some(ControllerMessage::Limits(LimitsReport {
+            which: LimitsKind::InForce,
+            limits: hard_limits()
+        }))
+    );
     rig.run_until(rig.now + 20_000);
     assert!(!rig.last_feedback().flags.contains(StatusFlags::HOST_LIMITS));
 }
@@ -488,4 +542,45 @@ fn end_to_end_over_the_wire() {
     };
     assert_eq!(last.last_setpoint_seq, 1);
     assert!(close(last.joints[0].position, 0.13));
+}
+
+#[test]
+fn get_limits_needs_a_session() {
+    let mut rig = Rig::new(Capabilities::JOINT_SETPOINTS);
+    assert_eq!(
+        nak_reason(rig.send(&HostMessage::GetLimits(LimitsKind::Hard))),
+        Some(NakReason::NoSession)
+    );
+}
+
+#[test]
+fn feedback_keeps_its_schedule_when_ticks_jitter() {
+    // Ticks every 1 ms but each one late by up to 0.9 ms: feedback (due every 10 ms) must
+    // still come 100 times per second on average, not once per 10 ms *after* each late one.
+    let mut rig = Rig::new(Capabilities::JOINT_SETPOINTS);
+    rig.hello();
+    let mut jitter = 0x2545_F491u32;
+    let start = rig.now;
+    let mut t = start;
+    while t < start + 1_000_000 {
+        jitter ^= jitter << 13;
+        jitter ^= jitter >> 17;
+        jitter ^= jitter << 5;
+        t += 1000;
+        rig.now = t + u64::from(jitter % 900);
+        rig.tick();
+    }
+    let n = rig.feedback.len();
+    assert!((99..=101).contains(&n), "{n} feedbacks in 1 s");
+    // A stall longer than a period restarts the schedule instead of sending a burst.
+    let before = rig.feedback.len();
+    rig.now += 55_000;
+    rig.tick();
+    rig.now += 1000;
+    rig.tick();
+    assert_eq!(
+        rig.feedback.len(),
+        before + 1,
+        "one feedback after a stall, not six"
+    );
 }

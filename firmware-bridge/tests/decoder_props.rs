@@ -9,12 +9,12 @@
 //!   are never delivered.
 
 use firmware_bridge::controller_to_host::{
-    Ack, Capabilities, ControllerHello, Fault, FaultCode, Mode, Nak, NakReason, StateFeedback,
-    StatusFlags,
+    Ack, Capabilities, ControllerHello, Fault, FaultCode, LimitsReport, Mode, Nak, NakReason,
+    StateFeedback, StatusFlags,
 };
 use firmware_bridge::frame::{encode_payload, frame_payload};
 use firmware_bridge::host_to_controller::{Heartbeat, Hello, HostMessageType, Setpoint};
-use firmware_bridge::limits::{AxisLimit, Watchdog, Workspace};
+use firmware_bridge::limits::{AxisLimit, LimitsKind, Watchdog, Workspace};
 use firmware_bridge::{
     encode_frame, ControllerMessage, DecodeError, Decoder, FrameDecoder, HostMessage, JointState,
     Limits, Message, Pose, Target, CRC_LEN, MAX_FRAME, MAX_JOINTS, MAX_PAYLOAD,
@@ -112,19 +112,8 @@ fn axis() -> impl Strategy<Value = AxisLimit> {
     })
 }
 
-fn host_message() -> impl Strategy<Value = HostMessage> {
-    let target = prop_oneof![
-        joint_vec().prop_map(Target::Joint),
-        (
-            prop::array::uniform3(finite()),
-            prop::array::uniform4(finite())
-        )
-            .prop_map(|(position, orientation)| Target::Cartesian(Pose {
-                position,
-                orientation
-            })),
-    ];
-    let limits = (
+fn limits() -> impl Strategy<Value = Limits> {
+    (
         prop::collection::vec(axis(), 0..=MAX_JOINTS),
         axis(),
         prop::array::uniform3(finite()),
@@ -143,7 +132,25 @@ fn host_message() -> impl Strategy<Value = HostMessage> {
                 hold_after_us: h,
                 fault_after_us: f,
             },
-        });
+        })
+}
+
+fn kinds() -> impl Strategy<Value = LimitsKind> {
+    prop::sample::select(vec![LimitsKind::Hard, LimitsKind::InForce])
+}
+
+fn host_message() -> impl Strategy<Value = HostMessage> {
+    let target = prop_oneof![
+        joint_vec().prop_map(Target::Joint),
+        (
+            prop::array::uniform3(finite()),
+            prop::array::uniform4(finite())
+        )
+            .prop_map(|(position, orientation)| Target::Cartesian(Pose {
+                position,
+                orientation
+            })),
+    ];
     prop_oneof![
         any::<u32>().prop_map(|session| HostMessage::Hello(Hello { session })),
         Just(HostMessage::Enable),
@@ -158,7 +165,8 @@ fn host_message() -> impl Strategy<Value = HostMessage> {
                 gripper,
             })
         }),
-        limits.prop_map(HostMessage::ConfigureLimits),
+        limits().prop_map(HostMessage::ConfigureLimits),
+        kinds().prop_map(HostMessage::GetLimits),
     ]
 }
 
@@ -179,6 +187,7 @@ fn controller_message() -> impl Strategy<Value = ControllerMessage> {
         HostMessageType::JointSetpoint,
         HostMessageType::CartesianSetpoint,
         HostMessageType::ConfigureLimits,
+        HostMessageType::GetLimits,
     ]);
     let reasons = (1u8..=18).prop_map(|r| NakReason::from_u8(r).unwrap());
     let state = (
@@ -205,15 +214,18 @@ fn controller_message() -> impl Strategy<Value = ControllerMessage> {
             })
         });
     prop_oneof![
-        (any::<(u32, u8, u8, u32)>(), 0u16..8).prop_map(|((s, n, c, t), caps)| {
-            ControllerMessage::Hello(ControllerHello {
-                session: s,
-                capabilities: Capabilities::from_bits(caps).unwrap(),
-                joint_count: n,
-                setpoint_capacity: c,
-                tick_period_us: t,
-            })
-        }),
+        (any::<(u32, u8, u32, u32)>(), 0u16..8, 1..=MAX_JOINTS as u8).prop_map(
+            |((s, c, t, f), caps, n)| {
+                ControllerMessage::Hello(ControllerHello {
+                    session: s,
+                    capabilities: Capabilities::from_bits(caps).unwrap(),
+                    joint_count: n,
+                    setpoint_capacity: c,
+                    tick_period_us: t,
+                    feedback_period_us: f,
+                })
+            }
+        ),
         state,
         any::<(u16, u64, u32)>().prop_map(|(c, t, d)| ControllerMessage::Fault(Fault {
             code: FaultCode(c),
@@ -223,6 +235,8 @@ fn controller_message() -> impl Strategy<Value = ControllerMessage> {
         hosts.prop_map(|of| ControllerMessage::Ack(Ack { of })),
         (any::<u8>(), any::<u32>(), reasons)
             .prop_map(|(of, seq, reason)| ControllerMessage::Nak(Nak { of, seq, reason })),
+        (kinds(), limits())
+            .prop_map(|(which, limits)| ControllerMessage::Limits(LimitsReport { which, limits })),
     ]
 }
 
@@ -409,4 +423,44 @@ fn overlong_frame_is_reported_once_then_decoder_recovers() {
     let mut rx = Decoder::<HostMessage>::new();
     let got: Vec<_> = rx.feed(&stream).collect();
     assert_eq!(got, vec![Err(DecodeError::TooLong), Ok(hb)]);
+}
+
+/// The length limit is exact and comes before anything else: a frame that decodes to
+/// `MAX_PAYLOAD + 4` bytes is examined (here: a CRC-checked heartbeat with a padded body, a
+/// bad length a controller answers), one byte more is "too long" (never answered), in the
+/// streaming decoder and in the whole-frame decoder alike.
+#[test]
+fn the_too_long_boundary_is_max_payload_plus_crc() {
+    use firmware_bridge::decode_frame;
+    let padded = |payload_len: usize| {
+        let mut payload = vec![0u8; payload_len];
+        payload[0] = firmware_bridge::PROTOCOL_VERSION;
+        payload[1] = HostMessageType::Heartbeat as u8;
+        let mut frame = [0u8; MAX_FRAME + 8];
+        let n = frame_payload(&payload, &mut frame).unwrap();
+        frame[..n].to_vec()
+    };
+    let longest = padded(MAX_PAYLOAD);
+    assert_eq!(longest.len(), MAX_FRAME);
+    let bad_length = Err(DecodeError::BadLength { msg_type: 0x05 });
+    assert_eq!(decode_frame::<HostMessage>(&longest), bad_length);
+    let got: Vec<_> = Decoder::<HostMessage>::new().feed(&longest).collect();
+    assert_eq!(got, vec![bad_length]);
+
+    // One more payload byte: the raw frame is MAX_PAYLOAD + 5 bytes.
+    let mut raw = vec![0u8; MAX_PAYLOAD + 1 + CRC_LEN];
+    raw[0] = firmware_bridge::PROTOCOL_VERSION;
+    raw[1] = 0x05;
+    let crc = firmware_bridge::crc::crc32c(&raw[..MAX_PAYLOAD + 1]);
+    raw[MAX_PAYLOAD + 1..].copy_from_slice(&crc.to_le_bytes());
+    let mut frame = vec![0u8; MAX_FRAME + 8];
+    let n = firmware_bridge::cobs::encode(&raw, &mut frame).unwrap();
+    frame.truncate(n);
+    frame.push(0);
+    assert_eq!(
+        decode_frame::<HostMessage>(&frame),
+        Err(DecodeError::TooLong)
+    );
+    let got: Vec<_> = Decoder::<HostMessage>::new().feed(&frame).collect();
+    assert_eq!(got, vec![Err(DecodeError::TooLong)]);
 }

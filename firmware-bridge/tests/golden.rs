@@ -12,12 +12,14 @@
 //! --nocapture` prints them).
 
 use firmware_bridge::controller_to_host::{
-    Ack, Capabilities, ControllerHello, Fault, FaultCode, Mode, Nak, NakReason, StateFeedback,
-    StatusFlags,
+    Ack, Capabilities, ControllerHello, Fault, FaultCode, LimitsReport, Mode, Nak, NakReason,
+    StateFeedback, StatusFlags,
 };
 use firmware_bridge::frame::encode_payload;
 use firmware_bridge::host_to_controller::{Heartbeat, Hello, HostMessageType, Setpoint};
-use firmware_bridge::limits::{AxisLimit, Watchdog, Workspace};
+use firmware_bridge::limits::{
+    AxisLimit, LimitField, LimitsError, LimitsKind, LimitsProblem, Watchdog, Workspace,
+};
 use firmware_bridge::{
     decode_frame, encode_frame, ControllerMessage, DecodeError, Decoder, HostMessage, JointState,
     JointVector, Limits, Message, Pose, Target, MAX_FRAME, PROTOCOL_VERSION,
@@ -70,6 +72,41 @@ fn joints(v: &[f32]) -> JointVector {
     JointVector::from_slice(v).unwrap()
 }
 
+/// The limits of the configure-limits and limits-report vectors (2 joints).
+fn example_limits() -> Limits {
+    Limits {
+        joints: [
+            AxisLimit {
+                min: -2.5,
+                max: 2.5,
+                max_velocity: 1.5,
+            },
+            AxisLimit {
+                min: -1.75,
+                max: 1.75,
+                max_velocity: 1.0,
+            },
+        ]
+        .into_iter()
+        .collect(),
+        gripper: AxisLimit {
+            min: 0.0,
+            max: 0.078125,
+            max_velocity: 0.125,
+        },
+        workspace: Workspace {
+            min: [-0.75, -0.75, 0.0],
+            max: [0.75, 0.75, 1.0],
+        },
+        max_linear_speed: 0.5,
+        max_angular_speed: 1.0,
+        watchdog: Watchdog {
+            hold_after_us: 50_000,
+            fault_after_us: 250_000,
+        },
+    }
+}
+
 fn host_vectors() -> Vec<(&'static str, HostMessage)> {
     vec![
         (
@@ -108,38 +145,9 @@ fn host_vectors() -> Vec<(&'static str, HostMessage)> {
         ),
         (
             "configure-limits",
-            HostMessage::ConfigureLimits(Limits {
-                joints: [
-                    AxisLimit {
-                        min: -2.5,
-                        max: 2.5,
-                        max_velocity: 1.5,
-                    },
-                    AxisLimit {
-                        min: -1.75,
-                        max: 1.75,
-                        max_velocity: 1.0,
-                    },
-                ]
-                .into_iter()
-                .collect(),
-                gripper: AxisLimit {
-                    min: 0.0,
-                    max: 0.078125,
-                    max_velocity: 0.125,
-                },
-                workspace: Workspace {
-                    min: [-0.75, -0.75, 0.0],
-                    max: [0.75, 0.75, 1.0],
-                },
-                max_linear_speed: 0.5,
-                max_angular_speed: 1.0,
-                watchdog: Watchdog {
-                    hold_after_us: 50_000,
-                    fault_after_us: 250_000,
-                },
-            }),
+            HostMessage::ConfigureLimits(example_limits()),
         ),
+        ("get-limits", HostMessage::GetLimits(LimitsKind::Hard)),
     ]
 }
 
@@ -155,6 +163,7 @@ fn controller_vectors() -> Vec<(&'static str, ControllerMessage)> {
                 joint_count: 7,
                 setpoint_capacity: 32,
                 tick_period_us: 1000,
+                feedback_period_us: 20_000,
             }),
         ),
         (
@@ -202,6 +211,25 @@ fn controller_vectors() -> Vec<(&'static str, ControllerMessage)> {
                 of: HostMessageType::JointSetpoint as u8,
                 seq: 7,
                 reason: NakReason::Duplicate,
+            }),
+        ),
+        (
+            "nak-limits",
+            ControllerMessage::Nak(Nak {
+                of: HostMessageType::ConfigureLimits as u8,
+                seq: LimitsError {
+                    problem: LimitsProblem::ExceedsHardLimits,
+                    field: LimitField::JointVelocity(1),
+                }
+                .detail(),
+                reason: NakReason::InvalidLimits,
+            }),
+        ),
+        (
+            "limits-report",
+            ControllerMessage::Limits(LimitsReport {
+                which: LimitsKind::Hard,
+                limits: example_limits(),
             }),
         ),
     ]
@@ -278,9 +306,9 @@ fn error_vectors_from_the_spec() {
         Err(DecodeError::Crc)
     );
     assert_eq!(
-        decode_frame::<HostMessage>(&spec_hex("version-2", "frame")),
+        decode_frame::<HostMessage>(&spec_hex("version-1", "frame")),
         Err(DecodeError::VersionMismatch {
-            got: 2,
+            got: 1,
             msg_type: 0x05
         })
     );
@@ -309,7 +337,7 @@ fn every_vector_in_the_spec_is_checked() {
         .iter()
         .map(|(n, _)| n.to_string())
         .chain(controller_vectors().iter().map(|(n, _)| n.to_string()))
-        .chain(["bad-crc", "version-2", "resync"].map(String::from))
+        .chain(["bad-crc", "version-1", "resync"].map(String::from))
         .collect();
     known.sort();
     assert_eq!(

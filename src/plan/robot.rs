@@ -6,7 +6,7 @@ use serde::Deserialize;
 
 use super::RunPlan;
 #[cfg(unix)]
-use crate::robot::serial::{serial_pair, LinkMonitor, LinkRecorder, SerialConfig};
+use crate::robot::serial::{host_limits, serial_pair, LinkMonitor, LinkRecorder, SerialConfig};
 use crate::{
     pipeline::PipelineError,
     record::RecordSender,
@@ -141,11 +141,20 @@ impl RunPlan {
                     sender: sender.clone(),
                     clock: clock.clone(),
                 });
-                // Not reaching the controller at all is a request that cannot be met (exit 2);
-                // a link lost mid-run is a robot fault (exit 6).
-                let (arm, cameras) =
-                    serial_pair((**config).clone(), self.sim.clone(), seed, link_recorder)
-                        .map_err(|e| PipelineError::Config(e.to_string()))?;
+                let mut config = (**config).clone();
+                config
+                    .limits
+                    .get_or_insert_with(|| host_limits(&self.spec.safety, self.rate_hz));
+                // A controller that does not answer, or cannot be used, is a robot fault (exit
+                // 6), at start-up as mid-run; a setting that cannot work is bad input (exit 2).
+                let (arm, cameras) = serial_pair(config, self.sim.clone(), seed, link_recorder)
+                    .map_err(|e| {
+                        if e.is_robot_side() {
+                            PipelineError::Robot(crate::robot::RobotError(e.to_string()))
+                        } else {
+                            PipelineError::Config(e.to_string())
+                        }
+                    })?;
                 let link = arm.monitor();
                 Ok(Connected {
                     arm: Box::new(arm),

@@ -23,6 +23,15 @@ pub struct ControllerConfig {
     pub hard_limits: Limits,
 }
 
+impl ControllerConfig {
+    /// The mean feedback period, as the hello reports it: feedback is due every
+    /// `feedback_period_us` on a fixed schedule and goes out at the first tick at or after
+    /// each due time, so it is never more frequent than the ticks.
+    pub fn effective_feedback_period_us(&self) -> u32 {
+        self.feedback_period_us.max(self.tick_period_us).max(1)
+    }
+}
+
 /// Why a [`ControllerConfig`] was refused.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 #[non_exhaustive]

@@ -30,12 +30,12 @@
 mod io;
 
 use crate::controller_to_host::{
-    Ack, Capabilities, ControllerHello, ControllerMessage, Fault, FaultCode, Mode, Nak, NakReason,
-    StateFeedback, StatusFlags,
+    Ack, Capabilities, ControllerHello, ControllerMessage, Fault, FaultCode, LimitsReport, Mode,
+    Nak, NakReason, StateFeedback, StatusFlags,
 };
 use crate::error::DecodeError;
 use crate::host_to_controller::{HostMessage, Setpoint};
-use crate::limits::{Limits, LimitsError};
+use crate::limits::{LimitField, Limits, LimitsError, LimitsKind, LimitsProblem};
 use crate::math::{normalize, step_toward};
 use crate::trajectory::{rate_limit, PushError, Trajectory, Waypoint};
 use crate::types::{JointVector, Pose, Space, Target};
@@ -80,7 +80,9 @@ pub struct Controller {
     last_contact_us: u64,
     measured: Option<Measured>,
     last_tick_us: Option<u64>,
-    last_feedback_us: Option<u64>,
+    /// When the next state feedback is due (a fixed schedule from the session's first
+    /// tick, so tick jitter does not stretch the mean period).
+    next_feedback_us: Option<u64>,
     feedback_seq: u32,
 }
 
@@ -96,7 +98,10 @@ impl Controller {
         }
         config.hard_limits.validate().map_err(ConfigError::Limits)?;
         if config.hard_limits.joints.len() != n {
-            return Err(ConfigError::Limits(LimitsError::JointCount));
+            return Err(ConfigError::Limits(LimitsError {
+                problem: LimitsProblem::JointCount,
+                field: LimitField::JointCount,
+            }));
         }
         Ok(Self {
             limits: config.hard_limits.clone(),
@@ -114,7 +119,7 @@ impl Controller {
             last_contact_us: 0,
             measured: None,
             last_tick_us: None,
-            last_feedback_us: None,
+            next_feedback_us: None,
             feedback_seq: 0,
         })
     }
@@ -177,6 +182,7 @@ impl Controller {
                 joint_count: self.config.joint_count,
                 setpoint_capacity: SETPOINT_CAPACITY as u8,
                 tick_period_us: self.config.tick_period_us,
+                feedback_period_us: self.config.effective_feedback_period_us(),
             }));
         }
         if !self.session_open {
@@ -242,11 +248,18 @@ impl Controller {
                         self.host_limits = true;
                         ack
                     }
-                    Err(_) => refuse(NakReason::InvalidLimits),
+                    Err(e) => Some(nak(kind as u8, e.detail(), NakReason::InvalidLimits)),
                 },
                 Mode::Faulted => refuse(NakReason::Faulted),
                 _ => refuse(NakReason::NotDisabled),
             },
+            HostMessage::GetLimits(which) => Some(ControllerMessage::Limits(LimitsReport {
+                which: *which,
+                limits: match which {
+                    LimitsKind::Hard => self.config.hard_limits.clone(),
+                    LimitsKind::InForce => self.limits.clone(),
+                },
+            })),
             HostMessage::Setpoint(sp) => match self.accept_setpoint(now_us, sp) {
                 Ok(()) => None,
                 Err(reason) => Some(nak(kind as u8, sp.seq, reason)),
@@ -316,7 +329,7 @@ impl Controller {
         self.pending_fault = None;
         self.last_setpoint_seq = 0;
         self.last_heartbeat = 0;
-        self.last_feedback_us = None;
+        self.next_feedback_us = None;
     }
 
     fn hold(&mut self, now_us: u64, reason: StatusFlags) {
@@ -489,12 +502,19 @@ impl Controller {
         if !self.session_open {
             return None;
         }
-        if let Some(last) = self.last_feedback_us {
-            if now_us.saturating_sub(last) < u64::from(self.config.feedback_period_us) {
-                return None;
-            }
+        let period = u64::from(self.config.effective_feedback_period_us());
+        let due = *self.next_feedback_us.get_or_insert(now_us);
+        if now_us < due {
+            return None;
         }
-        self.last_feedback_us = Some(now_us);
+        // Next due one period after this one's due time; after a stall of more than a
+        // period, restart the schedule from now rather than send a burst.
+        let next = due + period;
+        self.next_feedback_us = Some(if next <= now_us {
+            now_us + period
+        } else {
+            next
+        });
         self.feedback_seq = self.feedback_seq.wrapping_add(1);
         let mut flags = self.state_flags.union(self.sticky_flags);
         if self.host_limits {

@@ -9,7 +9,8 @@ use std::{
 use crossbeam_queue::ArrayQueue;
 use firmware_bridge::{
     host_to_controller::{HostMessage, Setpoint},
-    JointVector, Target,
+    limits::{AxisLimit, Watchdog, Workspace},
+    JointVector, Limits, Target,
 };
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 
@@ -19,6 +20,7 @@ use super::{
     SerialError,
 };
 use crate::{
+    pipeline::SafetyConfig,
     robot::{Arm, ArmState, Cameras, Command, RobotError},
     robot_model::kinematics::{self as kin, JOINTS},
     sim::{hand, SimArm, SimConfig, SimSnapshot, ACTION_DIM},
@@ -69,6 +71,39 @@ struct Chain {
 /// The commanded target may run this far (rad, any joint) ahead of the measured joints before
 /// the chain is restarted from them: more means the controller is clamping or rate limiting.
 const MAX_DIVERGENCE: f64 = 0.25;
+
+/// The limits this host asks the controller to enforce on top of its hard limits: the arm
+/// model's joint ranges and speeds (what the IK assumes), the hand's opening range and speed,
+/// the `[safety]` workspace box, and `[safety]` max_step_translation / max_step_rotation as
+/// speeds at the control rate. Watchdog times are left to the firmware (the intersection
+/// with the hard limits keeps its). The link sends these intersected with the hard limits
+/// the controller reports, at every handshake.
+pub fn host_limits(safety: &SafetyConfig, rate_hz: f64) -> Limits {
+    let joint = |i: usize| AxisLimit {
+        min: kin::JOINT_LOWER[i] as f32,
+        max: kin::JOINT_UPPER[i] as f32,
+        max_velocity: kin::JOINT_VELOCITY[i] as f32,
+    };
+    let rate = rate_hz.max(1e-3) as f32;
+    Limits {
+        joints: (0..JOINTS).map(joint).collect(),
+        gripper: AxisLimit {
+            min: 0.0,
+            max: hand::MAX_WIDTH as f32,
+            max_velocity: hand::WIDTH_SPEED as f32,
+        },
+        workspace: Workspace {
+            min: safety.workspace_min,
+            max: safety.workspace_max,
+        },
+        max_linear_speed: safety.max_step_translation * rate,
+        max_angular_speed: safety.max_step_rotation * rate,
+        watchdog: Watchdog {
+            hold_after_us: u32::MAX - 1,
+            fault_after_us: u32::MAX,
+        },
+    }
+}
 
 /// Opens the arm (see [`SerialArm::open`]) and its camera stand-in.
 pub fn serial_pair(

@@ -14,11 +14,12 @@ use std::{
 use crossbeam_queue::ArrayQueue;
 use firmware_bridge::{
     controller_to_host::{
-        ControllerHello, ControllerMessage, FaultCode, Mode, NakReason, StateFeedback,
+        Capabilities, ControllerHello, ControllerMessage, FaultCode, Mode, NakReason, StateFeedback,
     },
     encode_frame,
     host_to_controller::{Heartbeat, Hello, HostMessage, HostMessageType},
-    Decoder,
+    limits::{LimitsError, LimitsKind},
+    DecodeError, Decoder, Limits, PROTOCOL_VERSION,
 };
 use serialport::{ClearBuffer, SerialPort};
 
@@ -129,6 +130,16 @@ pub enum SendError {
     Io(io::Error),
 }
 
+/// The controller's limits, as learned at a handshake.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ControllerLimits {
+    /// The firmware's hard limits (its answer to GetLimits).
+    pub hard: Limits,
+    /// The limits in force for the session: the hard ones, or the host's configured limits
+    /// intersected with them and sent with ConfigureLimits.
+    pub in_force: Limits,
+}
+
 /// Everything the link thread and the link's users share.
 struct Shared {
     config: SerialConfig,
@@ -148,11 +159,17 @@ struct Shared {
     session: AtomicU32,
     failure: Mutex<Option<String>>,
     hello: Mutex<Option<ControllerHello>>,
+    /// The controller's limits, learned at the latest handshake.
+    limits: Mutex<Option<ControllerLimits>>,
+    /// A protocol version other than ours seen in an intact frame (0: none).
+    peer_version: AtomicU8,
     counters: LinkCounters,
     rtt: Mutex<DurationHistogram>,
     stop: AtomicBool,
     /// The host is ending the session itself (Disable on its way): what follows is not a loss.
     closing: AtomicBool,
+    /// The controller acknowledged the shutdown Disable.
+    disable_acked: AtomicBool,
     recorder: Option<LinkRecorder>,
     warnings: Vec<String>,
     /// Loss to recovery of the latest outage (µs; 0 before any).
@@ -376,10 +393,13 @@ impl SerialLink {
             session: AtomicU32::new(0),
             failure: Mutex::new(None),
             hello: Mutex::new(None),
+            limits: Mutex::new(None),
+            peer_version: AtomicU8::new(0),
             counters: LinkCounters::default(),
             rtt: Mutex::new(DurationHistogram::new()),
             stop: AtomicBool::new(false),
             closing: AtomicBool::new(false),
+            disable_acked: AtomicBool::new(false),
             recorder,
             warnings,
             last_outage_us: AtomicU64::new(0),
@@ -456,6 +476,11 @@ impl SerialLink {
         *lock(&self.shared.hello)
     }
 
+    /// The controller's hard limits and the limits in force, from the latest handshake.
+    pub fn limits(&self) -> Option<ControllerLimits> {
+        lock(&self.shared.limits).clone()
+    }
+
     /// The counters so far.
     pub fn stats(&self) -> LinkStats {
         self.shared.stats()
@@ -496,7 +521,24 @@ impl SerialLink {
             // The clean end of a run: motion off, then the port closed. The controller's
             // answer (feedback saying Disabled) must not read as a lost session.
             self.shared.closing.store(true, Ordering::SeqCst);
-            let _ = self.shared.send(&HostMessage::Disable, true);
+            if self.shared.send(&HostMessage::Disable, true).is_ok() {
+                // Keep reading until the controller confirms motion is off, so the run ends
+                // knowing it (the link thread sees the Ack).
+                let until = Instant::now() + self.shared.config.handshake_timeout;
+                while !self.shared.disable_acked.load(Ordering::SeqCst)
+                    && Instant::now() < until
+                    && !t.is_finished()
+                {
+                    thread::sleep(READ_POLL / 5);
+                }
+                if !self.shared.disable_acked.load(Ordering::SeqCst) {
+                    tracing::warn!(
+                        "the controller on {} did not acknowledge Disable within {} ms; its watchdog will hold the arm",
+                        self.shared.path,
+                        self.shared.config.handshake_timeout.as_millis()
+                    );
+                }
+            }
             self.shared.stop.store(true, Ordering::SeqCst);
             let _ = t.join();
         }
@@ -552,6 +594,9 @@ impl Rx {
             let msg = match result {
                 Ok(msg) => msg,
                 Err(e) => {
+                    if let DecodeError::VersionMismatch { got, .. } = e {
+                        shared.peer_version.store(got, Ordering::Relaxed);
+                    }
                     let total = c.reject(e);
                     tracing::debug!("serial frame rejected: {e}");
                     shared.event(LinkEvent::FrameRejected, total);
@@ -560,8 +605,11 @@ impl Rx {
             };
             LinkCounters::bump(&c.frames_received);
             match &msg {
-                ControllerMessage::Ack(_) => {
+                ControllerMessage::Ack(a) => {
                     LinkCounters::bump(&c.acks);
+                    if a.of == HostMessageType::Disable && shared.closing.load(Ordering::SeqCst) {
+                        shared.disable_acked.store(true, Ordering::SeqCst);
+                    }
                 }
                 ControllerMessage::Nak(n) => {
                     LinkCounters::bump(&c.naks);
@@ -673,6 +721,13 @@ fn exchange<T>(
                 reason: format!("the device failed during the handshake: {e}"),
                 port_broken: true,
             })?;
+            let peer = shared.peer_version.load(Ordering::Relaxed);
+            if peer != 0 && got.is_none() {
+                // It answers, in a language this host does not speak: waiting cannot help.
+                return Err(HandshakeError::Fatal(format!(
+                    "it speaks protocol version {peer}, this host speaks version {PROTOCOL_VERSION}; flash a firmware of version {PROTOCOL_VERSION} (docs/firmware-protocol.md §6)"
+                )));
+            }
         }
         if let Some(result) = got {
             return result;
@@ -696,6 +751,7 @@ fn handshake(
 ) -> Result<ControllerHello, HandshakeError> {
     rx.session = session;
     rx.last_feedback_seq = None;
+    shared.peer_version.store(0, Ordering::Relaxed);
     // A new session may be a new controller clock (after a reboot): learn it afresh.
     shared.clock_offset_us.store(NO_OFFSET, Ordering::Relaxed);
     shared.session.store(session, Ordering::SeqCst);
@@ -713,30 +769,73 @@ fn handshake(
             _ => None,
         },
     )?;
-    if let Some(n) = shared.config.expected_joints {
-        if hello.joint_count != n {
-            return Err(HandshakeError::Fatal(format!(
-                "it has {} joints; this arm needs {n}",
-                hello.joint_count
-            )));
-        }
-    }
+    check_hello(&shared.config, &hello).map_err(HandshakeError::Fatal)?;
     *lock(&shared.hello) = Some(hello);
-    if let Some(limits) = &shared.config.limits {
-        let msg = HostMessage::ConfigureLimits(limits.clone());
-        exchange(shared, rx, &msg, "ConfigureLimits", |m| {
-            match m {
-            ControllerMessage::Ack(a) if a.of == HostMessageType::ConfigureLimits => Some(Ok(())),
-            ControllerMessage::Nak(n) if n.of == HostMessageType::ConfigureLimits as u8 => {
+    let which = LimitsKind::Hard;
+    let hard = exchange(
+        shared,
+        rx,
+        &HostMessage::GetLimits(which),
+        "GetLimits",
+        |m| match m {
+            ControllerMessage::Limits(r) if r.which == which => Some(Ok(r.limits.clone())),
+            ControllerMessage::Nak(n) if n.of == HostMessageType::GetLimits as u8 => {
                 Some(Err(HandshakeError::Fatal(format!(
-                    "it refused the limits ({:?}); they must be consistent and within its hard limits",
+                    "it refused to report its hard limits ({})",
                     n.reason
                 ))))
             }
             _ => None,
-        }
-        })?;
+        },
+    )?;
+    if let Err(e) = hard.validate() {
+        return Err(HandshakeError::Fatal(format!(
+            "its hard limits are inconsistent: {e}"
+        )));
     }
+    let in_force = match &shared.config.limits {
+        None => hard.clone(),
+        Some(wanted) => {
+            // Never looser than the hard limits, so the controller cannot refuse them as such.
+            let limits = hard.intersect(wanted).map_err(|e| {
+                HandshakeError::Fatal(format!(
+                    "the host's limits and its hard limits leave nothing to move in: {e}"
+                ))
+            })?;
+            let msg = HostMessage::ConfigureLimits(limits.clone());
+            exchange(shared, rx, &msg, "ConfigureLimits", |m| match m {
+                ControllerMessage::Ack(a) if a.of == HostMessageType::ConfigureLimits => {
+                    Some(Ok(()))
+                }
+                ControllerMessage::Nak(n) if n.of == HostMessageType::ConfigureLimits as u8 => {
+                    let detail = match LimitsError::from_detail(n.seq) {
+                        Some(e) if n.reason == NakReason::InvalidLimits => format!(": {e}"),
+                        _ => String::new(),
+                    };
+                    Some(Err(HandshakeError::Fatal(format!(
+                        "it refused the limits ({}){detail}",
+                        n.reason
+                    ))))
+                }
+                _ => None,
+            })?;
+            let stricter = hard_wins(wanted, &limits);
+            if !stricter.is_empty() {
+                let more = match stricter.len() {
+                    n if n > 4 => format!(" and {} more", n - 4),
+                    _ => String::new(),
+                };
+                tracing::info!(
+                    "controller on {}: its hard limits are stricter than the host's on {}{more}; those are in force",
+                    shared.path,
+                    stricter[..stricter.len().min(4)].join(", ")
+                );
+            }
+            limits
+        }
+    };
+    check_watchdog(&shared.config, &in_force).map_err(HandshakeError::Fatal)?;
+    *lock(&shared.limits) = Some(ControllerLimits { hard, in_force });
     exchange(shared, rx, &HostMessage::Enable, "Enable", |m| match m {
         ControllerMessage::Ack(a) if a.of == HostMessageType::Enable => Some(Ok(())),
         ControllerMessage::Nak(n) if n.of == HostMessageType::Enable as u8 => {
@@ -773,6 +872,91 @@ fn handshake(
         })?;
     }
     Ok(hello)
+}
+
+/// The controller's Hello values this host cannot work with (the values are well formed;
+/// whether they suit is the host's call, docs/firmware-protocol.md §4).
+fn check_hello(config: &SerialConfig, hello: &ControllerHello) -> Result<(), String> {
+    if let Some(n) = config.expected_joints {
+        if hello.joint_count != n {
+            return Err(format!(
+                "it has {} joints; this arm needs {n}",
+                hello.joint_count
+            ));
+        }
+    }
+    if !hello.capabilities.contains(Capabilities::JOINT_SETPOINTS) {
+        return Err("it does not accept joint setpoints, which this host sends".into());
+    }
+    if hello.setpoint_capacity == 0 {
+        return Err("it buffers no setpoints (setpoint_capacity 0)".into());
+    }
+    if hello.tick_period_us == 0 || hello.feedback_period_us == 0 {
+        return Err(format!(
+            "it reports a tick period of {} µs and a feedback period of {} µs; both must be positive",
+            hello.tick_period_us, hello.feedback_period_us
+        ));
+    }
+    let feedback = Duration::from_micros(u64::from(hello.feedback_period_us));
+    if config.link_timeout < feedback * 2 {
+        return Err(format!(
+            "it sends state feedback every {} ms, so a link timeout of {} ms would declare the link lost between two reports; set timeout_ms to at least {} ms",
+            feedback.as_millis(),
+            config.link_timeout.as_millis(),
+            (feedback * 2).as_millis()
+        ));
+    }
+    Ok(())
+}
+
+/// The fields where the limits sent differ from the host's own: where the controller's hard
+/// limit is the stricter one (watchdog times excepted: the host leaves those to the firmware).
+fn hard_wins(wanted: &Limits, sent: &Limits) -> Vec<String> {
+    let mut out = Vec::new();
+    let axes = wanted.joints.iter().zip(sent.joints.iter()).enumerate();
+    for (name, w, s) in axes
+        .map(|(i, (w, s))| (format!("joint {i}"), w, s))
+        .chain(std::iter::once(("gripper".to_string(), &wanted.gripper, &sent.gripper)))
+    {
+        for (part, a, b) in [
+            ("min", w.min, s.min),
+            ("max", w.max, s.max),
+            ("max_velocity", w.max_velocity, s.max_velocity),
+        ] {
+            if a != b {
+                out.push(format!("{name} {part}"));
+            }
+        }
+    }
+    for (i, axis) in ["x", "y", "z"].iter().enumerate() {
+        if wanted.workspace.min[i] != sent.workspace.min[i] {
+            out.push(format!("workspace min {axis}"));
+        }
+        if wanted.workspace.max[i] != sent.workspace.max[i] {
+            out.push(format!("workspace max {axis}"));
+        }
+    }
+    if wanted.max_linear_speed != sent.max_linear_speed {
+        out.push("max_linear_speed".into());
+    }
+    if wanted.max_angular_speed != sent.max_angular_speed {
+        out.push("max_angular_speed".into());
+    }
+    out
+}
+
+/// The heartbeat period must keep the watchdog in force fed with room for a lost heartbeat.
+fn check_watchdog(config: &SerialConfig, limits: &Limits) -> Result<(), String> {
+    let hold = Duration::from_micros(u64::from(limits.watchdog.hold_after_us));
+    if config.heartbeat_period * 2 > hold {
+        return Err(format!(
+            "its watchdog holds the arm after {} ms without a heartbeat, and heartbeat_ms={} is more than half of that; set heartbeat_ms to at most {}",
+            hold.as_millis(),
+            config.heartbeat_period.as_millis(),
+            (hold / 2).as_millis()
+        ));
+    }
+    Ok(())
 }
 
 enum Served {
@@ -944,7 +1128,10 @@ fn serve(shared: &Shared, rx: &mut Rx, sup: &mut Supervisor) -> Served {
                 }
                 _ => {}
             },
-            ControllerMessage::Ack(_) | ControllerMessage::Hello(_) => {}
+            // Answers to handshake requests (a late duplicate, or a Hello not ours: ignored).
+            ControllerMessage::Ack(_)
+            | ControllerMessage::Hello(_)
+            | ControllerMessage::Limits(_) => {}
         });
         if went_bad {
             // Nothing measured can be trusted: the arm holds until feedback is usable again.
@@ -1159,6 +1346,59 @@ fn link_main(shared: &Shared, ready: mpsc::Sender<Result<(), SerialError>>) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn unusable_hello_values_are_named() {
+        let config = SerialConfig::new("/dev/null");
+        let good = ControllerHello {
+            session: 1,
+            capabilities: Capabilities::JOINT_SETPOINTS,
+            joint_count: 7,
+            setpoint_capacity: 32,
+            tick_period_us: 1000,
+            feedback_period_us: 20_000,
+        };
+        check_hello(&config, &good).unwrap();
+        let bad = |f: fn(&mut ControllerHello), needle: &str| {
+            let mut h = good;
+            f(&mut h);
+            let e = check_hello(&config, &h).unwrap_err();
+            assert!(e.contains(needle), "{needle}: {e}");
+        };
+        bad(|h| h.capabilities = Capabilities::GRIPPER, "joint setpoints");
+        bad(|h| h.setpoint_capacity = 0, "setpoint_capacity 0");
+        bad(|h| h.tick_period_us = 0, "must be positive");
+        bad(|h| h.feedback_period_us = 0, "must be positive");
+        bad(|h| h.feedback_period_us = 150_000, "timeout_ms to at least 300");
+        let mut seven = config.clone();
+        seven.expected_joints = Some(6);
+        assert!(check_hello(&seven, &good).unwrap_err().contains("7 joints"));
+    }
+
+    #[test]
+    fn the_heartbeat_must_fit_twice_in_the_watchdog_hold_time() {
+        let config = SerialConfig::new("/dev/null"); // heartbeats every 25 ms
+        let mut limits = crate::robot::serial::host_limits(&Default::default(), 10.0);
+        limits.watchdog.hold_after_us = 50_000;
+        check_watchdog(&config, &limits).unwrap();
+        limits.watchdog.hold_after_us = 40_000;
+        let e = check_watchdog(&config, &limits).unwrap_err();
+        assert!(e.contains("heartbeat_ms to at most 20"), "{e}");
+    }
+
+    #[test]
+    fn the_fields_where_the_hard_limits_win_are_named() {
+        let wanted = crate::robot::serial::host_limits(&Default::default(), 10.0);
+        assert!(hard_wins(&wanted, &wanted).is_empty());
+        let mut sent = wanted.clone();
+        sent.joints[3].max_velocity = 1.0;
+        sent.workspace.max[2] = 0.5;
+        sent.watchdog.hold_after_us = 100_000;
+        assert_eq!(
+            hard_wins(&wanted, &sent),
+            ["joint 3 max_velocity", "workspace max z"]
+        );
+    }
 
     #[test]
     fn the_clock_offset_keeps_the_least_delayed_sample_and_follows_drift() {

@@ -31,13 +31,15 @@ mod latency;
 mod link;
 mod supervisor;
 
-pub use arm::{serial_pair, SerialArm, TwinCameras};
+pub use arm::{host_limits, serial_pair, SerialArm, TwinCameras};
 pub use config::{SerialConfig, DEFAULT_BAUD};
 pub use counters::{LinkStats, RejectCounts, RoundTrip};
 pub use latency::{
     latency_timer_warning, parse_latency_timer, read_latency_timer, tty_name, LATENCY_TIMER_WARN_MS,
 };
-pub use link::{LinkFeedback, LinkMonitor, LinkRecorder, LinkStatus, SendError, SerialLink};
+pub use link::{
+    ControllerLimits, LinkFeedback, LinkMonitor, LinkRecorder, LinkStatus, SendError, SerialLink,
+};
 
 /// Why the serial link could not be set up or went away for good.
 #[derive(Debug, thiserror::Error)]
@@ -85,4 +87,13 @@ pub enum SerialError {
     /// The link thread could not be started.
     #[error("cannot start the serial link thread: {0}")]
     Thread(std::io::Error),
+}
+
+impl SerialError {
+    /// Whether the controller (or the line to it) is at fault, rather than the request: no
+    /// controller answered, or the one that did cannot be used. A run maps these to the
+    /// robot-fault exit code (6), the others to bad input (2).
+    pub fn is_robot_side(&self) -> bool {
+        matches!(self, Self::NotConnected { .. } | Self::Incompatible { .. })
+    }
 }
