@@ -110,6 +110,9 @@ impl Protocol {
         let emulator = ControllerEmulator::start(
             EmulatorConfig {
                 feedback_period: Duration::ZERO,
+                // Feedback every tick is ~94 KB/s: a line fast enough that the emulator's
+                // reply pacing never suppresses a Nak the measurement waits for.
+                pty_baud: 2_000_000,
                 ..EmulatorConfig::default()
             },
             EmulatorPort::Pty { link: None },

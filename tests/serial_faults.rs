@@ -10,6 +10,7 @@ mod serial_harness;
 
 use std::{sync::Arc, time::Duration};
 
+use firmware_bridge::controller_to_host::Mode;
 use mowam::{
     record::{read_back, RecordOptions, Recorder},
     robot::{
@@ -83,10 +84,11 @@ fn corrupted_bytes_are_rejected_never_applied_and_all_recorded() {
     let d2 = drive(&mut rig.arm, 1500 * MS, circle, |_| {});
     let s2 = rig.arm.link().stats();
     let emu = rig.emulator.stop();
-    // No frame can arrive once the emulator is gone: these are the link's final counts.
-    std::thread::sleep(50 * MS);
-    let last = rig.arm.link().stats();
+    // The link's final counts: taken once its thread, which counts and records every
+    // rejected frame, has ended (dropping the arm joins it).
+    let monitor = rig.arm.monitor();
     drop(rig.arm);
+    let last = monitor.stats();
     let stats = rec.finish().unwrap();
     let (sent1, recv1, rej1) = delta(&s0, &s1);
     let (sent2, recv2, rej2) = delta(&s1, &s2);
@@ -138,7 +140,13 @@ fn dropped_frames_leave_gaps_but_no_fault() {
         |_| {},
     );
     let d = drive(&mut rig.arm, 2000 * MS, circle, |_| {});
-    std::thread::sleep(100 * MS);
+    // Every setpoint sent has reached the controller or been dropped on the way (none is
+    // still in flight to count as lost), and a loss near the end has recovered.
+    assert!(
+        wait_until_delivered(&rig.emulator, &rig.arm),
+        "frames stuck on the line"
+    );
+    assert!(wait_until_recovered(&rig.arm), "the link did not recover");
     let host = rig.arm.link().stats();
     let emu = rig.emulator.stop();
     figures(
@@ -361,7 +369,18 @@ fn host_limits_are_configured_and_every_applied_command_respects_them() {
         Command::Action { values, len: 7 }
     };
     let d = drive(&mut rig.arm, 1500 * MS, sideways, |_| {});
-    std::thread::sleep(100 * MS);
+    // Where the arm ended: hold it, and once the controller holds, take in feedback measured
+    // since (the arm's joints are those of the feedback its last apply took in).
+    rig.arm.apply(&Command::Hold).unwrap();
+    assert!(
+        wait_until(EVENT_TIMEOUT, || mode_now(&rig.emulator) == Mode::Holding),
+        "the controller never held"
+    );
+    assert!(
+        wait_for_fresh_feedback(&rig.emulator, &rig.arm),
+        "no feedback since the hold"
+    );
+    rig.arm.apply(&Command::Hold).unwrap();
     let q0 = rig.arm.joints()[0];
     let host = rig.arm.link().stats();
     let emu = rig.emulator.stop();

@@ -5,6 +5,7 @@ mod serial_harness;
 
 use std::time::{Duration, Instant};
 
+use firmware_bridge::controller_to_host::Mode;
 use mowam::robot::{
     emulator::Faults,
     serial::{LinkStatus, SerialArm, SerialConfig, SerialError},
@@ -21,8 +22,11 @@ fn a_clean_link_tracks_actions_and_counts_every_frame() {
     let d = drive(&mut rig.arm, Duration::from_millis(1500), circle, |_| {});
     assert!(d.error.is_none(), "{:?}", d.error);
     let tracking = d.tracking();
-    // Let the last frames land before comparing the two sides' counts.
-    std::thread::sleep(Duration::from_millis(100));
+    // Every frame the host sent has landed before the two sides' counts are compared.
+    assert!(
+        wait_until_delivered(&rig.emulator, &rig.arm),
+        "frames stuck on the line"
+    );
     let host = rig.arm.link().stats();
     let rt = rig.arm.link().round_trip();
     // The arm's state is the emulated arm's joints through the sim's kinematics.
@@ -81,8 +85,17 @@ fn hold_is_sent_as_hold_and_stops_motion() {
     );
     let s = rig.arm.link().stats();
     assert!(s.holds_sent - before >= d.steps * 9 / 10, "{s}");
-    // Holding: once the holds are in, the state no longer moves.
-    std::thread::sleep(Duration::from_millis(100));
+    // Holding: once the holds are in, the state no longer moves. The controller holds, and
+    // the arm takes in feedback measured since.
+    assert!(
+        wait_until(EVENT_TIMEOUT, || mode_now(&rig.emulator) == Mode::Holding),
+        "the controller never held"
+    );
+    assert!(
+        wait_for_fresh_feedback(&rig.emulator, &rig.arm),
+        "no feedback since the hold"
+    );
+    rig.arm.apply(&Command::Hold).unwrap();
     let a = rig.arm.state().ee_position;
     drive(
         &mut rig.arm,
@@ -148,12 +161,15 @@ fn garbage_from_the_device_is_rejected_and_never_fatal() {
     use std::io::Write;
     let (mut master, slave) = serialport::TTYPort::pair().unwrap();
     let path = serialport::SerialPort::name(&slave).unwrap();
-    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-    let s = stop.clone();
-    // Deterministic noise, with delimiters now and then so the decoder keeps resynchronising.
+    let (stop, stopped) = std::sync::mpsc::channel::<()>();
+    // Deterministic noise, with delimiters now and then so the decoder keeps resynchronising:
+    // 64 bytes every 2 ms (about 32 kB/s, a fast line's worth) until told to stop. The pause
+    // is the noise's pace, and a wait for the stop: nothing waits on it.
     let noise = std::thread::spawn(move || {
         let mut x: u32 = 0x2545_F491;
-        while !s.load(std::sync::atomic::Ordering::Relaxed) {
+        while let Err(std::sync::mpsc::RecvTimeoutError::Timeout) =
+            stopped.recv_timeout(Duration::from_millis(2))
+        {
             let chunk: Vec<u8> = (0..64)
                 .map(|_| {
                     x ^= x << 13;
@@ -163,7 +179,6 @@ fn garbage_from_the_device_is_rejected_and_never_fatal() {
                 })
                 .collect();
             let _ = master.write_all(&chunk);
-            std::thread::sleep(Duration::from_millis(2));
         }
     });
     let mut c = SerialConfig::new(&path);
@@ -171,7 +186,7 @@ fn garbage_from_the_device_is_rejected_and_never_fatal() {
     let e = SerialArm::open(c, twin(), 0, None)
         .err()
         .expect("noise is no controller");
-    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    drop(stop);
     noise.join().unwrap();
     assert!(e.to_string().contains("no answer to Hello"), "{e}");
 }

@@ -5,6 +5,7 @@
 use std::{
     path::{Path, PathBuf},
     process::{Command, Output},
+    time::{Duration, Instant},
 };
 
 pub fn repo() -> PathBuf {
@@ -142,5 +143,23 @@ pub fn wait_for_progress(
         if done.is_some_and(|n| n >= steps) {
             return (stderr, seen);
         }
+    }
+}
+
+/// Polls `cond` until it holds or `timeout` has passed, and says whether it held: a wait for
+/// an event, however long the machine takes, with the deadline only to fail a test that
+/// would otherwise hang. Pass or fail depends on the condition alone; the short pause
+/// between polls only spares the CPU.
+#[must_use]
+pub fn wait_until(timeout: Duration, mut cond: impl FnMut() -> bool) -> bool {
+    let deadline = Instant::now() + timeout;
+    loop {
+        if cond() {
+            return true;
+        }
+        if Instant::now() >= deadline {
+            return false;
+        }
+        std::thread::sleep(Duration::from_millis(1));
     }
 }

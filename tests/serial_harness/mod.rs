@@ -3,10 +3,15 @@
 //! plays actions the way the pipeline's robot thread does.
 #![allow(dead_code)]
 
+#[path = "../common/mod.rs"]
+mod common;
+
 use std::{
     path::PathBuf,
     time::{Duration, Instant},
 };
+
+pub use common::wait_until;
 
 use mowam::{
     robot::{
@@ -180,4 +185,46 @@ pub fn figures(name: &str, host: &LinkStats, emu: &EmulatorReport, extra: &str) 
         host.to_string().replace('\n', "; "),
         emu.to_string().replace('\n', "; ")
     );
+}
+
+/// How long the serial tests wait for an event before calling it missing: generous, for a
+/// loaded machine (the events themselves take milliseconds).
+pub const EVENT_TIMEOUT: Duration = Duration::from_secs(10);
+
+/// Waits until every byte the host has written so far has reached the emulated controller
+/// and the frames in them are counted in its report (dropped or delivered).
+pub fn wait_until_delivered(emulator: &ControllerEmulator, arm: &SerialArm) -> bool {
+    let written = arm.link().stats().bytes_sent;
+    wait_until(EVENT_TIMEOUT, || {
+        emulator.report().bytes_received >= written
+    })
+}
+
+/// Waits until the host holds state feedback that the controller sent after this call. The
+/// host counts a feedback just before it fills the latest-state slot, so two more than the
+/// controller had written when called means the slot holds a later one; feedback lost on
+/// the way only makes the wait longer (the host never counts more than was written). The
+/// arm takes it in at its next `apply`.
+pub fn wait_for_fresh_feedback(emulator: &ControllerEmulator, arm: &SerialArm) -> bool {
+    let written = emulator.report().feedback_sent;
+    wait_until(EVENT_TIMEOUT, || {
+        arm.link().stats().feedback_received >= written + 2
+    })
+}
+
+/// Waits until the link is up with every loss recovered (a loaded machine can make a
+/// spurious loss near the end of a drive, whose reconnect is still under way).
+pub fn wait_until_recovered(arm: &SerialArm) -> bool {
+    wait_until(EVENT_TIMEOUT, || {
+        let s = arm.link().stats();
+        arm.link().status() == mowam::robot::serial::LinkStatus::Up && s.losses == s.reconnects
+    })
+}
+
+/// The controller's mode now, as the emulator last noted it.
+pub fn mode_now(emulator: &ControllerEmulator) -> firmware_bridge::controller_to_host::Mode {
+    emulator.report().modes.last().map_or(
+        firmware_bridge::controller_to_host::Mode::AwaitingHello,
+        |(_, m)| *m,
+    )
 }

@@ -70,6 +70,14 @@ impl Line {
         &self.slave_path
     }
 
+    /// The device's line rate (`None` for a pseudo-terminal, which has none of its own).
+    pub(crate) fn baud(&self) -> Option<u32> {
+        match &self.spec {
+            EmulatorPort::Device { baud, .. } => Some(*baud),
+            EmulatorPort::Pty { .. } => None,
+        }
+    }
+
     pub(crate) fn is_plugged(&self) -> bool {
         self.port.is_some() && !self.muted
     }

@@ -19,6 +19,14 @@
 //! silent pause, and restarts the controller clock. The simulated arm never moves except by
 //! a command the controller output.
 //!
+//! Fidelity on a loaded machine: the controller's ticks keep to a fixed grid on its clock
+//! (each is handed its scheduled time, however late it runs), so feedback comes at exactly
+//! the configured period and the rate limit's steps are exact; the measured velocities are
+//! each tick's motion over that tick's time on the controller clock, within the limits in
+//! force; and replies are paced to the line, so a flood of bad frames gets a bounded trickle
+//! of Naks, the rest counted in [`EmulatorReport::naks_suppressed`] (the rule is documented
+//! at [`REPLY_BURST_BYTES`]).
+//!
 //! ```
 //! use mowam::robot::{emulator::*, serial::{SerialArm, SerialConfig}, Arm, Command};
 //!
@@ -37,6 +45,7 @@
 
 mod faults;
 mod line;
+mod pacing;
 mod report;
 mod runner;
 
@@ -57,6 +66,7 @@ use firmware_bridge::{
 
 pub use faults::{Faults, Injected};
 pub use line::EmulatorPort;
+pub use pacing::REPLY_BURST_BYTES;
 pub use report::{EmulatorEvent, EmulatorReport};
 
 use firmware_bridge::controller_to_host::FaultCode;
@@ -72,8 +82,13 @@ pub struct EmulatorConfig {
     /// Control ticks per second (the firmware's servo loop).
     pub tick_hz: f64,
     /// How often state feedback is sent (0: every tick). Mind the line: 7-joint feedback is
-    /// 94 bytes on the wire, so 50 Hz uses 41 % of 115200 baud.
+    /// 94 bytes on the wire, so 50 Hz uses 41 % of 115200 baud. Feedback goes out on ticks:
+    /// a period of whole ticks comes exactly, any other on average.
     pub feedback_period: Duration,
+    /// The line rate a pseudo-terminal stands for (it has none of its own), to which the
+    /// controller's replies are paced (see [`REPLY_BURST_BYTES`]). A device's own baud rate
+    /// is used instead.
+    pub pty_baud: u32,
     /// The firmware's hard limits (also fixes the joint count: 7 for the simulated Panda).
     pub hard_limits: Limits,
     /// Faults to inject from the start.
@@ -85,11 +100,13 @@ pub struct EmulatorConfig {
 }
 
 impl Default for EmulatorConfig {
-    /// 1 kHz ticks, feedback at 50 Hz, the Panda's limits, no faults.
+    /// 1 kHz ticks, feedback at 50 Hz, a pseudo-terminal paced as 115200 baud, the Panda's
+    /// limits, no faults.
     fn default() -> Self {
         Self {
             tick_hz: 1000.0,
             feedback_period: Duration::from_millis(20),
+            pty_baud: crate::robot::serial::DEFAULT_BAUD,
             hard_limits: panda_hard_limits(),
             faults: Faults::NONE,
             sim: SimConfig::default(),
@@ -130,6 +147,24 @@ pub fn panda_hard_limits() -> Limits {
             fault_after_us: 1_000_000,
         },
     }
+}
+
+/// The state machine's configuration for `config`.
+fn controller_config(config: &EmulatorConfig) -> ControllerConfig {
+    ControllerConfig {
+        joint_count: config.hard_limits.joints.len() as u8,
+        capabilities: Capabilities::JOINT_SETPOINTS.union(Capabilities::GRIPPER),
+        tick_period_us: (1e6 / config.tick_hz).round() as u32,
+        feedback_period_us: feedback_period_us(config.feedback_period),
+        hard_limits: config.hard_limits.clone(),
+    }
+}
+
+/// The feedback period in µs, to the nearest µs (a rate given in Hz comes through `f64`, and
+/// truncating could turn 20 ms into 19 999 µs), at most `u32::MAX` (71 min).
+fn feedback_period_us(period: Duration) -> u32 {
+    let us = period.as_nanos().saturating_add(500) / 1000;
+    u32::try_from(us).unwrap_or(u32::MAX)
 }
 
 /// Why the emulator could not start or stopped.
@@ -212,14 +247,10 @@ impl ControllerEmulator {
             )));
         }
         config.faults.validate().map_err(EmulatorError::Config)?;
-        let controller_config = ControllerConfig {
-            joint_count: config.hard_limits.joints.len() as u8,
-            capabilities: Capabilities::JOINT_SETPOINTS.union(Capabilities::GRIPPER),
-            tick_period_us: (1e6 / config.tick_hz).round() as u32,
-            feedback_period_us: u32::try_from(config.feedback_period.as_micros())
-                .unwrap_or(u32::MAX),
-            hard_limits: config.hard_limits.clone(),
-        };
+        if config.pty_baud == 0 {
+            return Err(EmulatorError::Config("pty_baud must be positive".into()));
+        }
+        let controller_config = controller_config(&config);
         let line = line::Line::attach(port)?;
         let host_path = line.host_path();
         let slave_path = line.slave_path().to_path_buf();
@@ -300,5 +331,22 @@ impl ControllerEmulator {
 impl Drop for ControllerEmulator {
     fn drop(&mut self) {
         self.shutdown();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_feedback_period_is_taken_to_the_nearest_microsecond() {
+        assert_eq!(feedback_period_us(Duration::from_millis(20)), 20_000);
+        assert_eq!(feedback_period_us(Duration::ZERO), 0);
+        assert_eq!(feedback_period_us(Duration::from_nanos(19_999_999)), 20_000);
+        assert_eq!(
+            feedback_period_us(Duration::from_secs_f64(1.0 / 60.0)),
+            16_667
+        );
+        assert_eq!(feedback_period_us(Duration::from_secs(5000)), u32::MAX);
     }
 }

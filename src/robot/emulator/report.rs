@@ -28,6 +28,10 @@ pub enum EmulatorEvent {
 pub struct EmulatorReport {
     /// Control ticks run.
     pub ticks: u64,
+    /// Ticks skipped because the emulator fell more than 1 s behind its tick grid (a
+    /// stopped process); later ticks keep to the grid. 0 on a machine that keeps up, however
+    /// loaded: late ticks run late, each with its own time on the controller clock.
+    pub ticks_skipped: u64,
     /// Joint commands applied to the simulated arm.
     pub commands_applied: u64,
     /// Applied commands outside the limits in force (or a speed limit), or refused by the arm.
@@ -43,8 +47,22 @@ pub struct EmulatorReport {
     pub frames_received: u64,
     /// Received frames that failed their checks.
     pub frames_rejected: u64,
+    /// Bytes read from the line, counted once the frames in them are decoded and (unless an
+    /// injected delay holds them) handled: when it reaches the bytes a host wrote, every
+    /// frame in them is in the other counts.
+    pub bytes_received: u64,
     /// Frames written to the line.
     pub frames_sent: u64,
+    /// Bytes of those frames.
+    pub bytes_sent: u64,
+    /// State feedback frames among the frames written.
+    pub feedback_sent: u64,
+    /// Naks among the frames written.
+    pub naks_sent: u64,
+    /// Naks the controller did not send because the line had no room for them (the reply
+    /// pacing rule; see [`REPLY_BURST_BYTES`](super::REPLY_BURST_BYTES)). Not write failures:
+    /// those are [`frames_unsent`](Self::frames_unsent).
+    pub naks_suppressed: u64,
     /// Frames that could not be written (unplugged, or nobody reading).
     pub frames_unsent: u64,
     /// Faults injected into what the controller received.
@@ -60,6 +78,10 @@ pub struct EmulatorReport {
     /// Largest joint change in one tick while the controller was not tracking (rad); holding
     /// means exactly zero.
     pub max_step_while_not_tracking: f64,
+    /// Largest measured joint speed reported over that joint's `max_velocity` in the limits
+    /// in force at the time: at most 1, but for `f32` rounding (a speed above it is also a
+    /// limit violation).
+    pub max_velocity_ratio: f64,
 }
 
 impl EmulatorReport {
@@ -102,18 +124,26 @@ impl fmt::Display for EmulatorReport {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         writeln!(
             f,
-            "ticks {}, commands applied {}, limit violations {}, sessions {}",
-            self.ticks, self.commands_applied, self.limit_violations, self.sessions
+            "ticks {} ({} skipped), commands applied {}, limit violations {}, largest speed {:.3} of the limit, sessions {}",
+            self.ticks,
+            self.ticks_skipped,
+            self.commands_applied,
+            self.limit_violations,
+            self.max_velocity_ratio,
+            self.sessions
         )?;
         writeln!(
             f,
-            "received {} frames ({} rejected), {} setpoints ({} outside the limits, clamped); sent {} frames ({} not sent)",
+            "received {} frames ({} rejected), {} setpoints ({} outside the limits, clamped); sent {} frames ({} feedback, {} naks; {} not sent), naks suppressed (rate limit) {}",
             self.frames_received,
             self.frames_rejected,
             self.setpoints_received,
             self.setpoints_outside_limits,
             self.frames_sent,
-            self.frames_unsent
+            self.feedback_sent,
+            self.naks_sent,
+            self.frames_unsent,
+            self.naks_suppressed
         )?;
         let i = |x: &Injected| {
             format!(

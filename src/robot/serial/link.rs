@@ -780,10 +780,12 @@ fn handshake(
         |m| match m {
             ControllerMessage::Limits(r) if r.which == which => Some(Ok(r.limits.clone())),
             ControllerMessage::Nak(n) if n.of == HostMessageType::GetLimits as u8 => {
-                Some(Err(HandshakeError::Fatal(format!(
-                    "it refused to report its hard limits ({})",
-                    n.reason
-                ))))
+                Some(Err(session_gone(n.reason).unwrap_or_else(|| {
+                    HandshakeError::Fatal(format!(
+                        "it refused to report its hard limits ({})",
+                        n.reason
+                    ))
+                })))
             }
             _ => None,
         },
@@ -808,6 +810,9 @@ fn handshake(
                     Some(Ok(()))
                 }
                 ControllerMessage::Nak(n) if n.of == HostMessageType::ConfigureLimits as u8 => {
+                    if let Some(retry) = session_gone(n.reason) {
+                        return Some(Err(retry));
+                    }
                     let detail = match LimitsError::from_detail(n.seq) {
                         Some(e) if n.reason == NakReason::InvalidLimits => format!(": {e}"),
                         _ => String::new(),
@@ -872,6 +877,15 @@ fn handshake(
         })?;
     }
     Ok(hello)
+}
+
+/// A Nak `NoSession` in the middle of a handshake: the controller lost the session the Hello
+/// opened (it rebooted after answering): start again, it is not the controller's verdict.
+fn session_gone(reason: NakReason) -> Option<HandshakeError> {
+    (reason == NakReason::NoSession).then(|| HandshakeError::Retry {
+        reason: "the controller lost the session during the handshake (it restarted?)".into(),
+        port_broken: false,
+    })
 }
 
 /// The controller's Hello values this host cannot work with (the values are well formed;
