@@ -99,6 +99,33 @@ pub struct ConfigError {
     pub message: String,
 }
 
+/// Largest config file read: a hand-written config is a few kB; without a cap, a path such
+/// as /dev/zero would grow memory until the process dies.
+pub const MAX_CONFIG_BYTES: u64 = 1 << 20;
+
+/// The file's text, refusing more than [`MAX_CONFIG_BYTES`] (read with a limit, so an endless
+/// file costs at most that much) and text that is not UTF-8.
+fn read_capped(path: &Path) -> Result<String, String> {
+    use std::io::Read;
+    let file = std::fs::File::open(path).map_err(|e| format!("cannot read: {e}"))?;
+    let mut bytes = Vec::new();
+    file.take(MAX_CONFIG_BYTES + 1)
+        .read_to_end(&mut bytes)
+        .map_err(|e| format!("cannot read: {e}"))?;
+    if bytes.len() as u64 > MAX_CONFIG_BYTES {
+        return Err(format!(
+            "is larger than {} KiB, the most a config file may be; is this the right file?",
+            MAX_CONFIG_BYTES / 1024
+        ));
+    }
+    String::from_utf8(bytes).map_err(|e| {
+        format!(
+            "is not UTF-8 text (invalid byte at offset {}); a config file is TOML",
+            e.utf8_error().valid_up_to()
+        )
+    })
+}
+
 impl Config {
     /// Reads and parses a config file; relative paths inside it resolve against its folder.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
@@ -106,7 +133,7 @@ impl Config {
             path: path.display().to_string(),
             message,
         };
-        let text = std::fs::read_to_string(path).map_err(|e| fail(format!("cannot read: {e}")))?;
+        let text = read_capped(path).map_err(fail)?;
         let mut config: Config =
             toml::from_str(&text).map_err(|e| fail(e.to_string().trim_end().to_string()))?;
         let base = path.parent().unwrap_or(Path::new("."));
@@ -169,6 +196,17 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("agentview_fov"));
+    }
+
+    #[test]
+    fn an_endless_or_huge_file_is_refused_after_reading_at_most_the_cap() {
+        let e = Config::load(Path::new("/dev/zero"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("/dev/zero") && e.contains("larger than 1024 KiB"),
+            "{e}"
+        );
     }
 
     #[test]

@@ -31,6 +31,7 @@ pub mod config;
 pub mod engine;
 mod error;
 pub mod npz;
+pub mod output;
 pub mod pipeline;
 pub mod plan;
 pub mod policy;

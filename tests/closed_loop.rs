@@ -211,10 +211,19 @@ fn the_run_command_drives_the_sim_and_reports() {
 
 #[test]
 fn serial_robots_and_bad_settings_are_clear_errors() {
-    let (code, _, err) =
-        run(mowam_run().args(["run", "--robot", "serial:/dev/ttyUSB0", "--quiet"]));
+    // No controller on the device: a robot fault, as a controller lost mid-run is.
+    let (code, _, err) = run(mowam_run().args([
+        "run",
+        "--robot",
+        "serial:/dev/ttyUSB0?give_up_ms=300",
+        "--quiet",
+    ]));
+    assert_eq!(code, 6, "{err}");
+    assert!(err.contains("no controller answered"), "{err}");
+    // A serial setting that cannot work: bad input.
+    let (code, _, err) = run(mowam_run().args(["run", "--robot", "serial:/dev/ttyUSB0?baud=0"]));
     assert_eq!(code, 2, "{err}");
-    assert!(err.contains("serial"), "{err}");
+    assert!(err.contains("baud"), "{err}");
     let (code, _, err) = run(mowam_run().args(["run", "--duration", "0", "--quiet"]));
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("--duration"), "{err}");

@@ -101,7 +101,11 @@ fn library_search_errors_name_the_place() {
         assert_eq!(code, 4);
         assert!(err.contains("does not export OrtGetApiBase"), "{err}");
     }
+    // A thread count of 0 is a bad setting (2), not a missing ONNX Runtime.
     let (code, _, err) = run(mowam_run().args(["--intra-threads", "0", "doctor"]));
-    assert_eq!(code, 4);
-    assert!(err.contains("intra_threads = 0"), "{err}");
+    assert_eq!(code, 2);
+    assert!(
+        err.contains("--intra-threads / [runtime] intra_threads is 0"),
+        "{err}"
+    );
 }

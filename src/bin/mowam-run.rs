@@ -1,8 +1,7 @@
 //! `mowam-run`: parses the command line, calls the library, maps errors to exit codes.
 
-use std::{path::PathBuf, process::ExitCode};
+use std::{io::Write, path::PathBuf, process::ExitCode};
 
-use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
 use mowam::{
     bundle::Bundle,
@@ -20,7 +19,8 @@ use mowam::{
 #[command(
     name = "mowam-run",
     version,
-    about = "On-robot runtime for MoWAM World Action Models"
+    about = "On-robot runtime for MoWAM World Action Models",
+    after_help = exit_codes_help()
 )]
 struct Cli {
     #[command(flatten)]
@@ -28,7 +28,7 @@ struct Cli {
     /// `run`'s options, for `mowam-run [--model DIR] …` without the word `run`.
     #[command(flatten)]
     run: RunArgs,
-    /// Log filter (e.g. `info`, `mowam=debug,ort=warn`); also RUST_LOG.
+    /// Log filter (e.g. `info`, `mowam=debug,ort=warn`); RUST_LOG, when set, wins.
     #[arg(long, global = true, default_value = "warn")]
     log: String,
     #[command(subcommand)]
@@ -266,6 +266,9 @@ struct RunArgs {
     /// Record observations, chunks, actions and events to an MCAP file (opens in Foxglove).
     #[arg(long, value_name = "FILE.mcap")]
     record: Option<PathBuf>,
+    /// Replace an existing recording file (without it, an existing file is refused).
+    #[arg(long)]
+    force: bool,
     /// As fast as possible in virtual time (evaluation), instead of real time.
     #[arg(long)]
     fast: bool,
@@ -365,41 +368,78 @@ struct InferArgs {
     out: PathBuf,
 }
 
-fn main() -> ExitCode {
-    let cli = Cli::parse();
-    let filter = std::env::var("RUST_LOG").unwrap_or_else(|_| cli.log.clone());
-    let profiler = init_tracing(&filter);
-    match run(cli, &profiler) {
-        Ok(report) => {
-            print!("{report}");
-            ExitCode::SUCCESS
-        }
-        Err(err) => {
-            eprintln!("error: {err:#}");
-            let code = err
-                .downcast_ref::<mowam::Error>()
-                .map_or(1, mowam::Error::exit_code);
-            ExitCode::from(code as u8)
-        }
+/// The exit-code table for `--help`, from the list the README's table is checked against.
+fn exit_codes_help() -> String {
+    let mut s = String::from("Exit codes:");
+    for (code, meaning) in mowam::Error::EXIT_CODES {
+        s.push_str(&format!("\n  {code:>3}  {meaning}"));
     }
+    s
 }
 
-/// Logging to stderr with the user's filter, and the stage profiler (its own filter: the
-/// stage spans only, whatever the log level).
-fn init_tracing(filter: &str) -> Profiler {
+fn main() -> ExitCode {
+    // clap prints usage errors itself (ignoring a stderr it cannot write) and exits 2.
+    let cli = Cli::parse();
+    let result = init_tracing(&cli.log).and_then(|profiler| run(cli, &profiler));
+    let err = match result.and_then(|report| write_stdout(&report)) {
+        Ok(()) => return ExitCode::SUCCESS,
+        Err(err) => err,
+    };
+    let typed = err.downcast_ref::<mowam::Error>();
+    // A reader that went away (`| head`) is not a failure: stop quietly, as Unix tools do.
+    if typed.is_some_and(mowam::Error::is_broken_pipe) {
+        return ExitCode::SUCCESS;
+    }
+    // Every error the binary makes is typed; anything else is its own argument handling.
+    let code = typed.map_or(2, mowam::Error::exit_code);
+    // A stderr that cannot be written must not turn the error into a panic: the exit code
+    // still says what happened.
+    let _ = writeln!(std::io::stderr().lock(), "error: {err:#}");
+    ExitCode::from(code as u8)
+}
+
+/// Writes the report to standard output; a closed or full stdout is an error, never a panic
+/// (`print!` panics on both).
+fn write_stdout(text: &str) -> anyhow::Result<()> {
+    let mut out = std::io::stdout().lock();
+    out.write_all(text.as_bytes())
+        .and_then(|()| out.flush())
+        .map_err(|e| mowam::Error::Output(e).into())
+}
+
+/// Logging to stderr with the user's filter (RUST_LOG wins when set), and the stage profiler
+/// (its own filter: the stage spans only, whatever the log level). A filter that does not
+/// parse is refused rather than replaced, so asked-for logs are never silently missing.
+fn init_tracing(flag: &str) -> anyhow::Result<Profiler> {
     use tracing_subscriber::{layer::SubscriberExt, util::SubscriberInitExt, Layer};
+    let (filter, source) = match std::env::var("RUST_LOG") {
+        Ok(f) if !f.is_empty() => (f, "RUST_LOG"),
+        _ => (flag.to_string(), "--log"),
+    };
+    let filter = tracing_subscriber::EnvFilter::builder()
+        .parse(&filter)
+        .map_err(|e| {
+            mowam::Error::Usage(format!(
+                "{source} {filter:?} is not a log filter ({e}); give a level such as `info`, or directives such as `mowam=debug,ort=warn`"
+            ))
+        })?;
     let profiler = Profiler::new();
     mowam::profiling::install_global(profiler.clone());
+    // A closed or full stderr drops log lines; tracing must not report that on stderr again.
     let logs = tracing_subscriber::fmt::layer()
         .with_writer(std::io::stderr)
-        .with_filter(
-            tracing_subscriber::EnvFilter::try_new(filter).unwrap_or_else(|_| "warn".into()),
-        );
+        .log_internal_errors(false)
+        .with_filter(filter);
     tracing_subscriber::registry()
         .with(logs)
         .with(profiler.layer())
         .init();
-    profiler
+    Ok(profiler)
+}
+
+/// A request the command line cannot make, as the exit code's "bad input" (2).
+fn usage(message: &str) -> anyhow::Error {
+    mowam::Error::Usage(message.to_string()).into()
 }
 
 fn run(cli: Cli, profiler: &Profiler) -> anyhow::Result<String> {
@@ -409,8 +449,9 @@ fn run(cli: Cli, profiler: &Profiler) -> anyhow::Result<String> {
     };
     let engine = engine_config(&cli.runtime, config.runtime.clone());
     let model = |flag: Option<PathBuf>| {
-        flag.or_else(|| config.model.dir.clone())
-            .context("no bundle given: pass --model DIR (or set [model] dir in --config)")
+        flag.or_else(|| config.model.dir.clone()).ok_or_else(|| {
+            usage("no bundle given: pass --model DIR (or set [model] dir in --config)")
+        })
     };
     let command = match cli.command {
         None => Command::Run(cli.run),
@@ -432,8 +473,7 @@ fn run(cli: Cli, profiler: &Profiler) -> anyhow::Result<String> {
                 .model
                 .or_else(|| config.model.dir.clone())
                 .unwrap_or_else(default_bundle);
-            let stop =
-                mowam::record::install_interrupt_flag().map_err(|e| anyhow::anyhow!("{e}"))?;
+            let stop = interrupt_flag()?;
             let req = mowam::commands::run::RunRequest {
                 model,
                 robot: a
@@ -446,6 +486,7 @@ fn run(cli: Cli, profiler: &Profiler) -> anyhow::Result<String> {
                 duration_s: a.duration.unwrap_or(10.0),
                 transition: a.transition,
                 record: a.record,
+                force: a.force,
                 fast: a.fast,
                 delay_steps: a.delay_steps,
                 seed: a.seed.or(config.model.seed).unwrap_or(0),
@@ -491,7 +532,10 @@ fn run(cli: Cli, profiler: &Profiler) -> anyhow::Result<String> {
                 model: model(m)?,
                 candidates_max,
             };
-            Ok(engines::build(&req, engine, &|line| eprintln!("{line}"))?)
+            // Progress only: a stderr that cannot be written must not stop the build.
+            Ok(engines::build(&req, engine, &|line| {
+                let _ = writeln!(std::io::stderr().lock(), "{line}");
+            })?)
         }
         Command::Eval(a) => {
             let req = mowam::commands::eval::EvalRequest {
@@ -521,32 +565,25 @@ fn run(cli: Cli, profiler: &Profiler) -> anyhow::Result<String> {
             Ok(mowam::commands::collect::run(&req).map_err(mowam::Error::from)?)
         }
         Command::EmulateController(a) => {
-            anyhow::ensure!(
-                a.delay_ms.is_finite() && a.delay_ms >= 0.0,
-                "--delay-ms {} must be a non-negative number",
-                a.delay_ms
-            );
             let req = emulate::EmulateRequest {
                 port: a.port,
                 link: a.link,
                 baud: a.baud,
                 tick_hz: a.tick_hz,
                 feedback_hz: a.feedback_hz,
-                faults: mowam::robot::emulator::Faults {
-                    corrupt_byte_rate: a.corrupt,
-                    drop_frame_rate: a.drop,
-                    delay: std::time::Duration::from_secs_f64(a.delay_ms / 1e3),
-                },
+                corrupt: a.corrupt,
+                drop: a.drop,
+                delay_ms: a.delay_ms,
                 seed: a.seed,
                 duration_s: a.duration,
             };
-            let stop =
-                mowam::record::install_interrupt_flag().map_err(|e| anyhow::anyhow!("{e}"))?;
+            // Options are checked before the handlers go in, so a bad one never waits.
+            req.config()?;
+            let stop = interrupt_flag()?;
             Ok(emulate::run(&req, &stop, |line| {
-                use std::io::Write;
+                // Flushed per line: whoever waits for "connect with" reads it at once.
                 let mut out = std::io::stdout().lock();
-                let _ = writeln!(out, "{line}");
-                let _ = out.flush();
+                writeln!(out, "{line}").and_then(|()| out.flush())
             })?)
         }
         Command::Infer(a) => {
@@ -555,7 +592,9 @@ fn run(cli: Cli, profiler: &Profiler) -> anyhow::Result<String> {
                 (None, Some(path), _) => LanguageChoice::File(path),
                 (None, None, Some(text)) => LanguageChoice::Instruction(text),
                 (None, None, None) => {
-                    anyhow::bail!("no language given: pass --instruction TEXT or --lang LANG.npy")
+                    return Err(usage(
+                        "no language given: pass --instruction TEXT or --lang LANG.npy",
+                    ))
                 }
             };
             let req = InferRequest {
@@ -570,6 +609,12 @@ fn run(cli: Cli, profiler: &Profiler) -> anyhow::Result<String> {
             Ok(infer::run(&req, engine)?)
         }
     }
+}
+
+/// Ctrl-C and SIGTERM as a flag the command polls.
+fn interrupt_flag() -> anyhow::Result<std::sync::Arc<std::sync::atomic::AtomicBool>> {
+    mowam::record::install_interrupt_flag()
+        .map_err(|e| usage(&format!("cannot install the Ctrl-C handler: {e}")))
 }
 
 /// The committed mini bundle (trained on the simulated arm), so a bare `mowam-run` in a

@@ -1,9 +1,8 @@
 //! Precomputed language embeddings: `.npy` `[L, D]` or `.npz` with `lang` and `mask`.
 
-use std::{fs::File, path::Path};
+use std::path::Path;
 
 use ndarray::{Array1, Array2, ArrayD, Ix1, Ix2};
-use ndarray_npy::{NpzReader, ReadNpyExt};
 
 /// One instruction's embedding, checked against the bundle's `[language]` sizes.
 #[derive(Debug, Clone)]
@@ -19,32 +18,14 @@ impl Language {
     ///
     /// The error string names the problem; callers prefix it with the file's location.
     pub fn read(path: &Path, tokens: usize, dim: usize) -> Result<Self, String> {
-        let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("");
-        let (lang, mask) = match ext {
-            "npy" => {
-                let file = File::open(path).map_err(|e| format!("cannot open: {e}"))?;
-                let lang = ArrayD::<f32>::read_npy(file)
-                    .map_err(|e| format!("not a float32 .npy array: {e}"))?;
-                let lang = into_2d(lang)?;
-                let mask = Array1::from_elem(lang.nrows(), true);
-                (lang, mask)
-            }
-            "npz" => {
-                let file = File::open(path).map_err(|e| format!("cannot open: {e}"))?;
-                let mut npz =
-                    NpzReader::new(file).map_err(|e| format!("not a readable .npz: {e}"))?;
-                let lang: ArrayD<f32> = npz
-                    .by_name("lang")
-                    .map_err(|e| format!("no float32 array `lang` ({e})"))?;
-                let mask: ArrayD<bool> = npz
-                    .by_name("mask")
-                    .map_err(|e| format!("no bool array `mask` ({e})"))?;
-                let mask = mask
-                    .into_dimensionality::<Ix1>()
-                    .map_err(|_| "`mask` must be 1-D [L]".to_string())?;
-                (into_2d(lang)?, mask)
-            }
-            _ => return Err("must be a .npy or .npz file".into()),
+        // Shapes are checked against L and D before any data is read (crate::npz).
+        let (lang, mask) = crate::npz::read_language_arrays(path, tokens, dim)?;
+        let lang = into_2d(lang)?;
+        let mask = match mask {
+            Some(m) => m
+                .into_dimensionality::<Ix1>()
+                .map_err(|_| "`mask` must be 1-D [L]".to_string())?,
+            None => Array1::from_elem(lang.nrows(), true),
         };
         if lang.dim() != (tokens, dim) {
             return Err(format!(

@@ -13,6 +13,37 @@ pub const SUPPORTED_FORMAT: u32 = 1;
 /// Number of motion components per view and step (`m_dyn` 6 + `m_str` 4).
 pub const MOTION_COMPONENTS: usize = 10;
 
+/// Largest manifest file read: a manifest is a short TOML file (a few KiB).
+pub const MAX_MANIFEST_BYTES: u64 = 1 << 20;
+
+// Bounds on the manifest's numbers: what this runtime can serve in reasonable time and
+// memory. A number outside them is almost surely a typo, and would otherwise run for ever
+// (sampler steps) or allocate without end (sizes). docs/bundle-format.md lists them.
+/// Most camera views.
+pub const MAX_VIEWS: usize = 16;
+/// Largest image side, pixels.
+pub const MAX_IMAGE_SIDE: usize = 4096;
+/// Most language tokens L.
+pub const MAX_TOKENS: usize = 4096;
+/// Widest language embedding D.
+pub const MAX_LANG_DIM: usize = 65536;
+/// Most language values L × D.
+pub const MAX_LANG_VALUES: usize = 1 << 24;
+/// Longest action chunk H.
+pub const MAX_HORIZON: usize = 1024;
+/// Most flow-matching steps N (bundles use about 10).
+pub const MAX_SAMPLER_STEPS: usize = 1000;
+/// Largest schedule shift.
+pub const MAX_SHIFT: f64 = 1000.0;
+/// Largest sigma-to-timestep factor.
+pub const MAX_TIME_SCALE: f64 = 1e6;
+/// Slowest control rate, Hz.
+pub const MIN_RATE_HZ: f64 = 1e-3;
+/// Fastest control rate, Hz.
+pub const MAX_RATE_HZ: f64 = 1e5;
+/// Most precomputed instructions.
+pub const MAX_INSTRUCTIONS: usize = 4096;
+
 /// The parsed manifest, before cross-checks against the files.
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -178,12 +209,24 @@ impl Manifest {
         if let Some(dup) = first_duplicate(&obs.views) {
             bad("observation.views", format!("names view {dup:?} twice"));
         }
+        if obs.views.len() > MAX_VIEWS {
+            bad(
+                "observation.views",
+                format!(
+                    "lists {} views; this runtime takes at most {MAX_VIEWS}",
+                    obs.views.len()
+                ),
+            );
+        }
         for (key, v) in [
             ("observation.height", obs.height),
             ("observation.width", obs.width),
         ] {
-            if v == 0 {
-                bad(key, "must be at least 1".into());
+            if v == 0 || v > MAX_IMAGE_SIDE {
+                bad(
+                    key,
+                    format!("is {v}; it must be between 1 and {MAX_IMAGE_SIDE} pixels"),
+                );
             }
         }
         check_affine(
@@ -199,6 +242,27 @@ impl Manifest {
         if lang.tokens == 0 || lang.dim == 0 {
             bad("language", "tokens and dim must both be at least 1".into());
         }
+        if lang.tokens > MAX_TOKENS
+            || lang.dim > MAX_LANG_DIM
+            || lang.tokens.saturating_mul(lang.dim) > MAX_LANG_VALUES
+        {
+            bad(
+                "language",
+                format!(
+                    "tokens = {}, dim = {}: this runtime takes at most {MAX_TOKENS} tokens, a dim of at most {MAX_LANG_DIM} and at most {MAX_LANG_VALUES} values in all",
+                    lang.tokens, lang.dim
+                ),
+            );
+        }
+        if lang.instructions.len() > MAX_INSTRUCTIONS {
+            bad(
+                "language.instructions",
+                format!(
+                    "lists {} instructions; at most {MAX_INSTRUCTIONS}",
+                    lang.instructions.len()
+                ),
+            );
+        }
         let texts: Vec<String> = lang.instructions.iter().map(|i| i.text.clone()).collect();
         if let Some(dup) = first_duplicate(&texts) {
             bad(
@@ -209,6 +273,15 @@ impl Manifest {
         let act = &self.action;
         if act.dim == 0 || act.horizon == 0 {
             bad("action", "dim and horizon must both be at least 1".into());
+        }
+        if act.horizon > MAX_HORIZON {
+            bad(
+                "action.horizon",
+                format!(
+                    "is {}; this runtime plays chunks of at most {MAX_HORIZON} actions",
+                    act.horizon
+                ),
+            );
         }
         // Commands and arm states are fixed-size (the control thread never allocates).
         if act.dim > crate::robot::MAX_ACTION_DIM {
@@ -271,26 +344,41 @@ impl Manifest {
             "the motion layout (10 components)",
         );
         let s = &self.sampler;
-        if s.steps == 0 {
-            bad("sampler.steps", "must be at least 1".into());
-        }
-        if !(s.shift.is_finite() && s.shift > 0.0) {
+        if s.steps == 0 || s.steps > MAX_SAMPLER_STEPS {
             bad(
-                "sampler.shift",
-                format!("is {}, must be a positive number", s.shift),
+                "sampler.steps",
+                format!(
+                    "is {}; it must be between 1 and {MAX_SAMPLER_STEPS} (every chunk runs the denoiser this many times)",
+                    s.steps
+                ),
             );
         }
-        if !(s.time_scale.is_finite() && s.time_scale > 0.0) {
+        if !(s.shift.is_finite() && s.shift > 0.0 && s.shift <= MAX_SHIFT) {
+            bad(
+                "sampler.shift",
+                format!(
+                    "is {}, must be a positive number of at most {MAX_SHIFT}",
+                    s.shift
+                ),
+            );
+        }
+        if !(s.time_scale.is_finite() && s.time_scale > 0.0 && s.time_scale <= MAX_TIME_SCALE) {
             bad(
                 "sampler.time_scale",
-                format!("is {}, must be a positive number", s.time_scale),
+                format!(
+                    "is {}, must be a positive number of at most {MAX_TIME_SCALE}",
+                    s.time_scale
+                ),
             );
         }
         let c = &self.control;
-        if !(c.rate_hz.is_finite() && c.rate_hz > 0.0) {
+        if !(c.rate_hz.is_finite() && (MIN_RATE_HZ..=MAX_RATE_HZ).contains(&c.rate_hz)) {
             bad(
                 "control.rate_hz",
-                format!("is {}, must be a positive number", c.rate_hz),
+                format!(
+                    "is {}, must be between {MIN_RATE_HZ} and {MAX_RATE_HZ} Hz",
+                    c.rate_hz
+                ),
             );
         }
         if c.execute == 0 || c.execute > act.horizon {
@@ -437,6 +525,17 @@ denoiser = "denoiser.onnx"
                 "motion.offset",
             ),
             ("steps = 10", "steps = 0", "sampler.steps"),
+            ("steps = 10", "steps = 100000", "sampler.steps"),
+            ("height = 8", "height = 100000", "observation.height"),
+            ("horizon = 4", "horizon = 5000", "action.horizon"),
+            ("tokens = 4", "tokens = 100000", "language"),
+            (
+                "time_scale = 1000.0",
+                "time_scale = 1e300",
+                "sampler.time_scale",
+            ),
+            ("rate_hz = 20.0", "rate_hz = 1e-300", "control.rate_hz"),
+            ("rate_hz = 20.0", "rate_hz = 1e9", "control.rate_hz"),
             ("shift = 5.0", "shift = -1.0", "sampler.shift"),
             ("rate_hz = 20.0", "rate_hz = 0.0", "control.rate_hz"),
             ("execute = 2", "execute = 5", "control.execute"),

@@ -24,7 +24,9 @@ pub use error::{BundleError, Problem};
 pub use instructions::Language;
 pub use manifest::{
     ActionSpec, ControlSpec, GraphFiles, InstructionEntry, LanguageSpec, Manifest, MotionSpec,
-    ObservationSpec, SamplerSpec, MOTION_COMPONENTS, SUPPORTED_FORMAT,
+    ObservationSpec, SamplerSpec, MAX_HORIZON, MAX_IMAGE_SIDE, MAX_INSTRUCTIONS, MAX_LANG_DIM,
+    MAX_LANG_VALUES, MAX_MANIFEST_BYTES, MAX_RATE_HZ, MAX_SAMPLER_STEPS, MAX_SHIFT, MAX_TIME_SCALE,
+    MAX_TOKENS, MAX_VIEWS, MIN_RATE_HZ, MOTION_COMPONENTS, SUPPORTED_FORMAT,
 };
 pub use onnx::{Dim, ElemType, GraphSignature, TensorSig};
 
@@ -103,13 +105,14 @@ impl Bundle {
         if !manifest_path.is_file() {
             return Err(BundleError::NotFound {
                 path: dir,
-                why: format!("{MANIFEST_FILE} is missing"),
+                why: if manifest_path.exists() {
+                    format!("{MANIFEST_FILE} is not a regular file")
+                } else {
+                    format!("{MANIFEST_FILE} is missing")
+                },
             });
         }
-        let text = fs::read_to_string(&manifest_path).map_err(|source| BundleError::Io {
-            path: manifest_path.clone(),
-            source,
-        })?;
+        let text = read_manifest(&manifest_path)?;
         let manifest: Manifest = toml::from_str(&text).map_err(|e| BundleError::Manifest {
             path: manifest_path.clone(),
             message: e.to_string().trim_end().to_string(),
@@ -287,6 +290,37 @@ impl Bundle {
             .collect();
         known.join(", ")
     }
+}
+
+/// Reads the manifest, refusing one larger than [`manifest::MAX_MANIFEST_BYTES`] without
+/// reading past that (a manifest that is a device or a huge file must not fill memory).
+fn read_manifest(path: &Path) -> Result<String, BundleError> {
+    let io = |source| BundleError::Io {
+        path: path.to_path_buf(),
+        source,
+    };
+    let mut bytes = Vec::new();
+    fs::File::open(path)
+        .map_err(io)?
+        .take(manifest::MAX_MANIFEST_BYTES + 1)
+        .read_to_end(&mut bytes)
+        .map_err(io)?;
+    if bytes.len() as u64 > manifest::MAX_MANIFEST_BYTES {
+        return Err(BundleError::Manifest {
+            path: path.to_path_buf(),
+            message: format!(
+                "is larger than {} KiB; a manifest is a short TOML file, this is not one",
+                manifest::MAX_MANIFEST_BYTES / 1024
+            ),
+        });
+    }
+    String::from_utf8(bytes).map_err(|e| BundleError::Manifest {
+        path: path.to_path_buf(),
+        message: format!(
+            "is not UTF-8 text (invalid byte at offset {})",
+            e.utf8_error().valid_up_to()
+        ),
+    })
 }
 
 fn check_versions(file: &str, sig: &GraphSignature, problems: &mut Vec<Problem>) {

@@ -1,12 +1,13 @@
 //! `mowam-run collect`: scripted-expert demonstrations on the simulated arm, one `.npz` per
 //! episode plus `meta.json` (schema: docs/dataset.md).
 
-use std::{fmt::Write, fs::File, path::PathBuf};
+use std::{fmt::Write, path::PathBuf};
 
 use ndarray::{Array2, Array3, Array4, Array5};
 use ndarray_npy::NpzWriter;
 
 use crate::{
+    output::{AtomicFile, Latched},
     sim::{motion, SimArm, SimConfig, ViewKeypoints},
     tasks::{Expert, Task, TaskError, TaskMonitor},
 };
@@ -175,21 +176,56 @@ pub fn record_episode(
     })
 }
 
+/// Writes one episode whole or not at all (a temporary file renamed into place).
 fn write_episode(path: &std::path::Path, e: &Episode) -> Result<(), TaskError> {
-    let io = |m: &dyn std::fmt::Display| TaskError::Io {
-        path: path.to_path_buf(),
-        message: format!("cannot write: {m}"),
-    };
-    let file = File::create(path).map_err(|e| io(&e))?;
-    let mut npz = NpzWriter::new(file);
-    npz.add_array("images", &e.images).map_err(|e| io(&e))?;
-    npz.add_array("state", &e.state).map_err(|e| io(&e))?;
-    npz.add_array("action", &e.action).map_err(|e| io(&e))?;
-    npz.add_array("keypoints", &e.keypoints)
-        .map_err(|e| io(&e))?;
-    npz.add_array("motion", &e.motion).map_err(|e| io(&e))?;
-    npz.add_array("objects", &e.objects).map_err(|e| io(&e))?;
-    npz.finish().map_err(|e| io(&e))?;
+    let mut out = AtomicFile::create("--out", path)?;
+    let written = (|| -> Result<(), String> {
+        // Errors are kept by the latch and reported once: the zip writer never sees one, so
+        // it has nothing to print when dropped.
+        let file = Latched::new(std::io::BufWriter::new(out.file()));
+        let mut npz = NpzWriter::new(file);
+        let add = |e: ndarray_npy::WriteNpzError| e.to_string();
+        npz.add_array("images", &e.images).map_err(add)?;
+        npz.add_array("state", &e.state).map_err(add)?;
+        npz.add_array("action", &e.action).map_err(add)?;
+        npz.add_array("keypoints", &e.keypoints).map_err(add)?;
+        npz.add_array("motion", &e.motion).map_err(add)?;
+        npz.add_array("objects", &e.objects).map_err(add)?;
+        let file = npz.finish().map_err(add)?;
+        file.into_result().map(drop).map_err(|e| e.to_string())
+    })();
+    if let Err(e) = written {
+        return Err(out.write_error(&e).into());
+    }
+    Ok(out.commit()?)
+}
+
+/// Writes `meta.json` (atomically) with the episodes so far; `complete` is false until the
+/// last one is written, so a dataset cut short says so.
+fn write_meta(
+    req: &CollectRequest,
+    config: &SimConfig,
+    entries: &[serde_json::Value],
+    complete: bool,
+) -> Result<(), TaskError> {
+    let meta = serde_json::json!({
+        "format": DATASET_FORMAT,
+        "writer": "mowam-run collect",
+        "complete": complete,
+        "episodes_requested": req.episodes as usize * req.tasks.len(),
+        "views": config.views,
+        "height": config.height,
+        "width": config.width,
+        "rate_hz": config.rate_hz,
+        "random_start": req.random_start,
+        "state": "tcp xyz (m, base frame), tcp axis-angle (rad), left finger +w/2, right finger -w/2 (m)",
+        "action": "delta tcp xyz (m), delta axis-angle (rad, base frame), gripper (-1 open, 1 closed)",
+        "motion": "per view, keypoints t -> t+1: [dc_x, dc_y, ds_x, ds_y, dr_x, dr_y, s_x, s_y, r_x, r_y] (pixels)",
+        "objects": config.objects.iter().map(|o| o.name.clone()).collect::<Vec<_>>(),
+        "episodes": entries,
+    });
+    let text = serde_json::to_string_pretty(&meta).unwrap_or_default();
+    crate::output::write_atomic("--out", &req.out.join("meta.json"), text.as_bytes())?;
     Ok(())
 }
 
@@ -212,6 +248,7 @@ pub fn run(req: &CollectRequest) -> Result<String, TaskError> {
             req.size
         )));
     }
+    crate::output::check_dir("--out", &req.out)?;
     if req.out.exists()
         && std::fs::read_dir(&req.out)
             .map(|mut d| d.next().is_some())
@@ -230,9 +267,15 @@ pub fn run(req: &CollectRequest) -> Result<String, TaskError> {
     let mut entries = Vec::new();
     let mut out = String::new();
     let mut index = 0usize;
-    for (j, &task) in req.tasks.iter().enumerate() {
+    // Ctrl-C stops after the episode in progress; meta.json then lists what was written.
+    let _ = crate::record::interrupt_flag();
+    write_meta(req, &config, &entries, false)?;
+    'tasks: for (j, &task) in req.tasks.iter().enumerate() {
         let mut successes = 0;
         for i in 0..req.episodes {
+            if crate::record::interrupted() {
+                break 'tasks;
+            }
             let seed = req.seed + (j as u64) * u64::from(req.episodes) + u64::from(i);
             let e = record_episode(task, &config, seed, req.random_start)?;
             let file = format!("episode_{index:05}.npz");
@@ -247,6 +290,7 @@ pub fn run(req: &CollectRequest) -> Result<String, TaskError> {
                 "success_tick": e.success_tick,
             }));
             index += 1;
+            write_meta(req, &config, &entries, false)?;
         }
         let _ = writeln!(
             out,
@@ -256,29 +300,14 @@ pub fn run(req: &CollectRequest) -> Result<String, TaskError> {
             100.0 * f64::from(successes) / f64::from(req.episodes)
         );
     }
-    let meta = serde_json::json!({
-        "format": DATASET_FORMAT,
-        "writer": "mowam-run collect",
-        "views": config.views,
-        "height": config.height,
-        "width": config.width,
-        "rate_hz": config.rate_hz,
-        "random_start": req.random_start,
-        "state": "tcp xyz (m, base frame), tcp axis-angle (rad), left finger +w/2, right finger -w/2 (m)",
-        "action": "delta tcp xyz (m), delta axis-angle (rad, base frame), gripper (-1 open, 1 closed)",
-        "motion": "per view, keypoints t -> t+1: [dc_x, dc_y, ds_x, ds_y, dr_x, dr_y, s_x, s_y, r_x, r_y] (pixels)",
-        "objects": config.objects.iter().map(|o| o.name.clone()).collect::<Vec<_>>(),
-        "episodes": entries,
-    });
-    let meta_path = req.out.join("meta.json");
-    std::fs::write(
-        &meta_path,
-        serde_json::to_string_pretty(&meta).unwrap_or_default(),
-    )
-    .map_err(|e| TaskError::Io {
-        path: meta_path.clone(),
-        message: format!("cannot write: {e}"),
-    })?;
+    let complete = index == req.episodes as usize * req.tasks.len();
+    write_meta(req, &config, &entries, complete)?;
     let _ = writeln!(out, "wrote {index} episodes to {}", req.out.display());
+    if !complete {
+        let _ = writeln!(
+            out,
+            "stopped    by interrupt: meta.json lists the {index} episodes written and says \"complete\": false"
+        );
+    }
     Ok(out)
 }

@@ -141,6 +141,10 @@ pub fn run(req: &EvalRequest, engine_config: EngineConfig) -> Result<String, cra
             "eval needs at least one --task, --episodes of at least 1 and at least one K in --candidates".into(),
         ));
     }
+    // Before any episode runs: the results must have somewhere to go.
+    if let Some(path) = &req.json {
+        crate::output::check_file("--json", path)?;
+    }
     let bundle = Bundle::open(&req.model)?;
     let m = bundle.manifest.clone();
     let motion_view = m
@@ -195,6 +199,14 @@ pub fn run(req: &EvalRequest, engine_config: EngineConfig) -> Result<String, cra
     let scene = crate::plan::sim_config(&bundle, rate, 0, &crate::config::Config::default())?;
     let engine = Engine::load(engine_config)?;
     let mut probe_policy = Policy::load(bundle.clone(), &engine)?;
+    if let (Some(&k_max), Some(lang)) = (req.candidates.iter().max(), languages.first()) {
+        probe_policy.check_candidates(k_max)?;
+        let (io, _) = sim_pair(scene.clone(), req.seed).map_err(TaskError::from)?;
+        let obs = observe(&mut io.sim().clone())?;
+        crate::profiling::memory::check_candidates_fit(&mut probe_policy, &obs, lang, k_max)?;
+    }
+    // Ctrl-C ends the evaluation after the episode in progress; the rows so far are reported.
+    let _ = crate::record::interrupt_flag();
     let sets: Vec<(&'static str, Perturbation)> = if req.ood {
         vec![("id", Perturbation::default()), ("ood", OOD)]
     } else {
@@ -209,6 +221,9 @@ pub fn run(req: &EvalRequest, engine_config: EngineConfig) -> Result<String, cra
                 ..scene.clone()
             };
             for &k in &req.candidates {
+                if crate::record::interrupted() {
+                    break;
+                }
                 rows.push(evaluate(
                     req,
                     &bundle,
@@ -225,7 +240,15 @@ pub fn run(req: &EvalRequest, engine_config: EngineConfig) -> Result<String, cra
             }
         }
     }
+    rows.retain(|r| r.episodes > 0);
+    let interrupted = crate::record::interrupted();
     let mut out = render(req, &m.name, &rows);
+    if interrupted {
+        let _ = writeln!(
+            out,
+            "\nstopped    by interrupt: the rows above hold the episodes that ran"
+        );
+    }
     let _ = writeln!(
         out,
         "\n{} episodes in {:.0} s wall (virtual time, inference delay fixed at {} steps)",
@@ -247,13 +270,10 @@ pub fn run(req: &EvalRequest, engine_config: EngineConfig) -> Result<String, cra
                 "object_colour": OOD.object_colour,
             },
             "rows": rows,
+            "interrupted": interrupted,
         });
-        std::fs::write(path, serde_json::to_string_pretty(&doc).unwrap_or_default()).map_err(
-            |e| TaskError::Io {
-                path: path.clone(),
-                message: format!("cannot write: {e}"),
-            },
-        )?;
+        let text = serde_json::to_string_pretty(&doc).unwrap_or_default();
+        crate::output::write_atomic("--json", path, text.as_bytes())?;
         let _ = writeln!(out, "wrote {}", path.display());
     }
     Ok(out)
@@ -277,7 +297,11 @@ fn evaluate(
     let mut ticks = Vec::new();
     let mut best = Vec::new();
     let (mut motion_ade, mut proj_ade, mut probes) = (0.0, 0.0, 0u32);
+    let mut ran = 0u32;
     for i in 0..req.episodes {
+        if crate::record::interrupted() {
+            break;
+        }
         let seed = req.seed + u64::from(i);
         // A fresh producer per episode: no inpainting from the previous episode's chunk,
         // and the same noise for episode i whatever ran before it.
@@ -290,7 +314,13 @@ fn evaluate(
         let mut expert = Expert::new(task, &probe_sim, seed)?;
         for step in 0..=PROBE_LATE_STEP {
             if step == 0 || step == PROBE_LATE_STEP {
-                let (a, b) = probe(probe_policy, lang, k, seed ^ step, &probe_sim, motion_view)?;
+                let (a, b) =
+                    match probe(probe_policy, lang, k, seed ^ step, &probe_sim, motion_view) {
+                        Err(crate::Error::Policy(crate::policy::PolicyError::Interrupted)) => {
+                            (f64::NAN, f64::NAN)
+                        }
+                        r => r?,
+                    };
                 if a.is_finite() && b.is_finite() {
                     motion_ade += a;
                     proj_ade += b;
@@ -303,7 +333,7 @@ fn evaluate(
 
         let (mut arm, done) = WatchedArm::new(io, task)?;
         // The episode ends at success: the rest would not change the result.
-        pipeline::run_fast(
+        let result = pipeline::run_fast(
             &mut producer,
             &mut arm,
             &mut cameras,
@@ -312,12 +342,17 @@ fn evaluate(
             task.episode_steps(),
             None,
             |_, _, _, _| {},
-            || done.done_tick().is_some(),
-        )
-        .map_err(|e| match e {
+            || done.done_tick().is_some() || crate::record::interrupted(),
+        );
+        if crate::record::interrupted() {
+            // An episode cut short says nothing about the policy: it is not counted.
+            break;
+        }
+        result.map_err(|e| match e {
             PipelineError::Policy(p) => crate::Error::from(p),
             other => crate::Error::from(other),
         })?;
+        ran += 1;
         if let Some(t) = done.done_tick() {
             successes += 1;
             ticks.push(t as f64);
@@ -329,9 +364,9 @@ fn evaluate(
         task: task.text().to_string(),
         set,
         candidates: k,
-        episodes: req.episodes,
+        episodes: ran,
         successes,
-        success_rate: f64::from(successes) / f64::from(req.episodes),
+        success_rate: f64::from(successes) / f64::from(ran.max(1)),
         median_best_progress_m: median(&mut best),
         mean_success_tick: (!ticks.is_empty())
             .then(|| ticks.iter().sum::<f64>() / ticks.len() as f64),

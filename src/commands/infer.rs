@@ -40,8 +40,18 @@ pub struct InferRequest {
 /// Runs `infer`; returns a human-readable summary. Inputs are all checked before ONNX Runtime
 /// is loaded, so a bad file never costs a session build.
 pub fn run(req: &InferRequest, engine_config: EngineConfig) -> Result<String, crate::Error> {
+    // The output first: a bad --out must not cost a bundle check, nor replace an input.
+    crate::output::check_file("--out", &req.out)?;
+    let mut inputs = vec![("--obs", req.obs.as_path())];
+    if let Some(n) = &req.noise {
+        inputs.push(("--noise", n.as_path()));
+    }
+    if let LanguageChoice::File(l) = &req.language {
+        inputs.push(("--lang", l.as_path()));
+    }
+    crate::output::check_not_input("--out", &req.out, &inputs)?;
     let bundle = Bundle::open(&req.model)?;
-    let obs = npz::read_observation(&req.obs)?;
+    let obs = npz::read_observation_for(&req.obs, &bundle.dims)?;
     obs.check(&bundle.dims)?;
     let language = match &req.language {
         LanguageChoice::Instruction(text) => bundle
@@ -56,7 +66,7 @@ pub fn run(req: &InferRequest, engine_config: EngineConfig) -> Result<String, cr
         LanguageChoice::File(path) => npz::read_language(path, bundle.dims.tokens, bundle.dims.lang_dim)?,
     };
     let noise = match &req.noise {
-        Some(path) => npz::read_noise(path)?,
+        Some(path) => npz::read_noise_for(path, &bundle.dims)?,
         None => Noise::Seeded(req.seed),
     };
     let k = match (noise.candidates(), req.candidates) {
@@ -73,6 +83,7 @@ pub fn run(req: &InferRequest, engine_config: EngineConfig) -> Result<String, cr
     let engine = Engine::load(engine_config)?;
     let mut policy = Policy::load(bundle, &engine)?;
     policy.check_candidates(k)?;
+    crate::profiling::memory::check_candidates_fit(&mut policy, &obs, &language, k)?;
     let chunk = policy.infer(&obs, &language, k, &noise)?;
     npz::write_chunk(&req.out, &chunk)?;
 

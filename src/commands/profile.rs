@@ -53,14 +53,29 @@ pub fn run(
     mut engine_config: EngineConfig,
     profiler: &Profiler,
 ) -> Result<String, crate::Error> {
-    let bundle = Bundle::open(&req.model)?;
-    // Every request problem is reported before ONNX Runtime is loaded.
+    // Every request problem is reported before anything is measured or even loaded.
     if let Some(p) = &req.plot {
         plot::check_path(p)?;
+        crate::output::check_file("--plot", p)?;
+    }
+    if let Some(p) = &req.json {
+        crate::output::check_file("--json", p)?;
+    }
+    if let Some(p) = &req.trace {
+        crate::output::check_file("--trace", p)?;
+    }
+    if let Some(d) = &req.ort_profile {
+        crate::output::check_dir("--ort-profile", d)?;
+    }
+    if let Some(ms) = req.latency_budget {
+        crate::profiling::check_budget(ms)?;
     }
     if req.iters == 0 {
         return Err(ProfilingError::Request("--iters must be at least 1".into()).into());
     }
+    let bundle = Bundle::open(&req.model)?;
+    // Ctrl-C ends the sweep early; what was measured is still reported.
+    let _ = crate::record::interrupt_flag();
     let (language, text) = super::instruction_language(&bundle, req.instruction.as_deref())?;
     let m = bundle.manifest.clone();
     let rate = crate::plan::control_rate(&m, None)?;
@@ -77,6 +92,10 @@ pub fn run(
         sim_pair(sim_config, req.seed).map_err(|e| PipelineError::Config(e.to_string()))?;
     let dims = bundle.dims;
     let mut images = ndarray::Array4::<u8>::zeros((dims.views, dims.height, dims.width, 3));
+    if let Some(&k_max) = req.candidates.iter().max() {
+        let obs = observe(&mut cameras, &arm.state(), &mut images).map_err(PipelineError::from)?;
+        crate::profiling::memory::check_candidates_fit(&mut policy, &obs, &language, k_max)?;
+    }
     let mut capture = || -> Result<_, crate::Error> {
         observe(&mut cameras, &arm.state(), &mut images)
             .map_err(|e| crate::Error::from(PipelineError::from(e)))
@@ -86,9 +105,13 @@ pub fn run(
     let mut progress = |done: usize, total: usize| {
         if req.progress && (last_print.elapsed().as_secs_f64() >= 1.0 || done == total) {
             last_print = Instant::now();
-            eprintln!(
-                "profile: {done}/{total} chunks, {:.1} s",
-                started.elapsed().as_secs_f64()
+            // Progress only: a stderr that cannot be written must not panic the sweep.
+            let _ = std::io::Write::write_fmt(
+                &mut std::io::stderr(),
+                format_args!(
+                    "profile: {done}/{total} chunks, {:.1} s\n",
+                    started.elapsed().as_secs_f64()
+                ),
             );
         }
     };
@@ -118,6 +141,7 @@ pub fn run(
         onnxruntime: engine.library().version.clone(),
         iters: req.iters,
         warmup: req.warmup,
+        interrupted: results.len() < req.candidates.len(),
         results,
         budget: None,
     };
@@ -148,10 +172,7 @@ pub fn run(
     if let Some(path) = &req.json {
         let text = serde_json::to_string_pretty(&report)
             .map_err(|e| ProfilingError::Request(format!("cannot encode the report: {e}")))?;
-        std::fs::write(path, text).map_err(|source| ProfilingError::Write {
-            path: path.clone(),
-            source,
-        })?;
+        crate::output::write_atomic("--json", path, text.as_bytes())?;
         let _ = writeln!(out, "json       {}", path.display());
     }
     if let Some(path) = &req.plot {

@@ -16,7 +16,7 @@ use crate::{
     engine::EngineConfig,
     pipeline::{self, MakeProducer, Pipeline, PipelineError, Producer, RunReport},
     plan::{self, Connected, Mode, RunPlan},
-    policy::Policy,
+    policy::{Policy, PolicyError},
     robot::RobotError,
     rt::{Clock, RealClock},
 };
@@ -113,8 +113,18 @@ pub fn run_with_reports(
             };
             #[cfg(unix)]
             let report = report.map_err(|e| with_link_counters(e, link.as_ref()));
-            let report = report?;
             let seed = plan.seed.wrapping_add(u64::from(episode));
+            let report = match report {
+                // A stop abandons the chunk in progress (large K): the episode ends there.
+                Err(PipelineError::Policy(PolicyError::Interrupted)) => {
+                    let _ = writeln!(
+                        out,
+                        "\nepisode {episode} (seed {seed})\n  stopped by interrupt in the middle of a chunk (discarded); the arm was left holding"
+                    );
+                    break;
+                }
+                r => r?,
+            };
             let _ = writeln!(
                 out,
                 "\nepisode {episode} (seed {seed})\n{}",

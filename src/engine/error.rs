@@ -49,9 +49,18 @@ pub enum EngineError {
         /// Whether `--fallback cpu` would help.
         can_fall_back: bool,
     },
-    /// ONNX Runtime refused a graph.
-    #[error("ONNX Runtime cannot create a session for {graph}: {message}")]
+    /// ONNX Runtime refused a graph: the file is not loadable (unknown operator, invalid
+    /// graph), which makes the bundle invalid.
+    #[error("ONNX Runtime cannot load {graph}: {message}. The bundle's graph is not loadable by this ONNX Runtime; re-export it with operators and opsets it supports")]
     Session {
+        /// The graph file.
+        graph: String,
+        /// ONNX Runtime's message (names the node and operator).
+        message: String,
+    },
+    /// ONNX Runtime could not prepare a session before reading the graph.
+    #[error("ONNX Runtime cannot set up a session for {graph}: {message}")]
+    SessionSetup {
         /// The graph file.
         graph: String,
         /// ONNX Runtime's message.
@@ -85,4 +94,17 @@ pub enum EngineError {
     /// Invalid engine settings.
     #[error("invalid engine setting: {0}")]
     Config(String),
+}
+
+impl EngineError {
+    /// Exit code (see [`crate::EXIT_CODES`]): a graph ONNX Runtime cannot load is an invalid
+    /// bundle (3), a setting that cannot work is bad input (2), the rest is ONNX Runtime or
+    /// the provider being unavailable (4).
+    pub fn exit_code(&self) -> i32 {
+        match self {
+            EngineError::Session { .. } => 3,
+            EngineError::Config(_) => 2,
+            _ => 4,
+        }
+    }
 }

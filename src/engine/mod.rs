@@ -124,8 +124,9 @@ impl Engine {
             ("inter_threads", config.inter_threads),
         ] {
             if v == Some(0) {
+                let flag = name.replace('_', "-");
                 return Err(EngineError::Config(format!(
-                    "{name} = 0; leave it unset for ONNX Runtime's default or give at least 1"
+                    "--{flag} / [runtime] {name} is 0; give at least 1, or leave it unset for the default"
                 )));
             }
         }
@@ -283,11 +284,12 @@ impl Engine {
                 self.library.providers.join(", ")
             )));
         }
-        let other = |e: ort::Error| Failure::Other(e.to_string());
+        // Failures before the graph is read are ONNX Runtime's, not the graph's.
+        let setup = |e: &dyn std::fmt::Display| Failure::Setup(e.to_string());
         let mut builder = Session::builder(&self.env)
-            .map_err(other)?
+            .map_err(|e| setup(&e))?
             .with_optimization_level(GraphOptimizationLevel::Level3)
-            .map_err(|e| Failure::Other(e.to_string()))?;
+            .map_err(|e| setup(&e))?;
         // Thread counts live in the environment's one pool (set at load); sessions use it.
         let profile_prefix = options.profile_prefix.clone().or_else(|| {
             self.config
@@ -296,9 +298,7 @@ impl Engine {
                 .map(|dir| dir.join(format!("ort-{}", label.trim_end_matches(".onnx"))))
         });
         if let Some(prefix) = &profile_prefix {
-            builder = builder
-                .with_profiling(prefix)
-                .map_err(|e| Failure::Other(e.to_string()))?;
+            builder = builder.with_profiling(prefix).map_err(|e| setup(&e))?;
         }
         let provider_options = provider::ProviderOptions {
             tensorrt: options.tensorrt.as_ref(),
@@ -309,9 +309,18 @@ impl Engine {
                 .map_err(Failure::Provider)?;
         commit(&mut builder).map_err(|e| {
             let msg = e.to_string();
-            // With CPU fallback disabled, ONNX Runtime reports a provider that cannot take the
-            // graph at commit time; anything else is a problem with the graph itself.
-            if provider != Provider::Cpu {
+            // ONNX Runtime checks the model (protobuf, graph, operators known to it) before
+            // any provider sees it: those codes mean the file, on every provider. With CPU
+            // fallback disabled, a provider that cannot take a valid graph fails later, with
+            // another code; on the CPU whatever remains is the graph's too.
+            let graph_fault = matches!(
+                e.code(),
+                ort::ErrorCode::InvalidGraph
+                    | ort::ErrorCode::InvalidProtobuf
+                    | ort::ErrorCode::NoModel
+                    | ort::ErrorCode::NoSuchFile
+            );
+            if provider != Provider::Cpu && !graph_fault {
                 Failure::Provider(format!("{label}: {msg}"))
             } else {
                 Failure::Other(msg)
@@ -331,6 +340,9 @@ pub struct SessionOptions {
 
 enum Failure {
     Provider(String),
+    /// ONNX Runtime could not set up a session builder (no graph involved yet).
+    Setup(String),
+    /// The graph itself cannot be loaded.
     Other(String),
 }
 
@@ -341,6 +353,10 @@ impl Failure {
                 provider,
                 reason,
                 can_fall_back: provider != Provider::Cpu,
+            },
+            Failure::Setup(message) => EngineError::SessionSetup {
+                graph: label.to_string(),
+                message,
             },
             Failure::Other(message) => EngineError::Session {
                 graph: label.to_string(),

@@ -90,17 +90,53 @@ impl Default for PipelineConfig {
     }
 }
 
+/// Longest `[pipeline] max_observation_age` (ms): an hour; older than that an observation
+/// describes another scene, and beyond it the value is a typo.
+pub const MAX_OBSERVATION_AGE_MS: f64 = 3_600_000.0;
+
+impl PipelineConfig {
+    /// Checks the settings against the chunk geometry (`horizon` actions per chunk, of which
+    /// `execute` play before the next takes over); the message names the key and the range.
+    pub fn validate(&self, execute: usize, horizon: usize) -> Result<(), String> {
+        // The chunk being replaced has at most `horizon - execute` actions left to fade from.
+        let blend_max = horizon.saturating_sub(execute);
+        if self.blend_steps == 0 {
+            return Err(format!(
+                "[pipeline] blend_steps is 0; give 1 to {blend_max} steps of cross-fade (horizon {horizon} - execute {execute})"
+            ));
+        }
+        if self.transition == Transition::Blend && self.blend_steps > blend_max {
+            return Err(format!(
+                "[pipeline] blend_steps is {}, but the chunk being replaced has at most {blend_max} actions left to blend with (horizon {horizon} - execute {execute}); give 1 to {blend_max}",
+                self.blend_steps
+            ));
+        }
+        if self.request_margin as usize > horizon {
+            return Err(format!(
+                "[pipeline] request_margin is {} steps, more than a whole chunk ({horizon}); give 0 to {horizon}",
+                self.request_margin
+            ));
+        }
+        Ok(())
+    }
+}
+
 mod millis {
     use serde::{Deserialize, Deserializer};
     use std::time::Duration;
     pub(super) fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Duration, D::Error> {
         let ms = f64::deserialize(d)?;
-        if !(ms.is_finite() && ms > 0.0) {
+        if ms <= 0.0 {
             return Err(serde::de::Error::custom(format!(
-                "{ms} ms must be a positive number"
+                "{ms:?} ms must be a positive number of milliseconds"
             )));
         }
-        Ok(Duration::from_secs_f64(ms / 1e3))
+        crate::rt::duration_from_millis(
+            "[pipeline] max_observation_age",
+            ms,
+            0.0..=super::MAX_OBSERVATION_AGE_MS,
+        )
+        .map_err(serde::de::Error::custom)
     }
 }
 
@@ -358,7 +394,14 @@ pub fn run_fast(
             if let Some(rec) = recorder {
                 recording::observation(rec, step, time_ns, &obs, &spec.views);
             }
-            let p = producer.produce(&obs, step, delay, spare.pop())?;
+            let p = match producer.produce(&obs, step, delay, spare.pop()) {
+                // Ctrl-C abandoned the chunk in progress: the episode ends as stopped.
+                Err(crate::policy::PolicyError::Interrupted) => {
+                    ran = step;
+                    break;
+                }
+                r => r?,
+            };
             if let Some(rec) = recorder {
                 // In virtual time the chunk becomes available when it arrives.
                 recording::chunk(

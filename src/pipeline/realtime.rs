@@ -371,6 +371,8 @@ impl Pipeline {
                                 ));
                             }
                         }
+                        // Ctrl-C abandoned the chunk in progress: a stop, not a failure.
+                        Err(PolicyError::Interrupted) => return latencies,
                         Err(e) => {
                             s.fail(e.into());
                             return latencies;

@@ -65,7 +65,7 @@ pub fn should_request(
     match active_obs_step {
         None => true,
         Some(o) => {
-            let latest = (horizon as u64).saturating_sub((d95 + margin) as u64);
+            let latest = (horizon as u64).saturating_sub(u64::from(d95) + u64::from(margin));
             now >= o + (execute as u64).min(latest)
         }
     }

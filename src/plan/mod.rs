@@ -51,6 +51,8 @@ pub struct RunRequest {
     pub transition: Option<Transition>,
     /// MCAP file to record to (overrides `[record] path`).
     pub record: Option<PathBuf>,
+    /// Replace an existing recording file (`--force`); without it one is refused.
+    pub force: bool,
     /// Virtual time, as fast as possible (evaluation) instead of real time.
     pub fast: bool,
     /// Inference delay in virtual time (overrides `[pipeline] simulated_delay_steps`).
@@ -83,6 +85,7 @@ impl RunRequest {
             duration_s: 10.0,
             transition: None,
             record: None,
+            force: false,
             fast: false,
             delay_steps: None,
             seed: 0,
@@ -182,6 +185,13 @@ impl RunPlan {
     /// Resolves and checks everything `req` asks for (bundle, instruction, rate, steps,
     /// safety, pipeline, robot, simulator) without loading ONNX Runtime.
     pub fn new(req: &RunRequest) -> Result<Self, crate::Error> {
+        let record = req
+            .record
+            .clone()
+            .or_else(|| req.config.record.path.clone())
+            .map(|p| (p, req.config.record.image_every.unwrap_or(10)));
+        // Values and output paths first: a typo must not cost a bundle check or a run.
+        check_outputs(req, record.as_ref().map(|(p, _)| p.as_path()))?;
         let bundle = Bundle::open(&req.model)?;
         let (language, instruction) =
             crate::commands::instruction_language(&bundle, req.instruction.as_deref())?;
@@ -216,11 +226,6 @@ impl RunPlan {
             Mode::RealTime
         };
         let sim = sim_config(&bundle, rate_hz, c.robot.sim_seed.unwrap_or(req.seed), c)?;
-        let record = req
-            .record
-            .clone()
-            .or_else(|| c.record.path.clone())
-            .map(|p| (p, c.record.image_every.unwrap_or(10)));
         Ok(Self {
             bundle,
             language,
@@ -246,11 +251,14 @@ impl RunPlan {
 /// The control rate: the config's, else the bundle's; must be a positive number of Hz whose
 /// period is a representable duration.
 pub fn control_rate(manifest: &Manifest, configured: Option<f64>) -> Result<f64, crate::Error> {
-    let rate = configured.unwrap_or(manifest.control.rate_hz);
+    let (rate, key) = match configured {
+        Some(r) => (r, "[robot] rate_hz of the config file"),
+        None => (manifest.control.rate_hz, "the bundle's [control] rate_hz"),
+    };
     // Below 1 mHz a period no longer means control; above 100 kHz no loop here keeps up.
     if !(rate.is_finite() && (1e-3..=1e5).contains(&rate)) {
         return Err(config_err(format!(
-            "robot.rate_hz is {rate}; give a control rate between 0.001 and 100000 Hz"
+            "{key} is {rate:?}; give a control rate between 0.001 and 100000 Hz"
         )));
     }
     Ok(rate)
@@ -275,6 +283,9 @@ pub fn pipeline_spec(
 ) -> Result<PipelineSpec, crate::Error> {
     safety.validate().map_err(config_err)?;
     let m = &bundle.manifest;
+    config
+        .validate(m.control.execute, m.action.horizon)
+        .map_err(config_err)?;
     Ok(PipelineSpec {
         timing: timing(m, rate_hz),
         config,
@@ -311,6 +322,33 @@ pub fn sim_config(
     Ok(sim)
 }
 
+/// Checks the run's output paths and `--latency-budget` before any work: each output must
+/// be creatable, and an existing recording is replaced only with `--force`.
+fn check_outputs(req: &RunRequest, record: Option<&std::path::Path>) -> Result<(), crate::Error> {
+    if let Some(ms) = req.latency_budget {
+        crate::profiling::check_budget(ms)?;
+    }
+    if let Some(path) = record {
+        crate::output::check_file("--record", path)?;
+        if !req.force && std::fs::symlink_metadata(path).is_ok_and(|m| m.is_file()) {
+            return Err(crate::output::OutputError {
+                flag: "--record".into(),
+                path: path.to_path_buf(),
+                problem: "already exists; pass --force to replace it, or choose a new file name"
+                    .into(),
+            }
+            .into());
+        }
+    }
+    if let Some(path) = &req.trace {
+        crate::output::check_file("--trace", path)?;
+    }
+    if let Some(dir) = &req.ort_profile {
+        crate::output::check_dir("--ort-profile", dir)?;
+    }
+    Ok(())
+}
+
 fn episode_steps(req: &RunRequest, rate: f64) -> Result<Steps, crate::Error> {
     if req.duration_s.is_nan() || req.duration_s <= 0.0 || req.episodes == 0 {
         return Err(config_err(
@@ -333,8 +371,9 @@ fn episode_steps(req: &RunRequest, rate: f64) -> Result<Steps, crate::Error> {
     let steps = (req.duration_s * rate).round();
     if !(1.0..1e15).contains(&steps) {
         return Err(config_err(format!(
-            "--duration {} s at {rate} Hz is {steps} control steps; give at least one step and at most 1e15",
-            req.duration_s
+            "--duration {:?} s at {rate} Hz is {steps:?} control steps; give at least {:?} s (one step) and at most 1e15 steps",
+            req.duration_s,
+            1.0 / rate
         )));
     }
     Ok(Steps::Count(steps as u64))

@@ -37,6 +37,20 @@ pub fn start_up(
     let started_at = SystemTime::now();
     profile_operators_into(&mut engine_config, plan.ort_profile.as_deref())?;
     let engine = Engine::load(engine_config)?;
+    // A K the machine cannot hold is refused before any chunk of it runs (the placement
+    // check runs one on a GPU provider).
+    if plan.latency_budget.is_none() && plan.candidates > crate::profiling::memory::PROBE_CANDIDATES
+    {
+        let mut policy = Policy::load(plan.bundle.clone(), &engine)?;
+        policy.check_candidates(plan.candidates)?;
+        let obs = first_observation(plan)?;
+        crate::profiling::memory::check_candidates_fit(
+            &mut policy,
+            &obs,
+            &plan.language,
+            plan.candidates,
+        )?;
+    }
     let mut lines =
         crate::commands::placement::startup_check(&plan.bundle, &engine, plan.candidates)?;
     if let Some(line) = apply_budget(plan, &engine)? {
@@ -92,10 +106,23 @@ impl Recording {
 
     /// Flushes and closes the file; returns the report line.
     pub fn finish(self) -> Result<String, crate::Error> {
-        let stats = self
-            .recorder
-            .finish()
-            .map_err(|e| config_err(e.to_string()))?;
+        let path = self.path.clone();
+        let stats = self.recorder.finish().map_err(|e| {
+            // The MCAP library's error hides the operating system's (disk full) as its source.
+            let mut why = e.to_string();
+            let mut source = std::error::Error::source(&e);
+            while let Some(s) = source {
+                let text = s.to_string();
+                if !why.contains(&text) {
+                    why = format!("{why}: {text}");
+                }
+                source = s.source();
+            }
+            config_err(format!(
+                "{why}\nthe recording {} is incomplete: it stops where writing failed and has no MCAP summary or end magic; everything written before that is kept and readable (mowam::record::read_recording reads such a file; `mcap recover` rewrites it whole)",
+                path.display()
+            ))
+        })?;
         Ok(format!(
             "recorded   {} ({} messages, {} dropped)\n",
             self.path.display(),

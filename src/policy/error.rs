@@ -40,6 +40,10 @@ pub enum PolicyError {
         /// What the contract says.
         expected: String,
     },
+    /// Ctrl-C or SIGTERM arrived between two denoising steps: the chunk was abandoned so
+    /// that a stop never waits for a long chunk (large K) to finish.
+    #[error("stopped by interrupt in the middle of a chunk; the chunk is discarded")]
+    Interrupted,
     /// A graph produced NaN or infinity; nothing from this chunk may reach the robot.
     #[error("{graph} produced a non-finite value in {output}{} at flat index {index}; the chunk is discarded", step.map(|s| format!(" at denoising step {s}")).unwrap_or_default())]
     NonFinite {

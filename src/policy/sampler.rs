@@ -119,6 +119,10 @@ pub(super) fn sample<B: Backend>(
     };
     let mut t_buf = Array1::<f32>::zeros(k);
     for (i, step) in steps.iter().enumerate() {
+        // One step of a large K can take seconds: a stop is not kept waiting for the rest.
+        if crate::record::interrupted() {
+            return Err(PolicyError::Interrupted);
+        }
         let _step_span = crate::stage_span!("denoise_step", step = i).entered();
         t_buf.fill(step.t);
         let t0 = Instant::now();

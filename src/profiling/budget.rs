@@ -4,11 +4,7 @@ use super::ProfilingError;
 
 /// The largest K whose p99 chunk latency (ms) fits `budget_ms`, from `(K, p99)` measurements.
 pub fn pick_candidates(measured: &[(usize, f64)], budget_ms: f64) -> Result<usize, ProfilingError> {
-    if !(budget_ms.is_finite() && budget_ms > 0.0) {
-        return Err(ProfilingError::Request(format!(
-            "latency budget {budget_ms} ms: give a positive number of milliseconds"
-        )));
-    }
+    check_budget(budget_ms)?;
     if let Some(k) = measured
         .iter()
         .filter(|(_, p99)| *p99 <= budget_ms)
@@ -27,6 +23,17 @@ pub fn pick_candidates(measured: &[(usize, f64)], budget_ms: f64) -> Result<usiz
         k,
         p99_ms,
     })
+}
+
+/// Checks `--latency-budget MS` before anything is measured: a positive, finite number.
+pub fn check_budget(budget_ms: f64) -> Result<(), ProfilingError> {
+    if budget_ms.is_finite() && budget_ms > 0.0 {
+        Ok(())
+    } else {
+        Err(ProfilingError::Request(format!(
+            "--latency-budget {budget_ms} ms: give a positive number of milliseconds"
+        )))
+    }
 }
 
 /// Parses `1,2,4,8`: positive, strictly increasing.

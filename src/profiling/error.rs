@@ -14,6 +14,9 @@ pub enum ProfilingError {
         /// Why.
         source: std::io::Error,
     },
+    /// An output path cannot be used, or its file could not be written whole.
+    #[error(transparent)]
+    Output(#[from] crate::output::OutputError),
     /// ONNX Runtime's profile file could not be read or parsed.
     #[error("ONNX Runtime profile {path}: {problem}")]
     OrtProfile {

@@ -19,7 +19,7 @@ mod summary;
 pub mod sweep;
 mod trace;
 
-pub use budget::{parse_candidates, pick_candidates};
+pub use budget::{check_budget, parse_candidates, pick_candidates};
 pub use error::ProfilingError;
 pub use sink::{global, install_global, record, Profiler, Sample, MAX_SAMPLES};
 pub use stage::{Stage, TARGET};

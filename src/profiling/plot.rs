@@ -29,10 +29,8 @@ pub fn write_plot(path: &Path, title: &str, results: &[KResult]) -> Result<(), P
             "nothing was measured to plot".into(),
         ));
     }
-    std::fs::write(path, svg(title, results)).map_err(|source| ProfilingError::Write {
-        path: path.to_path_buf(),
-        source,
-    })
+    crate::output::write_atomic("--plot", path, svg(title, results).as_bytes())
+        .map_err(ProfilingError::Output)
 }
 
 /// The SVG document.

@@ -63,6 +63,8 @@ pub struct SweepReport {
     pub results: Vec<KResult>,
     /// The budget asked for and the K it allows.
     pub budget: Option<BudgetChoice>,
+    /// Ctrl-C stopped the sweep: `results` holds the K values measured before it.
+    pub interrupted: bool,
 }
 
 /// The outcome of `--latency-budget`.
@@ -149,6 +151,12 @@ impl SweepReport {
         for r in &self.results {
             let _ = writeln!(s, "\nK = {}\n{}", r.k, super::format_table(&r.stages));
         }
+        if self.interrupted {
+            let _ = writeln!(
+                s,
+                "stopped    by interrupt: only the K values above were measured"
+            );
+        }
         if let Some(b) = &self.budget {
             match (b.k, &b.problem) {
                 (Some(k), _) => {
@@ -172,6 +180,10 @@ impl SweepReport {
 /// as the capture stage); `progress(done, total)` is called after every chunk. Stage times come
 /// from `profiler`, whose layer must be installed in the `tracing` subscriber; the measured
 /// chunks' samples are returned with the results (for a trace).
+///
+/// Ctrl-C (once a handler is installed, [`crate::record::interrupted`]) ends the sweep after
+/// the chunk in progress, or within it between denoising steps: the K values measured whole
+/// are returned, fewer than asked for; none measured is an error.
 pub fn sweep(
     policy: &mut Policy,
     language: &Language,
@@ -193,17 +205,36 @@ pub fn sweep(
     let mut done = 0;
     let mut results = Vec::new();
     let mut kept = Vec::new();
+    // `None`: stopped by interrupt.
     let mut one = |policy: &mut Policy, k: usize, i: usize| -> Result<_, crate::Error> {
+        if crate::record::interrupted() {
+            return Ok(None);
+        }
         let obs = {
             let _span = crate::stage_span!("capture").entered();
             capture()?
         };
-        let chunk = policy.infer(&obs, language, k, &Noise::Seeded(cfg.seed + i as u64))?;
-        Ok(chunk.timing)
+        match policy.infer(&obs, language, k, &Noise::Seeded(cfg.seed + i as u64)) {
+            Ok(chunk) => Ok(Some(chunk.timing)),
+            Err(crate::policy::PolicyError::Interrupted) => Ok(None),
+            Err(e) => Err(e.into()),
+        }
+    };
+    let stopped = |results: Vec<KResult>, kept| {
+        if results.is_empty() {
+            Err(ProfilingError::Request(
+                "stopped by interrupt before any candidate count was measured whole".into(),
+            )
+            .into())
+        } else {
+            Ok((results, kept))
+        }
     };
     for &k in &cfg.candidates {
         for i in 0..cfg.warmup {
-            one(policy, k, i)?;
+            if one(policy, k, i)?.is_none() {
+                return stopped(results, kept);
+            }
             done += 1;
             progress(done, total);
         }
@@ -213,7 +244,10 @@ pub fn sweep(
         let mut overhead = Vec::with_capacity(cfg.iters);
         let mut totals = Vec::with_capacity(cfg.iters);
         for i in 0..cfg.iters {
-            let t = one(policy, k, cfg.warmup + i)?;
+            let Some(t) = one(policy, k, cfg.warmup + i)? else {
+                profiler.take();
+                return stopped(results, kept);
+            };
             in_rt.push(t.in_runtime().as_secs_f64() * 1e3);
             overhead.push(t.overhead().as_secs_f64() * 1e3);
             totals.push(t.total.as_secs_f64() * 1e3);

@@ -50,10 +50,8 @@ pub fn write_chrome_trace(
         path: path.to_path_buf(),
         source: std::io::Error::other(e),
     })?;
-    std::fs::write(path, bytes).map_err(|source| ProfilingError::Write {
-        path: path.to_path_buf(),
-        source,
-    })
+    // Whole or not at all: a full disk must not leave a truncated trace.
+    crate::output::write_atomic("--trace", path, &bytes).map_err(ProfilingError::Output)
 }
 
 #[cfg(test)]

@@ -31,7 +31,7 @@ mod writer;
 
 pub use encode::topics;
 pub use error::RecordError;
-pub use interrupt::install_interrupt_flag;
+pub use interrupt::{install_interrupt_flag, interrupt_flag, interrupted};
 pub use read_back::{read_back, read_recording, ChannelInfo, RecordedMessage, Recording};
 pub use records::{ActionSource, Images, LinkEvent, LogLevel, Record, SafetyKind, MAX_ACTION_DIM};
 pub use sender::RecordSender;

@@ -90,19 +90,37 @@ pub fn read_recording(path: &Path) -> Result<Recording, RecordError> {
         });
     }
 
-    let stream =
-        mcap::MessageStream::new_with_options(&buf, mcap::read::Options::IgnoreEndMagic.into())
-            .map_err(|source| RecordError::Mcap {
-                path: path.to_owned(),
-                source,
-            })?;
-    for item in stream {
-        let message = match item {
-            Ok(m) => m,
-            Err(e) => {
+    // Hand the MCAP reader only records whose sizes are sane, and cap every record it
+    // buffers: a damaged size field must stop the reading there, not ask for terabytes.
+    let (end, damage) = sane_prefix(&buf);
+    let mut reader = mcap::sans_io::MessageReader::new_with_options(
+        mcap::sans_io::LinearReaderOptions::default()
+            .with_skip_end_magic(true)
+            .with_record_length_limit(MAX_RECORD),
+    );
+    let mut rest = &buf[..end];
+    loop {
+        let message = match reader.next_event() {
+            None => break,
+            Some(Err(e)) => {
                 recording.stopped_early = Some(e.to_string());
                 break;
             }
+            Some(Ok(mcap::sans_io::MessageReadEvent::ReadRequest(n))) => {
+                let take = n.min(rest.len());
+                if take == 0 {
+                    // The reader wants more than the file (or its sane part) holds.
+                    recording.stopped_early = Some(damage.clone().unwrap_or_else(|| {
+                        "the file ends inside a record: it was cut short".into()
+                    }));
+                    break;
+                }
+                reader.insert(take).copy_from_slice(&rest[..take]);
+                reader.notify_read(take);
+                rest = &rest[take..];
+                continue;
+            }
+            Some(Ok(mcap::sans_io::MessageReadEvent::Message(m))) => m,
         };
         let channel = &message.channel;
         if !recording.channels.contains_key(&channel.topic) {
@@ -131,7 +149,7 @@ pub fn read_recording(path: &Path) -> Result<Recording, RecordError> {
     }
 
     // The summary also names channels that never got a message.
-    if recording.stopped_early.is_none() && buf.ends_with(mcap::MAGIC) {
+    if recording.stopped_early.is_none() && end == buf.len() && buf.ends_with(mcap::MAGIC) {
         if let Ok(Some(summary)) = mcap::Summary::read(&buf) {
             recording.complete = true;
             for channel in summary.channels.values() {
@@ -145,6 +163,66 @@ pub fn read_recording(path: &Path) -> Result<Recording, RecordError> {
     Ok(recording)
 }
 
+/// The most a chunk may hold uncompressed: the writer's chunks are about 1 MiB; anything
+/// far beyond is a damaged size field.
+const MAX_CHUNK: u64 = 256 << 20;
+
+/// The largest record the reader buffers (an image message is a few MiB at most).
+const MAX_RECORD: usize = 256 << 20;
+
+/// How much of `buf` holds whole top-level records with sane sizes (after the start magic),
+/// and why the scan stopped short, if it did. Each record is `opcode: u8, length: u64 LE,
+/// body`; a chunk's body starts with its start and end times (u64 each) and its
+/// uncompressed size (u64), which must be at most [`MAX_CHUNK`].
+fn sane_prefix(buf: &[u8]) -> (usize, Option<String>) {
+    let mut at = mcap::MAGIC.len();
+    while at < buf.len() {
+        let rest = &buf[at..];
+        if rest == mcap::MAGIC {
+            return (buf.len(), None); // the end magic
+        }
+        let Some(header) = rest.get(..9) else {
+            return (at, None); // torn inside a record header: the reader reports the cut
+        };
+        let opcode = header[0];
+        let len = u64::from_le_bytes(header[1..9].try_into().unwrap_or([0xff; 8]));
+        let body_len = usize::try_from(len).unwrap_or(usize::MAX);
+        // A record cut short by the end of the file is the torn tail of a crashed run: the
+        // reader keeps what of it can be read (a chunk is decompressed as far as it goes).
+        let body = rest.get(9..).unwrap_or_default();
+        let cut = body.len() < body_len;
+        let body = &body[..body_len.min(body.len())];
+        if opcode == mcap::records::op::CHUNK {
+            let uncompressed = body
+                .get(16..24)
+                .and_then(|b| b.try_into().ok())
+                .map(u64::from_le_bytes);
+            match uncompressed {
+                Some(n) if n <= MAX_CHUNK => {}
+                Some(n) => {
+                    return (
+                        at,
+                        Some(format!(
+                            "a chunk at byte {at} claims {n} bytes uncompressed (at most {MAX_CHUNK} are written): the file is damaged there"
+                        )),
+                    )
+                }
+                None if cut => return (at, None),
+                None => return (at, Some(format!("a chunk at byte {at} is too short"))),
+            }
+        }
+        if cut {
+            return (buf.len(), None);
+        }
+        at += 9 + body_len;
+        if opcode == mcap::records::op::FOOTER {
+            // Only the end magic may follow the footer.
+            return (buf.len().min(at + mcap::MAGIC.len()), None);
+        }
+    }
+    (buf.len(), None)
+}
+
 fn channel_info(channel: &mcap::Channel<'_>) -> ChannelInfo {
     let (schema_name, schema_encoding, schema) = match &channel.schema {
         Some(s) => (s.name.clone(), s.encoding.clone(), s.data.to_vec()),
@@ -155,5 +233,69 @@ fn channel_info(channel: &mcap::Channel<'_>) -> ChannelInfo {
         schema_name,
         schema_encoding,
         schema,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::record::{ActionSource, Record, RecordOptions, Recorder};
+
+    fn recording(dir: &Path) -> Vec<u8> {
+        let path = dir.join("r.mcap");
+        let recorder = Recorder::create(&path, RecordOptions::default()).unwrap();
+        let sender = recorder.sender();
+        for step in 0..50u64 {
+            let a = Record::action(step, step * 1000, &[0.5; 7], ActionSource::Hold).unwrap();
+            let _ = sender.try_record(a);
+        }
+        recorder.finish().unwrap();
+        std::fs::read(&path).unwrap()
+    }
+
+    /// Byte offset of the first chunk record.
+    fn first_chunk(buf: &[u8]) -> usize {
+        let mut at = mcap::MAGIC.len();
+        while buf[at] != mcap::records::op::CHUNK {
+            let len = u64::from_le_bytes(buf[at + 1..at + 9].try_into().unwrap());
+            at += 9 + len as usize;
+        }
+        at
+    }
+
+    #[test]
+    fn a_chunk_claiming_terabytes_stops_the_reading_there() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut buf = recording(dir.path());
+        let whole = {
+            std::fs::write(dir.path().join("ok.mcap"), &buf).unwrap();
+            read_recording(&dir.path().join("ok.mcap")).unwrap()
+        };
+        assert!(whole.complete && whole.messages.len() >= 50);
+        let at = first_chunk(&buf);
+        // The uncompressed size sits after the opcode, the length and two u64 times.
+        buf[at + 9 + 16..at + 9 + 24].copy_from_slice(&(5u64 << 40).to_le_bytes());
+        let path = dir.path().join("bad.mcap");
+        std::fs::write(&path, &buf).unwrap();
+        let read = read_recording(&path).unwrap();
+        assert!(!read.complete);
+        let why = read.stopped_early.unwrap();
+        assert!(
+            why.contains("damaged") && why.contains("uncompressed"),
+            "{why}"
+        );
+    }
+
+    #[test]
+    fn a_record_length_claiming_exabytes_is_refused_not_allocated() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut buf = recording(dir.path());
+        let at = first_chunk(&buf);
+        // The chunk record's own length: far beyond the file.
+        buf[at + 1..at + 9].copy_from_slice(&(1u64 << 62).to_le_bytes());
+        let path = dir.path().join("bad.mcap");
+        std::fs::write(&path, &buf).unwrap();
+        let read = read_recording(&path).unwrap();
+        assert!(!read.complete && read.stopped_early.is_some(), "{read:?}");
     }
 }

@@ -125,9 +125,85 @@ impl Clock for ManualClock {
     }
 }
 
+/// `secs` seconds as a [`Duration`], or a message naming `what` (the flag or key the value
+/// came from). `Duration::from_secs_f64` panics on NaN, negatives and values past ~584 billion
+/// years, so every user-derived float goes through here (or [`period_of_rate`],
+/// [`duration_from_millis`]) instead.
+pub fn duration_from_secs(what: &str, secs: f64) -> Result<Duration, String> {
+    Duration::try_from_secs_f64(secs).map_err(|_| {
+        format!("{what} is {secs:?} s, which is not a duration; give a finite, non-negative number")
+    })
+}
+
+/// The period of `hz` ticks per second, named `what` in the message; `hz` must lie within
+/// `range` (which the caller picks so that the period means something for that loop).
+pub fn period_of_rate(
+    what: &str,
+    hz: f64,
+    range: std::ops::RangeInclusive<f64>,
+) -> Result<Duration, String> {
+    if !(hz.is_finite() && range.contains(&hz) && hz > 0.0) {
+        return Err(format!(
+            "{what} is {hz:?} Hz; give a rate from {:?} to {:?} Hz",
+            range.start(),
+            range.end()
+        ));
+    }
+    duration_from_secs(what, 1.0 / hz)
+}
+
+/// `ms` milliseconds as a [`Duration`], named `what` in the message; `ms` must lie within
+/// `range`.
+pub fn duration_from_millis(
+    what: &str,
+    ms: f64,
+    range: std::ops::RangeInclusive<f64>,
+) -> Result<Duration, String> {
+    if !(ms.is_finite() && range.contains(&ms)) {
+        return Err(format!(
+            "{what} is {ms:?} ms; give a number of milliseconds from {:?} to {:?}",
+            range.start(),
+            range.end()
+        ));
+    }
+    duration_from_secs(what, ms / 1e3)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn float_conversions_refuse_what_a_duration_cannot_hold_and_name_the_value() {
+        assert_eq!(
+            duration_from_secs("x", 1.5).unwrap(),
+            Duration::from_millis(1500)
+        );
+        for bad in [f64::NAN, -1.0, 1e300, f64::INFINITY] {
+            let e = duration_from_secs("--delay-ms", bad).unwrap_err();
+            assert!(e.contains("--delay-ms"), "{e}");
+        }
+        assert_eq!(
+            period_of_rate("rate", 20.0, 0.1..=1e4).unwrap(),
+            Duration::from_millis(50)
+        );
+        for bad in [1e-300, 0.0, -5.0, 1e300, f64::NAN] {
+            let e = period_of_rate("--feedback-hz", bad, 0.1..=1e4).unwrap_err();
+            assert!(
+                e.contains("--feedback-hz") && e.contains("0.1 to 10000.0 Hz"),
+                "{e}"
+            );
+        }
+        assert!(
+            duration_from_millis("max_observation_age", 1e300, 0.0..=3.6e6)
+                .unwrap_err()
+                .contains("1e300 ms")
+        );
+        assert_eq!(
+            duration_from_millis("d", 0.0, 0.0..=1.0).unwrap(),
+            Duration::ZERO
+        );
+    }
 
     #[test]
     fn manual_clock_sleepers_wake_when_time_is_moved_past_their_deadline() {

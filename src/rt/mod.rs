@@ -8,6 +8,8 @@ pub mod clock;
 pub mod stats;
 pub mod threads;
 
-pub use clock::{Clock, ManualClock, RealClock};
+pub use clock::{
+    duration_from_millis, duration_from_secs, period_of_rate, Clock, ManualClock, RealClock,
+};
 pub use stats::DurationHistogram;
 pub use threads::{CorePlan, RtStatus, ThreadRole};

@@ -62,6 +62,9 @@ pub enum TaskError {
     /// A request that cannot work (counts, paths, options).
     #[error("{0}")]
     Request(String),
+    /// An output path cannot be used, or a file could not be written whole.
+    #[error(transparent)]
+    Output(#[from] crate::output::OutputError),
     /// A file could not be written or read.
     #[error("{path}: {message}")]
     Io {

@@ -121,7 +121,7 @@ impl Line {
         match &self.spec {
             EmulatorPort::Pty { link } => {
                 if let Some(link) = link {
-                    let _ = std::fs::remove_file(link);
+                    remove_link(link);
                 }
                 self.port = None;
                 self._slave = None;
@@ -166,19 +166,66 @@ impl Line {
 impl Drop for Line {
     fn drop(&mut self) {
         if let EmulatorPort::Pty { link: Some(link) } = &self.spec {
-            let _ = std::fs::remove_file(link);
+            remove_link(link);
         }
     }
 }
 
-/// Points `link` at `target`, replacing an existing link atomically.
+/// Whether `path` is a symbolic link (and so ours to replace or remove: the emulator never
+/// touches a regular file, a directory or a device someone put there).
+fn is_symlink(path: &Path) -> bool {
+    std::fs::symlink_metadata(path).is_ok_and(|m| m.file_type().is_symlink())
+}
+
+/// Removes `link` if it is a symbolic link.
+fn remove_link(link: &Path) {
+    if is_symlink(link) {
+        let _ = std::fs::remove_file(link);
+    }
+}
+
+/// Points `link` at `target`, replacing an existing symbolic link atomically. Anything else
+/// at `link` is refused, never deleted.
 fn point_link(link: &Path, target: &Path) -> Result<(), EmulatorError> {
     let err = |error| EmulatorError::Link {
         link: link.to_path_buf(),
         error,
     };
-    let tmp = link.with_extension("mowam-tmp");
-    let _ = std::fs::remove_file(&tmp);
+    if std::fs::symlink_metadata(link).is_ok() && !is_symlink(link) {
+        return Err(err(io::Error::new(
+            io::ErrorKind::AlreadyExists,
+            "it exists and is not a symbolic link; the emulator replaces only its own links: choose another --link path or remove it",
+        )));
+    }
+    let mut tmp = link.as_os_str().to_owned();
+    tmp.push(".mowam-tmp");
+    let tmp = PathBuf::from(tmp);
+    remove_link(&tmp);
     std::os::unix::fs::symlink(target, &tmp).map_err(err)?;
     std::fs::rename(&tmp, link).map_err(err)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_link_path_that_is_not_a_symlink_is_refused_and_kept() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("mowam-arm");
+        std::fs::write(&file, b"someone's data").unwrap();
+        let e = point_link(&file, Path::new("/dev/null")).unwrap_err();
+        assert!(e.to_string().contains("not a symbolic link"), "{e}");
+        assert_eq!(std::fs::read(&file).unwrap(), b"someone's data");
+        remove_link(&file);
+        assert!(file.exists(), "only links are removed");
+
+        // A link of ours is replaced, then removed.
+        let link = dir.path().join("arm-link");
+        point_link(&link, Path::new("/dev/null")).unwrap();
+        point_link(&link, Path::new("/dev/zero")).unwrap();
+        assert_eq!(std::fs::read_link(&link).unwrap(), Path::new("/dev/zero"));
+        remove_link(&link);
+        assert!(!is_symlink(&link));
+    }
 }

@@ -930,7 +930,11 @@ fn hard_wins(wanted: &Limits, sent: &Limits) -> Vec<String> {
     let axes = wanted.joints.iter().zip(sent.joints.iter()).enumerate();
     for (name, w, s) in axes
         .map(|(i, (w, s))| (format!("joint {i}"), w, s))
-        .chain(std::iter::once(("gripper".to_string(), &wanted.gripper, &sent.gripper)))
+        .chain(std::iter::once((
+            "gripper".to_string(),
+            &wanted.gripper,
+            &sent.gripper,
+        )))
     {
         for (part, a, b) in [
             ("min", w.min, s.min),
@@ -1379,11 +1383,17 @@ mod tests {
             let e = check_hello(&config, &h).unwrap_err();
             assert!(e.contains(needle), "{needle}: {e}");
         };
-        bad(|h| h.capabilities = Capabilities::GRIPPER, "joint setpoints");
+        bad(
+            |h| h.capabilities = Capabilities::GRIPPER,
+            "joint setpoints",
+        );
         bad(|h| h.setpoint_capacity = 0, "setpoint_capacity 0");
         bad(|h| h.tick_period_us = 0, "must be positive");
         bad(|h| h.feedback_period_us = 0, "must be positive");
-        bad(|h| h.feedback_period_us = 150_000, "timeout_ms to at least 300");
+        bad(
+            |h| h.feedback_period_us = 150_000,
+            "timeout_ms to at least 300",
+        );
         let mut seven = config.clone();
         seven.expected_joints = Some(6);
         assert!(check_hello(&seven, &good).unwrap_err().contains("7 joints"));
