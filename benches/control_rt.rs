@@ -31,9 +31,9 @@ fn repo() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
 }
 
-fn episodes(k: usize, count: u32, seconds: f64) -> Vec<RunReport> {
+fn episodes(k: usize, count: u32, seconds: f64, rate_hz: f64) -> Vec<RunReport> {
     let mut config = Config::default();
-    config.robot.rate_hz = Some(100.0);
+    config.robot.rate_hz = Some(rate_hz);
     // The tiny policy asks for more motion than the arm can follow (the tracking check would
     // rightly stop it); what is measured here is the control loop's timing, not the policy.
     config.safety.max_tracking_error = 1e3;
@@ -71,19 +71,26 @@ fn us(d: Duration) -> f64 {
 
 fn main() {
     let full = std::env::args().any(|a| a == "--bench");
-    let (count, seconds) = if full { (3, 10.0) } else { (1, 0.5) };
+    // The smoke run under `cargo test` is a debug build beside other tests: a chunk there can
+    // take longer than 10 steps at 100 Hz (the start-up check then refuses the run), so it
+    // checks that the bench works at 25 Hz; the figures come from the release bench at 100 Hz.
+    let (count, seconds, rate_hz) = if full {
+        (3, 10.0, 100.0)
+    } else {
+        (1, 1.0, 25.0)
+    };
     println!(
-        "control_rt: 100 Hz on the simulated arm, mowam-tiny, {count} episode(s) x {seconds} s (machine: {})",
+        "control_rt: {rate_hz} Hz on the simulated arm, mowam-tiny, {count} episode(s) x {seconds} s (machine: {})",
         mowam::profiling::sweep::machine_description()
     );
     let steal0 = steal_ms();
-    let baseline = episodes(1, count, seconds);
+    let baseline = episodes(1, count, seconds, rate_hz);
     let steal1 = steal_ms();
     let loaded = {
         let _hog = Hog::start(Some(CorePlan::of_process()));
         // The hog keeps the inference cores saturated whatever K costs; K = 2 also runs the
         // verifier. (A debug build in test mode is too slow for more than one candidate.)
-        episodes(if full { 2 } else { 1 }, count, seconds)
+        episodes(if full { 2 } else { 1 }, count, seconds, rate_hz)
     };
     let steal2 = steal_ms();
     let p99_base: Vec<Duration> = baseline.iter().map(|r| r.jitter.quantile(0.99)).collect();
