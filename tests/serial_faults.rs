@@ -10,7 +10,6 @@ mod serial_harness;
 
 use std::{sync::Arc, time::Duration};
 
-use firmware_bridge::controller_to_host::Mode;
 use mowam::{
     record::{read_back, RecordOptions, Recorder},
     robot::{
@@ -371,16 +370,7 @@ fn host_limits_are_configured_and_every_applied_command_respects_them() {
     let d = drive(&mut rig.arm, 1500 * MS, sideways, |_| {});
     // Where the arm ended: hold it, and once the controller holds, take in feedback measured
     // since (the arm's joints are those of the feedback its last apply took in).
-    rig.arm.apply(&Command::Hold).unwrap();
-    assert!(
-        wait_until(EVENT_TIMEOUT, || mode_now(&rig.emulator) == Mode::Holding),
-        "the controller never held"
-    );
-    assert!(
-        wait_for_fresh_feedback(&rig.emulator, &rig.arm),
-        "no feedback since the hold"
-    );
-    rig.arm.apply(&Command::Hold).unwrap();
+    hold_and_settle(&mut rig);
     let q0 = rig.arm.joints()[0];
     let host = rig.arm.link().stats();
     let emu = rig.emulator.stop();

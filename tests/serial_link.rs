@@ -5,7 +5,6 @@ mod serial_harness;
 
 use std::time::{Duration, Instant};
 
-use firmware_bridge::controller_to_host::Mode;
 use mowam::robot::{
     emulator::Faults,
     serial::{LinkStatus, SerialArm, SerialConfig, SerialError},
@@ -87,15 +86,7 @@ fn hold_is_sent_as_hold_and_stops_motion() {
     assert!(s.holds_sent - before >= d.steps * 9 / 10, "{s}");
     // Holding: once the holds are in, the state no longer moves. The controller holds, and
     // the arm takes in feedback measured since.
-    assert!(
-        wait_until(EVENT_TIMEOUT, || mode_now(&rig.emulator) == Mode::Holding),
-        "the controller never held"
-    );
-    assert!(
-        wait_for_fresh_feedback(&rig.emulator, &rig.arm),
-        "no feedback since the hold"
-    );
-    rig.arm.apply(&Command::Hold).unwrap();
+    hold_and_settle(&mut rig);
     let a = rig.arm.state().ee_position;
     drive(
         &mut rig.arm,

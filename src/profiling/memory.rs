@@ -150,14 +150,8 @@ fn meminfo_kib(text: &str, key: &str) -> Option<u64> {
 }
 
 fn status_kib(key: &str) -> Option<u64> {
-    let status = std::fs::read_to_string("/proc/self/status").ok()?;
-    let line = status.lines().find(|l| l.starts_with(key))?;
-    line[key.len()..]
-        .trim()
-        .trim_end_matches("kB")
-        .trim()
-        .parse()
-        .ok()
+    // /proc/self/status writes its sizes as /proc/meminfo does: `Key:   123 kB`.
+    meminfo_kib(&std::fs::read_to_string("/proc/self/status").ok()?, key)
 }
 
 #[cfg(test)]

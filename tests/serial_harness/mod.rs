@@ -228,3 +228,20 @@ pub fn mode_now(emulator: &ControllerEmulator) -> firmware_bridge::controller_to
         |(_, m)| *m,
     )
 }
+
+/// Holds the arm where it is and takes in the state measured once it is held: sends Hold,
+/// waits until the controller holds and has sent feedback since, and applies another Hold so
+/// the arm takes that feedback in. Panics (failing the test) if an event never comes.
+pub fn hold_and_settle(rig: &mut Rig) {
+    rig.arm.apply(&Command::Hold).unwrap();
+    assert!(
+        wait_until(EVENT_TIMEOUT, || mode_now(&rig.emulator)
+            == firmware_bridge::controller_to_host::Mode::Holding),
+        "the controller never held"
+    );
+    assert!(
+        wait_for_fresh_feedback(&rig.emulator, &rig.arm),
+        "no feedback since the hold"
+    );
+    rig.arm.apply(&Command::Hold).unwrap();
+}
