@@ -549,19 +549,6 @@ fn a_full_disk_leaves_whole_files_or_none_and_one_clear_error() {
     assert!(leftovers(d).is_empty() && leftovers(&data).is_empty());
 }
 
-/// Whether process `pid` has a SIGINT handler installed (SigCgt in /proc): the moment from
-/// which a SIGINT is a request to stop, not a kill.
-fn catches_sigint(pid: u32) -> bool {
-    std::fs::read_to_string(format!("/proc/{pid}/status"))
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find_map(|l| l.strip_prefix("SigCgt:"))
-                .and_then(|h| u64::from_str_radix(h.trim(), 16).ok())
-        })
-        .is_some_and(|mask| mask & (1 << (libc::SIGINT - 1)) != 0)
-}
-
 /// Class: long loops and Ctrl-C. A virtual-time run, an evaluation, a collection and a
 /// profile sweep that would each take hours stop soon after SIGINT, saying so.
 #[test]
@@ -626,7 +613,7 @@ fn sigint_stops_every_long_loop() {
         let out_reader = drain(child.stdout.take().map(|p| Box::new(p) as _));
         let err_reader = drain(child.stderr.take().map(|p| Box::new(p) as _));
         assert!(
-            common::wait_until(LIMIT, || catches_sigint(pid)),
+            common::wait_until(LIMIT, || common::catches_sigint(pid)),
             "{cmd:?} never installed its SIGINT handler"
         );
         let signalled = std::time::Instant::now();

@@ -282,6 +282,11 @@ fn every_refusal_has_a_documented_exit_code() {
             2,
             &[flag, "at least 1"],
         );
+        fails(
+            mowam_run().args([flag, "100000", "doctor"]),
+            2,
+            &[flag, "at most 256"],
+        );
     }
 
     // An operator ONNX Runtime does not know: the verifier's one Squeeze renamed (same
@@ -344,6 +349,16 @@ fn settings_that_cannot_work_are_refused_not_replaced() {
             "[pipeline]\nblend_steps = 0\n",
             &[][..],
             &["blend_steps is 0", "1 to 22"][..],
+        ),
+        (
+            "[robot]\nstate_frame_base = [nan, 0, 0]\n",
+            &[],
+            &["robot.state_frame_base", "finite"],
+        ),
+        (
+            "[pipeline]\nsimulated_delay_steps = 4294967295\n",
+            &[],
+            &["[pipeline] simulated_delay_steps = 4294967295"],
         ),
         (
             "[pipeline]\nblend_steps = 1000\ntransition = \"blend\"\n",

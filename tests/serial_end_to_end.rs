@@ -154,3 +154,58 @@ fn no_controller_at_start_up_is_a_robot_fault() {
         "{err}"
     );
 }
+
+/// Ctrl-C while the host is still handshaking with a controller that never answers (a pty
+/// nobody answers on, give-up time ten minutes) stops the run at once, with nothing enabled.
+#[test]
+fn ctrl_c_while_connecting_stops_at_once() {
+    use serialport::SerialPort;
+    use std::io::Read;
+    let (mut master, slave) = serialport::TTYPort::pair().expect("pty");
+    let path = slave.name().expect("pty name");
+    master
+        .set_timeout(Duration::from_millis(100))
+        .expect("timeout");
+    let mut child = mowam_run()
+        .args(["run", "--duration", "5", "--quiet", "--robot"])
+        .arg(format!("serial:{path}?give_up_ms=600000"))
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn run");
+    // The host is in the handshake once a whole frame (its Hello) arrives on the line.
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let mut frames = 0;
+    let mut buf = [0u8; 256];
+    while frames < 2 && Instant::now() < deadline {
+        if let Ok(n) = master.read(&mut buf) {
+            frames += buf[..n].iter().filter(|&&b| b == 0).count();
+        }
+    }
+    assert!(frames >= 2, "the host never sent its Hello");
+    // SAFETY: kill(2) on the pid of a child this test spawned and has not reaped.
+    unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
+    let signalled = Instant::now();
+    let ended = wait_until(Duration::from_secs(30), || {
+        child.try_wait().unwrap().is_some()
+    });
+    if !ended {
+        let _ = child.kill();
+    }
+    let out = child.wait_with_output().unwrap();
+    drop(slave);
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr),
+    );
+    assert!(
+        ended,
+        "run ignored Ctrl-C while connecting\n{stdout}\n{stderr}"
+    );
+    assert_eq!(out.status.code(), Some(0), "{stdout}\n{stderr}");
+    assert!(
+        stdout.contains("stopped    by interrupt; nothing was enabled"),
+        "{stdout}\n{stderr}"
+    );
+    println!("stopped {:?} after Ctrl-C", signalled.elapsed());
+}

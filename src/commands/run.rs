@@ -82,6 +82,8 @@ pub fn run_with_reports(
     let mut episodes = 0u32;
     let mut task_name = None;
     let mut reports = Vec::new();
+    // Whether a robot was ever connected (and so may have moved), for the stop message.
+    let mut connected_any = false;
     let ran = (|| -> Result<(), crate::Error> {
         for episode in 0..plan.episodes {
             if stop.load(Ordering::Relaxed) {
@@ -89,7 +91,10 @@ pub fn run_with_reports(
             }
             // One clock for the pipeline and the link, so link events line up with the rest.
             let clock: Arc<dyn Clock> = Arc::new(RealClock::new());
-            let connected = plan.connect(episode, &clock, sender.as_ref())?;
+            let Some(connected) = plan.connect(episode, &clock, sender.as_ref())? else {
+                break; // interrupted while connecting
+            };
+            connected_any = true;
             #[cfg(unix)]
             let link = connected.link.clone();
             #[cfg(unix)]
@@ -177,7 +182,15 @@ pub fn run_with_reports(
         started.started_at,
     )?);
     if stop.load(Ordering::Relaxed) {
-        let _ = writeln!(out, "stopped    by interrupt; the arm was left holding");
+        let _ = writeln!(
+            out,
+            "stopped    by interrupt; {}",
+            if connected_any {
+                "the arm was left holding"
+            } else {
+                "nothing was enabled (it came before the robot was connected)"
+            }
+        );
     }
     Ok(RunOutcome {
         summary: out,

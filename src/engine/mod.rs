@@ -116,6 +116,10 @@ impl std::fmt::Debug for Engine {
     }
 }
 
+/// The most threads a pool may be given: ONNX Runtime pins each to cores with an affinity
+/// string of bounded length, and far fewer than this already oversubscribe any machine.
+pub const MAX_THREADS: usize = 256;
+
 impl Engine {
     /// Loads ONNX Runtime (once per process) for `config`.
     pub fn load(config: EngineConfig) -> Result<Self, EngineError> {
@@ -123,10 +127,15 @@ impl Engine {
             ("intra_threads", config.intra_threads),
             ("inter_threads", config.inter_threads),
         ] {
+            let flag = name.replace('_', "-");
             if v == Some(0) {
-                let flag = name.replace('_', "-");
                 return Err(EngineError::Config(format!(
                     "--{flag} / [runtime] {name} is 0; give at least 1, or leave it unset for the default"
+                )));
+            }
+            if let Some(n) = v.filter(|&n| n > MAX_THREADS) {
+                return Err(EngineError::Config(format!(
+                    "--{flag} / [runtime] {name} is {n}; give at most {MAX_THREADS} (one per core is the useful most), or leave it unset for the default"
                 )));
             }
         }

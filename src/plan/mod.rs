@@ -202,6 +202,12 @@ impl RunPlan {
         if let Some(t) = req.transition {
             pipeline.transition = t;
         }
+        // Named as the user gave it, for the messages.
+        let delay_source = match (req.delay_steps, pipeline.simulated_delay_steps) {
+            (Some(_), _) => "--delay-steps",
+            (None, Some(_)) => "[pipeline] simulated_delay_steps",
+            (None, None) => "the default inference delay",
+        };
         let delay_steps = req
             .delay_steps
             .or(pipeline.simulated_delay_steps)
@@ -220,7 +226,7 @@ impl RunPlan {
                 spec.timing.execute,
                 spec.timing.horizon,
             )
-            .map_err(|e| config_err(format!("--delay-steps {delay_steps}: {e}")))?;
+            .map_err(|e| config_err(format!("{delay_source} = {delay_steps}: {e}")))?;
             Mode::Virtual { delay_steps }
         } else {
             Mode::RealTime

@@ -6,7 +6,9 @@ use serde::Deserialize;
 
 use super::RunPlan;
 #[cfg(unix)]
-use crate::robot::serial::{host_limits, serial_pair, LinkMonitor, LinkRecorder, SerialConfig};
+use crate::robot::serial::{
+    host_limits, serial_pair, LinkMonitor, LinkRecorder, SerialConfig, SerialError,
+};
 use crate::{
     pipeline::PipelineError,
     record::RecordSender,
@@ -106,13 +108,13 @@ pub struct Connected {
 impl RunPlan {
     /// Connects the robot for episode `episode`: a simulator scene reset with the episode's
     /// seed, or the serial controller (a fresh handshake) with its twin. `clock` and
-    /// `recorder` time-stamp and record link events.
+    /// `recorder` time-stamp and record link events. `None`: Ctrl-C came while connecting.
     pub fn connect(
         &self,
         episode: u32,
         clock: &Arc<dyn Clock>,
         recorder: Option<&RecordSender>,
-    ) -> Result<Connected, crate::Error> {
+    ) -> Result<Option<Connected>, crate::Error> {
         let seed = self.seed.wrapping_add(u64::from(episode));
         match &self.robot {
             RobotSpec::Sim => {
@@ -127,13 +129,13 @@ impl RunPlan {
                     }
                     None => (Box::new(io), None),
                 };
-                Ok(Connected {
+                Ok(Some(Connected {
                     arm,
                     cameras: Box::new(cameras),
                     task,
                     #[cfg(unix)]
                     link: None,
-                })
+                }))
             }
             #[cfg(unix)]
             RobotSpec::Serial(config) => {
@@ -147,21 +149,26 @@ impl RunPlan {
                     .get_or_insert_with(|| host_limits(&self.spec.safety, self.rate_hz));
                 // A controller that does not answer, or cannot be used, is a robot fault (exit
                 // 6), at start-up as mid-run; a setting that cannot work is bad input (exit 2).
-                let (arm, cameras) = serial_pair(config, self.sim.clone(), seed, link_recorder)
-                    .map_err(|e| {
-                        if e.is_robot_side() {
-                            PipelineError::Robot(crate::robot::RobotError(e.to_string()))
-                        } else {
-                            PipelineError::Config(e.to_string())
+                let (arm, cameras) =
+                    match serial_pair(config, self.sim.clone(), seed, link_recorder) {
+                        Ok(pair) => pair,
+                        // Stopped before anything was enabled: the run ends as a stopped one.
+                        Err(SerialError::Interrupted { .. }) => return Ok(None),
+                        Err(e) if e.is_robot_side() => {
+                            return Err(PipelineError::Robot(crate::robot::RobotError(
+                                e.to_string(),
+                            ))
+                            .into())
                         }
-                    })?;
+                        Err(e) => return Err(PipelineError::Config(e.to_string()).into()),
+                    };
                 let link = arm.monitor();
-                Ok(Connected {
+                Ok(Some(Connected {
                     arm: Box::new(arm),
                     cameras: Box::new(cameras),
                     task: None,
                     link: Some(link),
-                })
+                }))
             }
         }
     }

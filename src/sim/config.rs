@@ -205,6 +205,14 @@ impl SimConfig {
             "non-finite",
             "finite coordinates",
         )?;
+        check(
+            self.state_frame_base
+                .iter()
+                .all(|v| v.is_finite() && v.abs() <= 1e6),
+            "robot.state_frame_base",
+            "non-finite or beyond 1e6 m",
+            "finite coordinates in metres",
+        )?;
         let a = &self.appearance;
         check(
             a.ambient.is_finite() && (0.0..=1.0).contains(&a.ambient),

@@ -160,6 +160,15 @@ impl SerialConfig {
                 ),
             );
         }
+        if self.lead > Duration::from_secs(1) {
+            return bad(
+                "lead (lead_ms)",
+                format!(
+                    "{} ms is more than a second: setpoints would be due that far ahead of the arm; give 0 to 1000",
+                    self.lead.as_millis()
+                ),
+            );
+        }
         if self.max_lead < self.lead {
             return bad("max_lead", "must not be below lead".into());
         }
@@ -201,6 +210,7 @@ mod tests {
                 "half the link timeout",
             ),
             ("/dev/x?give_up_ms=50", "shorter than the link timeout"),
+            ("/dev/x?lead_ms=18446744073709551615", "lead_ms"),
         ] {
             let e = SerialConfig::from_spec(spec).unwrap_err().to_string();
             assert!(e.contains(needle), "{spec}: {e}");

@@ -419,7 +419,22 @@ impl SerialLink {
             move || link_main(&s, tx),
         )
         .map_err(SerialError::Thread)?;
-        let first = rx.recv();
+        // Wait for the first handshake, but not past a Ctrl-C: with a long give-up time an
+        // absent controller would otherwise keep the process from stopping.
+        let first = loop {
+            match rx.recv_timeout(READ_POLL * 4) {
+                Err(mpsc::RecvTimeoutError::Timeout) if crate::record::interrupted() => {
+                    shared.stop.store(true, Ordering::SeqCst);
+                    let _ = thread.join();
+                    return Err(SerialError::Interrupted {
+                        path: shared.path.clone(),
+                    });
+                }
+                Err(mpsc::RecvTimeoutError::Timeout) => {}
+                Ok(result) => break Ok(result),
+                Err(mpsc::RecvTimeoutError::Disconnected) => break Err(()),
+            }
+        };
         let link = Self {
             shared,
             thread: Some(thread),
@@ -428,7 +443,7 @@ impl SerialLink {
         match first {
             Ok(Ok(())) => Ok(link),
             Ok(Err(e)) => Err(e),
-            Err(_) => Err(SerialError::NotConnected {
+            Err(()) => Err(SerialError::NotConnected {
                 path: link.shared.path.clone(),
                 reason: "the link thread stopped".into(),
                 waited_ms: link.shared.epoch.elapsed().as_millis() as u64,

@@ -87,6 +87,12 @@ pub enum SerialError {
     /// The link thread could not be started.
     #[error("cannot start the serial link thread: {0}")]
     Thread(std::io::Error),
+    /// Ctrl-C (or SIGTERM) came while the host was still connecting; nothing was enabled.
+    #[error("stopped by interrupt while connecting to the controller on {path}")]
+    Interrupted {
+        /// The device.
+        path: String,
+    },
 }
 
 impl SerialError {
