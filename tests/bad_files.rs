@@ -324,6 +324,10 @@ fn outputs_and_values_are_checked_before_any_work() {
             vec!["--record", "cannot create files in /proc"],
         ),
         (
+            vec!["run", "--model", nowhere, "--record", "/dev/null"],
+            vec!["--record", "not a regular file"],
+        ),
+        (
             vec!["run", "--model", nowhere, "--trace", missing],
             vec!["--trace", "does not exist"],
         ),

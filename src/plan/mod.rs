@@ -336,6 +336,14 @@ fn check_outputs(req: &RunRequest, record: Option<&std::path::Path>) -> Result<(
     }
     if let Some(path) = record {
         crate::output::check_file("--record", path)?;
+        if std::fs::metadata(path).is_ok_and(|m| !m.is_file()) {
+            return Err(crate::output::OutputError {
+                flag: "--record".into(),
+                path: path.to_path_buf(),
+                problem: "is not a regular file; an MCAP recording is written to a file (its writer seeks back to finish the header), give a file name".into(),
+            }
+            .into());
+        }
         if !req.force && std::fs::symlink_metadata(path).is_ok_and(|m| m.is_file()) {
             return Err(crate::output::OutputError {
                 flag: "--record".into(),
