@@ -400,3 +400,50 @@ fn the_hosts_own_disable_at_shutdown_is_never_a_lost_link() {
     assert_eq!(report.sessions, 25, "one Hello per run, none after a close");
     assert_safe(&report);
 }
+
+/// Faulted feedback can come before the Fault message, or alone (the message lost on the
+/// line): from the first sign of a fault the host sends nothing more — no setpoint, no Hold,
+/// no heartbeat — and still stops the run naming the code.
+#[test]
+fn the_first_sign_of_a_fault_stops_every_frame_even_without_the_fault_message() {
+    let mut rig = rig(Faults::NONE, None, |_| {});
+    rig.emulator
+        .set_feedback_fault(FeedbackFault::FaultMessageLost);
+    let emulator = &rig.emulator;
+    let mut raised = false;
+    let mut at_fault: Option<u64> = None;
+    let d = drive(&mut rig.arm, 10_000 * MS, circle, |t| {
+        if !raised && t > 500 * MS {
+            emulator.raise_fault(FaultCode(0x8001), 0);
+            raised = true;
+        }
+        if raised && at_fault.is_none() {
+            let r = emulator.report();
+            if r.modes.last().is_some_and(|(_, m)| *m == Mode::Faulted) {
+                at_fault = Some(r.frames_received);
+            }
+        }
+    });
+    let (_, why) = d.error.expect("the fault ends the drive");
+    assert!(why.contains("0x8001"), "{why}");
+    let host = rig.arm.link().stats();
+    assert!(
+        eventually(Duration::from_secs(10), || rig
+            .emulator
+            .report()
+            .bytes_received
+            >= host.bytes_sent),
+        "every byte the host wrote arrived"
+    );
+    let report = rig.emulator.stop();
+    let at_fault = at_fault.expect("the emulator faulted during the drive");
+    let after = report.frames_received - at_fault;
+    // Frames already on their way when the controller faulted, and those sent before the
+    // host read the first faulted feedback (one feedback period, 10 ms): a few at most, not
+    // the setpoints and heartbeats of a whole link timeout.
+    assert!(
+        after <= 4,
+        "{after} frames reached the faulted controller: {host}"
+    );
+    assert_eq!(report.sessions, 1, "no Hello: {report:?}");
+}

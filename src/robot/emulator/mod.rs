@@ -226,6 +226,9 @@ pub enum FeedbackFault {
     NonFinite,
     /// One joint fewer than the handshake said.
     MissingJoint,
+    /// Feedback as measured, but the Fault message of a fault is lost on the line: the host
+    /// learns of the fault from faulted feedback alone.
+    FaultMessageLost,
 }
 
 /// A running emulated controller. Stops when dropped.

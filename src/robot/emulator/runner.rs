@@ -469,6 +469,11 @@ impl Runner {
         if !self.line.is_plugged() {
             return;
         }
+        if matches!(msg, ControllerMessage::Fault(_))
+            && self.feedback_fault == FeedbackFault::FaultMessageLost
+        {
+            return;
+        }
         let kind = match msg {
             ControllerMessage::State(_) => Kind::Feedback,
             ControllerMessage::Nak(_) => Kind::Nak,
@@ -476,7 +481,9 @@ impl Runner {
         };
         let damaged;
         let msg = match (msg, self.feedback_fault) {
-            (ControllerMessage::State(fb), f) if f != FeedbackFault::None => {
+            (ControllerMessage::State(fb), f)
+                if matches!(f, FeedbackFault::NonFinite | FeedbackFault::MissingJoint) =>
+            {
                 let mut fb = fb.clone();
                 match f {
                     FeedbackFault::NonFinite => {
@@ -487,7 +494,7 @@ impl Runner {
                     FeedbackFault::MissingJoint => {
                         fb.joints.pop();
                     }
-                    FeedbackFault::None => {}
+                    FeedbackFault::None | FeedbackFault::FaultMessageLost => {}
                 }
                 damaged = ControllerMessage::State(fb);
                 &damaged

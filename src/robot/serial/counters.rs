@@ -88,7 +88,8 @@ link_counters! {
     reconnects,
     /// Handshakes that failed and were retried.
     handshake_failures,
-    /// Pipeline commands dropped because the link was down.
+    /// Pipeline commands not sent: the link was down, or no usable state feedback of this
+    /// session was there to build a setpoint on.
     commands_dropped,
     /// Largest time between two frames sent while the link was up (µs): what the
     /// controller's watchdog has to tolerate.
@@ -176,7 +177,7 @@ impl fmt::Display for LinkStats {
             f,
             "{} rejected (crc {}, cobs {}, short {}, long {}, peer {}), {} naks ({} late), {} send errors, \
              {} state gaps, {} unusable states (non-finite {}, wrong joint count {}), {} heartbeats missed, \
-             {} faults ({} recovered), lost {} times, reconnected {} times, {} commands dropped while down, \
+             {} faults ({} recovered), lost {} times, reconnected {} times, {} commands not sent (link down, or no usable state to build on), \
              largest gap between frames sent {:.1} ms",
             r.total(),
             r.crc,

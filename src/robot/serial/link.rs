@@ -128,6 +128,10 @@ pub enum SendError {
     /// The write failed or timed out.
     #[error("writing to the serial device failed: {0}")]
     Io(io::Error),
+    /// The controller reported a latched fault: the host sends it nothing more (nothing was
+    /// written) until a recovery handshake, if one is allowed.
+    #[error("the controller is faulted; the host sends it nothing more")]
+    Faulted,
 }
 
 /// The controller's limits, as learned at a handshake.
@@ -168,6 +172,9 @@ struct Shared {
     stop: AtomicBool,
     /// The host is ending the session itself (Disable on its way): what follows is not a loss.
     closing: AtomicBool,
+    /// The controller showed a latched fault (Fault, faulted feedback or a Nak Faulted) in
+    /// this session: nothing more is sent.
+    fault_seen: AtomicBool,
     /// The controller acknowledged the shutdown Disable.
     disable_acked: AtomicBool,
     recorder: Option<LinkRecorder>,
@@ -228,6 +235,11 @@ impl Shared {
     }
 
     fn send(&self, msg: &HostMessage, require_up: bool) -> Result<(), SendError> {
+        if self.fault_seen.load(Ordering::SeqCst) {
+            // A latched fault asks for a person: no setpoint, Hold, heartbeat or Disable
+            // from the first sign of it (a recovery handshake clears this first).
+            return Err(SendError::Faulted);
+        }
         let frame = encode_frame(msg);
         let mut guard = lock(&self.writer);
         if require_up && self.status() != LinkStatus::Up {
@@ -400,6 +412,7 @@ impl SerialLink {
             stop: AtomicBool::new(false),
             closing: AtomicBool::new(false),
             disable_acked: AtomicBool::new(false),
+            fault_seen: AtomicBool::new(false),
             recorder,
             warnings,
             last_outage_us: AtomicU64::new(0),
@@ -767,6 +780,8 @@ fn handshake(
     rx.session = session;
     rx.last_feedback_seq = None;
     shared.peer_version.store(0, Ordering::Relaxed);
+    // A new session (a recovery the operator allowed) may be spoken to again.
+    shared.fault_seen.store(false, Ordering::SeqCst);
     // A new session may be a new controller clock (after a reboot): learn it afresh.
     shared.clock_offset_us.store(NO_OFFSET, Ordering::Relaxed);
     shared.session.store(session, Ordering::SeqCst);
@@ -811,7 +826,10 @@ fn handshake(
         )));
     }
     let in_force = match &shared.config.limits {
-        None => hard.clone(),
+        None => {
+            check_watchdog(&shared.config, &hard).map_err(HandshakeError::Fatal)?;
+            hard.clone()
+        }
         Some(wanted) => {
             // Never looser than the hard limits, so the controller cannot refuse them as such.
             let limits = hard.intersect(wanted).map_err(|e| {
@@ -819,6 +837,8 @@ fn handshake(
                     "the host's limits and its hard limits leave nothing to move in: {e}"
                 ))
             })?;
+            // Refused before anything is configured: the watchdog time is known from GetLimits.
+            check_watchdog(&shared.config, &limits).map_err(HandshakeError::Fatal)?;
             let msg = HostMessage::ConfigureLimits(limits.clone());
             exchange(shared, rx, &msg, "ConfigureLimits", |m| match m {
                 ControllerMessage::Ack(a) if a.of == HostMessageType::ConfigureLimits => {
@@ -854,7 +874,6 @@ fn handshake(
             limits
         }
     };
-    check_watchdog(&shared.config, &in_force).map_err(HandshakeError::Fatal)?;
     *lock(&shared.limits) = Some(ControllerLimits { hard, in_force });
     exchange(shared, rx, &HostMessage::Enable, "Enable", |m| match m {
         ControllerMessage::Ack(a) if a.of == HostMessageType::Enable => Some(Ok(())),
@@ -1081,10 +1100,12 @@ fn serve(shared: &Shared, rx: &mut Rx, sup: &mut Supervisor) -> Served {
         }
         let duties = sup.poll(now);
         if let Some(reason) = duties.lost {
+            // Once the controller showed a fault the host sends nothing, heartbeats included,
+            // so supervision may call the link lost first: it is still that fault.
             return Served::Lost {
                 reason: reason.to_string(),
                 port_broken: false,
-                fault: None,
+                fault: pending_fault.map(|(_, code)| (code, 0)),
             };
         }
         if duties.heartbeat_missed {
@@ -1121,6 +1142,7 @@ fn serve(shared: &Shared, rx: &mut Rx, sup: &mut Supervisor) -> Served {
                 }
                 match fb.mode {
                     Mode::Faulted => {
+                        shared.fault_seen.store(true, Ordering::SeqCst);
                         let at = pending_fault.map_or(epoch.elapsed(), |(at, _)| at);
                         pending_fault = Some((at, fb.fault));
                     }
@@ -1134,6 +1156,7 @@ fn serve(shared: &Shared, rx: &mut Rx, sup: &mut Supervisor) -> Served {
                 }
             }
             ControllerMessage::Fault(f) => {
+                shared.fault_seen.store(true, Ordering::SeqCst);
                 // The Fault message carries the detail: it wins over faulted feedback.
                 lost = Some((
                     format!(
@@ -1151,6 +1174,7 @@ fn serve(shared: &Shared, rx: &mut Rx, sup: &mut Supervisor) -> Served {
                     ));
                 }
                 NakReason::Faulted => {
+                    shared.fault_seen.store(true, Ordering::SeqCst);
                     pending_fault.get_or_insert((epoch.elapsed(), FaultCode::NONE));
                 }
                 NakReason::NotEnabled => {
@@ -1178,10 +1202,11 @@ fn serve(shared: &Shared, rx: &mut Rx, sup: &mut Supervisor) -> Served {
             return Served::Lost {
                 reason: format!("the device failed: {e}"),
                 port_broken: true,
-                fault: None,
+                fault: pending_fault.map(|(_, code)| (code, 0)),
             };
         }
         if let Some((reason, fault)) = lost {
+            let fault = fault.or(pending_fault.map(|(_, code)| (code, 0)));
             if shared.closing.load(Ordering::SeqCst) && fault.is_none() {
                 return Served::Stopped;
             }

@@ -132,7 +132,14 @@ impl Supervisor {
         if now >= self.next_heartbeat {
             // Counters skip 0, which the controller uses for "no heartbeat yet".
             self.heartbeat_sent = self.heartbeat_sent.wrapping_add(1).max(1);
-            self.next_heartbeat = now + self.t.heartbeat_period;
+            // On a fixed schedule, so the lateness of each poll does not stretch the period;
+            // after a stall longer than a period, start again from now (no burst).
+            let next = self.next_heartbeat + self.t.heartbeat_period;
+            self.next_heartbeat = if next <= now {
+                now + self.t.heartbeat_period
+            } else {
+                next
+            };
             d.heartbeat = Some(self.heartbeat_sent);
         }
         d
@@ -263,5 +270,24 @@ mod tests {
         assert_eq!(s.down_for(9500 * MS), 500 * MS);
         assert!(!s.should_give_up(11000 * MS));
         assert!(s.should_give_up(11001 * MS));
+    }
+
+    #[test]
+    fn heartbeats_keep_their_period_when_polls_are_late() {
+        let mut sup = sup();
+        let start = Duration::from_secs(1);
+        sup.up(start);
+        // Polls every 5 ms, as the link's reads time out; feedback echoes each heartbeat.
+        let mut sent = 0;
+        let mut t = start;
+        while t < start + Duration::from_secs(1) {
+            if let Some(c) = sup.poll(t).heartbeat {
+                sent += 1;
+                sup.feedback(t, c);
+            }
+            t += Duration::from_millis(5) + Duration::from_micros(700);
+        }
+        // 1 s / 25 ms = 40 (41 counting the one at the start), however late each poll.
+        assert!((40..=41).contains(&sent), "{sent} heartbeats in 1 s");
     }
 }
