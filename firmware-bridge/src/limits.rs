@@ -434,6 +434,54 @@ impl Limits {
         Ok(())
     }
 
+    /// Every value with its field, in wire order (the limits block's, and the checks'):
+    /// each joint's and the gripper's `min`, `max`, `max_velocity`; the workspace minimum
+    /// and maximum per axis; the two speeds; the watchdog times. For comparing two sets of
+    /// limits field by field.
+    pub fn fields(&self) -> impl Iterator<Item = (LimitField, f64)> + '_ {
+        let axis = |a: &AxisLimit, f: [LimitField; 3]| {
+            [
+                (f[0], f64::from(a.min)),
+                (f[1], f64::from(a.max)),
+                (f[2], f64::from(a.max_velocity)),
+            ]
+        };
+        let joints = self.joints.iter().enumerate().flat_map(move |(i, a)| {
+            let (min, max, vel) = joint_fields(i);
+            axis(a, [min, max, vel])
+        });
+        let (gmin, gmax, gvel) = GRIPPER_FIELDS;
+        let ws = &self.workspace;
+        let box_min = (0..3u8).map(|i| {
+            (
+                LimitField::WorkspaceMin(i),
+                f64::from(ws.min[usize::from(i)]),
+            )
+        });
+        let box_max = (0..3u8).map(|i| {
+            (
+                LimitField::WorkspaceMax(i),
+                f64::from(ws.max[usize::from(i)]),
+            )
+        });
+        joints
+            .chain(axis(&self.gripper, [gmin, gmax, gvel]))
+            .chain(box_min)
+            .chain(box_max)
+            .chain([
+                (LimitField::LinearSpeed, f64::from(self.max_linear_speed)),
+                (LimitField::AngularSpeed, f64::from(self.max_angular_speed)),
+                (
+                    LimitField::HoldAfter,
+                    f64::from(self.watchdog.hold_after_us),
+                ),
+                (
+                    LimitField::FaultAfter,
+                    f64::from(self.watchdog.fault_after_us),
+                ),
+            ])
+    }
+
     /// The tightest limits both `self` and `other` allow: ranges intersected, speeds and
     /// watchdog times the smaller. The result is within both (a host sends its wanted
     /// limits intersected with the controller's hard ones, so the controller cannot refuse
@@ -611,6 +659,19 @@ mod tests {
             fewer.validate_within(&hard),
             err(LimitsProblem::JointCount, LimitField::JointCount)
         );
+    }
+
+    #[test]
+    fn fields_come_in_wire_order() {
+        let l = limits();
+        let fields: Vec<_> = l.fields().collect();
+        assert_eq!(fields.len(), 3 * 3 + 3 + 6 + 4);
+        assert_eq!(fields[0], (LimitField::JointMin(0), -1.0));
+        assert_eq!(fields[5].0, LimitField::JointVelocity(1));
+        assert_eq!(fields[9], (LimitField::GripperMin, 0.0));
+        assert_eq!(fields[12].0, LimitField::WorkspaceMin(0));
+        assert_eq!(fields[15].0, LimitField::WorkspaceMax(0));
+        assert_eq!(fields[21], (LimitField::FaultAfter, 200_000.0));
     }
 
     #[test]

@@ -71,10 +71,7 @@ pub use report::{EmulatorEvent, EmulatorReport};
 
 use firmware_bridge::controller_to_host::FaultCode;
 
-use crate::{
-    robot_model::kinematics as kin,
-    sim::{hand, SimConfig, SimError},
-};
+use crate::sim::{hand, SimConfig, SimError};
 
 /// How the emulated controller runs.
 #[derive(Debug, Clone, PartialEq)]
@@ -121,13 +118,7 @@ impl Default for EmulatorConfig {
 pub fn panda_hard_limits() -> Limits {
     // Keeps f32 limits inside the f64 ones the simulated arm enforces.
     const MARGIN: f64 = 1e-4;
-    let joints = (0..kin::JOINTS)
-        .map(|i| AxisLimit {
-            min: (kin::JOINT_LOWER[i] + MARGIN) as f32,
-            max: (kin::JOINT_UPPER[i] - MARGIN) as f32,
-            max_velocity: kin::JOINT_VELOCITY[i] as f32,
-        })
-        .collect();
+    let joints = crate::robot_model::joint_limits(MARGIN).collect();
     Limits {
         joints,
         gripper: AxisLimit {

@@ -79,14 +79,9 @@ const MAX_DIVERGENCE: f64 = 0.25;
 /// with the hard limits keeps its). The link sends these intersected with the hard limits
 /// the controller reports, at every handshake.
 pub fn host_limits(safety: &SafetyConfig, rate_hz: f64) -> Limits {
-    let joint = |i: usize| AxisLimit {
-        min: kin::JOINT_LOWER[i] as f32,
-        max: kin::JOINT_UPPER[i] as f32,
-        max_velocity: kin::JOINT_VELOCITY[i] as f32,
-    };
     let rate = rate_hz.max(1e-3) as f32;
     Limits {
-        joints: (0..JOINTS).map(joint).collect(),
+        joints: crate::robot_model::joint_limits(0.0).collect(),
         gripper: AxisLimit {
             min: 0.0,
             max: hand::MAX_WIDTH as f32,

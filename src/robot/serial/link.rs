@@ -18,7 +18,7 @@ use firmware_bridge::{
     },
     encode_frame,
     host_to_controller::{Heartbeat, Hello, HostMessage, HostMessageType},
-    limits::{LimitsError, LimitsKind},
+    limits::{LimitField, LimitsError, LimitsKind},
     DecodeError, Decoder, Limits, PROTOCOL_VERSION,
 };
 use serialport::{ClearBuffer, SerialPort};
@@ -960,41 +960,14 @@ fn check_hello(config: &SerialConfig, hello: &ControllerHello) -> Result<(), Str
 /// The fields where the limits sent differ from the host's own: where the controller's hard
 /// limit is the stricter one (watchdog times excepted: the host leaves those to the firmware).
 fn hard_wins(wanted: &Limits, sent: &Limits) -> Vec<String> {
-    let mut out = Vec::new();
-    let axes = wanted.joints.iter().zip(sent.joints.iter()).enumerate();
-    for (name, w, s) in axes
-        .map(|(i, (w, s))| (format!("joint {i}"), w, s))
-        .chain(std::iter::once((
-            "gripper".to_string(),
-            &wanted.gripper,
-            &sent.gripper,
-        )))
-    {
-        for (part, a, b) in [
-            ("min", w.min, s.min),
-            ("max", w.max, s.max),
-            ("max_velocity", w.max_velocity, s.max_velocity),
-        ] {
-            if a != b {
-                out.push(format!("{name} {part}"));
-            }
-        }
-    }
-    for (i, axis) in ["x", "y", "z"].iter().enumerate() {
-        if wanted.workspace.min[i] != sent.workspace.min[i] {
-            out.push(format!("workspace min {axis}"));
-        }
-        if wanted.workspace.max[i] != sent.workspace.max[i] {
-            out.push(format!("workspace max {axis}"));
-        }
-    }
-    if wanted.max_linear_speed != sent.max_linear_speed {
-        out.push("max_linear_speed".into());
-    }
-    if wanted.max_angular_speed != sent.max_angular_speed {
-        out.push("max_angular_speed".into());
-    }
-    out
+    wanted
+        .fields()
+        .zip(sent.fields())
+        .filter(|((field, a), (_, b))| {
+            a != b && !matches!(field, LimitField::HoldAfter | LimitField::FaultAfter)
+        })
+        .map(|((field, _), _)| field.to_string())
+        .collect()
 }
 
 /// The heartbeat period must keep the watchdog in force fed with room for a lost heartbeat.
