@@ -31,6 +31,9 @@ pub enum Error {
     /// The controller emulator was given a setting that cannot work, or cannot open its line.
     #[error(transparent)]
     Emulator(#[from] crate::robot::emulator::EmulatorError),
+    /// A policy served elsewhere, or serving one, failed.
+    #[error(transparent)]
+    Remote(#[from] crate::remote::RemoteError),
     /// A request the command line cannot make as given (no bundle or language named, a log
     /// filter that does not parse); the message says what to pass.
     #[error("{0}")]
@@ -64,7 +67,7 @@ impl Error {
         ),
         (
             6,
-            "robot fault (the arm was left holding, or no usable controller answered)",
+            "robot fault (the arm was left holding, or no usable controller or policy server answered)",
         ),
         (
             130,
@@ -89,6 +92,9 @@ impl Error {
             | Error::Output(_) => 2,
             Error::Bundle(_) => 3,
             Error::Engine(e) => e.exit_code(),
+            Error::Remote(r)
+            | Error::Policy(P::Remote(r))
+            | Error::Pipeline(Pl::Policy(P::Remote(r))) => r.exit_code(),
             Error::Policy(p) | Error::Pipeline(Pl::Policy(p)) => match p {
                 P::Engine(e) => e.exit_code(),
                 P::Input { .. } | P::Request(_) => 2,
@@ -184,6 +190,19 @@ mod tests {
             crate::robot::emulator::EmulatorError::Config("--tick-hz".into()).into(),
             Error::Usage("no bundle given".into()),
             Error::Output(io()),
+            crate::remote::RemoteError::Config("--max-clients 0".into()).into(),
+            crate::remote::RemoteError::Lost {
+                url: "ws://a:1/".into(),
+                away_ms: 5000,
+                limit_ms: 5000,
+                why: "reset".into(),
+            }
+            .into(),
+            PipelineError::Policy(PolicyError::Remote(crate::remote::RemoteError::Server {
+                url: "ws://a:1/".into(),
+                message: "boom".into(),
+            }))
+            .into(),
         ]
     }
 
@@ -202,13 +221,14 @@ mod tests {
             Error::Emulator(_) => 8,
             Error::Usage(_) => 9,
             Error::Output(_) => 10,
+            Error::Remote(_) => 11,
         }
     }
 
     #[test]
     fn every_exit_code_is_in_the_table_and_every_error_code_of_the_table_is_returned() {
         let samples = samples();
-        let mut seen = [false; 11];
+        let mut seen = [false; 12];
         for e in &samples {
             seen[variant(e)] = true;
         }

@@ -37,6 +37,7 @@ pub mod plan;
 pub mod policy;
 pub mod profiling;
 pub mod record;
+pub mod remote;
 pub mod robot;
 pub mod robot_model;
 pub mod rt;

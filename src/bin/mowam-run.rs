@@ -108,6 +108,35 @@ enum Command {
     /// Success rates per task for several K, in and out of distribution, and motion ADE, on
     /// the simulated arm in virtual time.
     Eval(EvalArgs),
+    /// Serve a bundle over openpi's websocket protocol, for `run --policy remote:` on a
+    /// robot or any openpi client (docs/remote-policy.md).
+    Serve(ServeArgs),
+}
+
+#[derive(Args)]
+struct ServeArgs {
+    /// Bundle directory (default: [model] dir, else the committed mini bundle).
+    #[arg(long, value_name = "DIR")]
+    model: Option<PathBuf>,
+    /// Address to listen on (0.0.0.0:PORT for every interface; port 0 picks a free one).
+    #[arg(long, value_name = "ADDR", default_value = "127.0.0.1:8000")]
+    listen: String,
+    /// File whose first line is the API key clients must send (`Authorization: Api-Key …`).
+    #[arg(long, value_name = "FILE")]
+    api_key_file: Option<PathBuf>,
+    /// K for requests that do not say (`mowam/candidates`).
+    #[arg(long, short = 'k', default_value_t = 1)]
+    candidates: usize,
+    /// Noise seed base for requests that give none: request n uses SEED + n.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Clients connected at once; more are refused (HTTP 503). Requests of connected
+    /// clients queue for the one inference thread.
+    #[arg(long, value_name = "N", default_value_t = 4)]
+    max_clients: usize,
+    /// Largest message a client may send (MiB).
+    #[arg(long, value_name = "MIB", default_value_t = 64.0)]
+    max_message_mb: f64,
 }
 
 #[derive(Args)]
@@ -136,6 +165,9 @@ struct EvalArgs {
     /// Also write the results as JSON.
     #[arg(long, value_name = "FILE")]
     json: Option<PathBuf>,
+    /// Where chunks come from: `local`, or `remote:ws://HOST:PORT[?…]` (as for `run`).
+    #[arg(long, value_parser = parse_policy)]
+    policy: Option<mowam::plan::PolicySpec>,
 }
 
 #[derive(Args)]
@@ -173,6 +205,11 @@ fn parse_duration(s: &str) -> Result<f64, String> {
 
 fn parse_robot(s: &str) -> Result<mowam::plan::RobotSpec, String> {
     s.parse()
+}
+
+fn parse_policy(s: &str) -> Result<mowam::plan::PolicySpec, String> {
+    s.parse()
+        .map_err(|e: mowam::remote::RemoteError| e.to_string())
 }
 
 /// Tasks named on the command line (`all` expands to every task).
@@ -248,6 +285,11 @@ struct RunArgs {
     /// a serial line.
     #[arg(long, value_parser = parse_robot)]
     robot: Option<mowam::plan::RobotSpec>,
+    /// Where chunks come from: `local` (the bundle's graphs, here) or
+    /// `remote:ws://HOST:PORT[?api_key_file=F&timeout_ms=T&reconnect_ms=R]`, a policy server
+    /// (`mowam-run serve`, or openpi's; docs/remote-policy.md).
+    #[arg(long, value_parser = parse_policy)]
+    policy: Option<mowam::plan::PolicySpec>,
     /// Candidates K per chunk.
     #[arg(long, short = 'k')]
     candidates: Option<usize>,
@@ -338,6 +380,10 @@ struct ProfileArgs {
     /// No progress lines.
     #[arg(long)]
     quiet: bool,
+    /// Profile a policy server's round trips (`remote:ws://HOST:PORT[?…]`, as for `run`)
+    /// instead of the local graphs.
+    #[arg(long, value_parser = parse_policy)]
+    policy: Option<mowam::plan::PolicySpec>,
 }
 
 #[derive(Args)]
@@ -480,6 +526,7 @@ fn run(cli: Cli, profiler: &Profiler) -> anyhow::Result<String> {
                     .robot
                     .or_else(|| config.robot.kind.clone())
                     .unwrap_or(mowam::plan::RobotSpec::Sim),
+                policy: a.policy.unwrap_or_default(),
                 candidates: a.candidates.or(config.model.candidates).unwrap_or(1),
                 instruction: a.instruction.or_else(|| config.model.instruction.clone()),
                 episodes: a.episodes.unwrap_or(1),
@@ -516,6 +563,7 @@ fn run(cli: Cli, profiler: &Profiler) -> anyhow::Result<String> {
                 ort_profile: a.profiling.ort_profile,
                 latency_budget: a.latency_budget,
                 progress: !a.quiet,
+                policy: a.policy.unwrap_or_default(),
             };
             Ok(mowam::commands::profile::run(&req, engine, profiler)?)
         }
@@ -550,8 +598,29 @@ fn run(cli: Cli, profiler: &Profiler) -> anyhow::Result<String> {
                 seed: a.seed,
                 delay_steps: a.delay_steps,
                 json: a.json,
+                policy: a.policy.unwrap_or_default(),
             };
             Ok(mowam::commands::eval::run(&req, engine)?)
+        }
+        Command::Serve(a) => {
+            let req = mowam::commands::serve::ServeRequest {
+                model: a
+                    .model
+                    .or_else(|| config.model.dir.clone())
+                    .unwrap_or_else(default_bundle),
+                listen: a.listen,
+                api_key_file: a.api_key_file,
+                candidates: a.candidates,
+                seed: a.seed,
+                max_clients: a.max_clients,
+                max_message_mb: a.max_message_mb,
+            };
+            let stop = interrupt_flag()?;
+            Ok(mowam::commands::serve::run(&req, engine, stop, |line| {
+                // Flushed per line: whoever waits for "listening on" reads it at once.
+                let mut out = std::io::stdout().lock();
+                writeln!(out, "{line}").and_then(|()| out.flush())
+            })?)
         }
         Command::Collect(a) => {
             let req = mowam::commands::collect::CollectRequest {

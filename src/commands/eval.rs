@@ -9,7 +9,8 @@ use crate::{
     bundle::{Bundle, Language},
     engine::{Engine, EngineConfig},
     pipeline::{self, PipelineConfig, PipelineError, PipelineSpec, Producer, SafetyConfig},
-    policy::{Noise, Observation, Policy},
+    plan::{PolicySource, PolicySpec},
+    policy::{ChunkPolicy, ChunkRequest, Noise, Observation, Policy},
     robot::sim::sim_pair,
     sim::{Perturbation, SimArm, SimConfig},
     tasks::{accuracy, Expert, Task, TaskError, WatchedArm},
@@ -46,6 +47,8 @@ pub struct EvalRequest {
     pub delay_steps: u32,
     /// Write the results as JSON here.
     pub json: Option<PathBuf>,
+    /// Where chunks come from (the same scenes and noise either way).
+    pub policy: crate::plan::PolicySpec,
 }
 
 /// Results for one task, scene set and K.
@@ -96,7 +99,7 @@ fn observe(sim: &mut SimArm) -> Result<Observation, TaskError> {
 /// One chunk from `sim`'s current state, executed open loop on a copy of the sim: ADE of
 /// the predicted motion and of the projected actions against the executed keypoints.
 fn probe(
-    policy: &mut Policy,
+    policy: &mut dyn ChunkPolicy,
     lang: &Language,
     k: usize,
     seed: u64,
@@ -105,7 +108,18 @@ fn probe(
 ) -> Result<(f64, f64), crate::Error> {
     let mut sim = sim.clone();
     let obs = observe(&mut sim)?;
-    let chunk = policy.infer(&obs, lang, k, &Noise::Seeded(seed))?;
+    let chunk = policy.chunk(&ChunkRequest {
+        obs: &obs,
+        lang,
+        candidates: k,
+        noise: &Noise::Seeded(seed),
+        guidance: None,
+        step: 0,
+    })?;
+    if chunk.motion.shape()[1] == 0 {
+        // A server that gives actions only: there is no motion to score.
+        return Ok((f64::NAN, f64::NAN));
+    }
     let now = sim.keypoints()[view];
     let camera = sim
         .camera(view)
@@ -181,7 +195,8 @@ pub fn run(req: &EvalRequest, engine_config: EngineConfig) -> Result<String, cra
         }
     }
     let rate = crate::plan::control_rate(&m, None)?;
-    let spec = crate::plan::pipeline_spec(
+    let mut notes: Vec<String> = Vec::new();
+    let mut spec = crate::plan::pipeline_spec(
         &bundle,
         rate,
         PipelineConfig {
@@ -197,14 +212,53 @@ pub fn run(req: &EvalRequest, engine_config: EngineConfig) -> Result<String, cra
     )
     .map_err(|e| crate::Error::from(PipelineError::Config(e)))?;
     let scene = crate::plan::sim_config(&bundle, rate, 0, &crate::config::Config::default())?;
-    let engine = Engine::load(engine_config)?;
-    let mut probe_policy = Policy::load(bundle.clone(), &engine)?;
-    if let (Some(&k_max), Some(lang)) = (req.candidates.iter().max(), languages.first()) {
-        probe_policy.check_candidates(k_max)?;
-        let (io, _) = sim_pair(scene.clone(), req.seed).map_err(TaskError::from)?;
-        let obs = observe(&mut io.sim().clone())?;
-        crate::profiling::memory::check_candidates_fit(&mut probe_policy, &obs, lang, k_max)?;
-    }
+    let source = match &req.policy {
+        PolicySpec::Local => {
+            let engine = Engine::load(engine_config)?;
+            let mut probe_policy = Policy::load(bundle.clone(), &engine)?;
+            if let (Some(&k_max), Some(lang)) = (req.candidates.iter().max(), languages.first()) {
+                probe_policy.check_candidates(k_max)?;
+                let (io, _) = sim_pair(scene.clone(), req.seed).map_err(TaskError::from)?;
+                let obs = observe(&mut io.sim().clone())?;
+                crate::profiling::memory::check_candidates_fit(
+                    &mut probe_policy,
+                    &obs,
+                    lang,
+                    k_max,
+                )?;
+            }
+            PolicySource::local(bundle.clone(), engine)
+        }
+        PolicySpec::Remote(remote) => {
+            let source = PolicySource::remote(
+                bundle.clone(),
+                remote.clone(),
+                crate::remote::RemoteMonitor::new(),
+            );
+            let first = req.tasks.first().map_or("", |t| t.text());
+            let probe = crate::remote::RemotePolicy::connect(
+                remote,
+                &bundle,
+                first,
+                crate::remote::RemoteMonitor::new(),
+            )?;
+            if probe.info().mowam.is_none() {
+                if req.candidates != [1] {
+                    return Err(bad(format!(
+                        "{} is not a mowam server (actions only): evaluate it with --candidates 1",
+                        remote.url
+                    )));
+                }
+                // Inpainting needs the mowam guidance keys.
+                spec.config.transition = crate::pipeline::Transition::Switch;
+                notes.push(format!(
+                    "policy     {} is not a mowam server: actions only, K = 1, chunks switch, no motion ADE",
+                    remote.url
+                ));
+            }
+            source
+        }
+    };
     // Ctrl-C ends the evaluation after the episode in progress; the rows so far are reported.
     let _ = crate::record::interrupt_flag();
     let sets: Vec<(&'static str, Perturbation)> = if req.ood {
@@ -215,6 +269,8 @@ pub fn run(req: &EvalRequest, engine_config: EngineConfig) -> Result<String, cra
     let started = std::time::Instant::now();
     let mut rows = Vec::new();
     for (task, lang) in req.tasks.iter().zip(&languages) {
+        // A server is told the instruction when it connects; one probe policy per task.
+        let mut probe_policy = source.open(task.text())?;
         for &(set, perturbation) in &sets {
             let config = SimConfig {
                 perturbation,
@@ -226,9 +282,8 @@ pub fn run(req: &EvalRequest, engine_config: EngineConfig) -> Result<String, cra
                 }
                 rows.push(evaluate(
                     req,
-                    &bundle,
-                    &engine,
-                    &mut probe_policy,
+                    &source,
+                    &mut *probe_policy,
                     *task,
                     lang,
                     set,
@@ -242,7 +297,8 @@ pub fn run(req: &EvalRequest, engine_config: EngineConfig) -> Result<String, cra
     }
     rows.retain(|r| r.episodes > 0);
     let interrupted = crate::record::interrupted();
-    let mut out = render(req, &m.name, &rows);
+    let mut out = notes.iter().map(|n| format!("{n}\n")).collect::<String>();
+    out.push_str(&render(req, &m.name, &rows));
     if interrupted {
         let _ = writeln!(
             out,
@@ -282,9 +338,8 @@ pub fn run(req: &EvalRequest, engine_config: EngineConfig) -> Result<String, cra
 #[allow(clippy::too_many_arguments)]
 fn evaluate(
     req: &EvalRequest,
-    bundle: &Bundle,
-    engine: &Engine,
-    probe_policy: &mut Policy,
+    source: &PolicySource,
+    probe_policy: &mut dyn ChunkPolicy,
     task: Task,
     lang: &Language,
     set: &'static str,
@@ -305,7 +360,7 @@ fn evaluate(
         let seed = req.seed + u64::from(i);
         // A fresh producer per episode: no inpainting from the previous episode's chunk,
         // and the same noise for episode i whatever ran before it.
-        let policy = Policy::load(bundle.clone(), engine)?;
+        let policy = source.open(task.text())?;
         let mut producer = Producer::new(policy, lang.clone(), k, spec.config.transition, seed)?;
         let (io, mut cameras) = sim_pair(config.clone(), seed).map_err(TaskError::from)?;
 

@@ -11,6 +11,7 @@ pub mod inspect;
 pub mod placement;
 pub mod profile;
 pub mod run;
+pub mod serve;
 
 use crate::{
     bundle::{Bundle, Language},

@@ -8,7 +8,8 @@ use crate::{
     bundle::Bundle,
     engine::{Engine, EngineConfig},
     pipeline::{observe, PipelineError},
-    policy::{Policy, PolicyError},
+    plan::{PolicySource, PolicySpec},
+    policy::{ChunkPolicy, Policy, PolicyError},
     profiling::{
         ort_profile, plot,
         sweep::{self, SweepReport},
@@ -44,6 +45,8 @@ pub struct ProfileRequest {
     pub latency_budget: Option<f64>,
     /// Progress lines on stderr.
     pub progress: bool,
+    /// Where chunks come from: a remote policy is profiled by its round trips.
+    pub policy: crate::plan::PolicySpec,
 }
 
 /// Runs the sweep; returns the report. Stage times come from `profiler`, whose layer the
@@ -83,18 +86,46 @@ pub fn run(
         crate::plan::sim_config(&bundle, rate, req.seed, &crate::config::Config::default())?;
     crate::plan::profile_operators_into(&mut engine_config, req.ort_profile.as_deref())?;
 
-    let engine = Engine::load(engine_config)?;
-    let mut policy = Policy::load(bundle.clone(), &engine)?;
-    for &k in &req.candidates {
-        policy.check_candidates(k)?;
-    }
     let (arm, mut cameras) =
         sim_pair(sim_config, req.seed).map_err(|e| PipelineError::Config(e.to_string()))?;
     let dims = bundle.dims;
     let mut images = ndarray::Array4::<u8>::zeros((dims.views, dims.height, dims.width, 3));
-    if let Some(&k_max) = req.candidates.iter().max() {
-        let obs = observe(&mut cameras, &arm.state(), &mut images).map_err(PipelineError::from)?;
-        crate::profiling::memory::check_candidates_fit(&mut policy, &obs, &language, k_max)?;
+    // Local: the graphs here. Remote: the same sweep over the server's round trips.
+    let mut local: Option<(Engine, Policy)> = None;
+    let mut remote: Option<Box<dyn ChunkPolicy>> = None;
+    match &req.policy {
+        PolicySpec::Local => {
+            let engine = Engine::load(engine_config)?;
+            let mut policy = Policy::load(bundle.clone(), &engine)?;
+            for &k in &req.candidates {
+                policy.check_candidates(k)?;
+            }
+            if let Some(&k_max) = req.candidates.iter().max() {
+                let obs = observe(&mut cameras, &arm.state(), &mut images)
+                    .map_err(PipelineError::from)?;
+                crate::profiling::memory::check_candidates_fit(
+                    &mut policy,
+                    &obs,
+                    &language,
+                    k_max,
+                )?;
+            }
+            local = Some((engine, policy));
+        }
+        PolicySpec::Remote(spec) => {
+            if req.ort_profile.is_some() {
+                return Err(ProfilingError::Request(
+                    "--ort-profile profiles local ONNX Runtime sessions; with a remote policy run `mowam-run profile` on the server".into(),
+                )
+                .into());
+            }
+            let source = PolicySource::remote(
+                bundle.clone(),
+                spec.clone(),
+                crate::remote::RemoteMonitor::new(),
+            );
+            remote = Some(source.open(&text)?);
+        }
     }
     let mut capture = || -> Result<_, crate::Error> {
         observe(&mut cameras, &arm.state(), &mut images)
@@ -121,8 +152,13 @@ pub fn run(
         warmup: req.warmup,
         seed: req.seed,
     };
+    let policy: &mut dyn ChunkPolicy = match (&mut local, &mut remote) {
+        (Some((_, p)), _) => p,
+        (None, Some(p)) => &mut **p,
+        (None, None) => return Err(ProfilingError::Request("no policy to profile".into()).into()),
+    };
     let (results, all_samples) = sweep::sweep(
-        &mut policy,
+        policy,
         &language,
         &cfg,
         profiler,
@@ -132,13 +168,22 @@ pub fn run(
 
     let mut report = SweepReport {
         bundle: format!("{} ({}), \"{text}\"", m.name, req.model.display()),
-        providers: policy
-            .providers()
-            .into_iter()
-            .map(|(g, p, fb)| (g, p.to_string(), fb))
-            .collect(),
+        providers: match (&local, &req.policy) {
+            (Some((_, policy)), _) => policy
+                .providers()
+                .into_iter()
+                .map(|(g, p, fb)| (g, p.to_string(), fb))
+                .collect(),
+            (None, PolicySpec::Remote(spec)) => {
+                vec![("all graphs".into(), format!("remote {}", spec.url), None)]
+            }
+            (None, PolicySpec::Local) => Vec::new(),
+        },
         machine: sweep::machine_description(),
-        onnxruntime: engine.library().version.clone(),
+        onnxruntime: local.as_ref().map_or_else(
+            || "on the server".into(),
+            |(e, _)| e.library().version.clone(),
+        ),
         iters: req.iters,
         warmup: req.warmup,
         interrupted: results.len() < req.candidates.len(),
@@ -154,7 +199,13 @@ pub fn run(
         }
     }
     let mut out = report.render();
-    if req.ort_profile.is_some() {
+    if remote.is_some() {
+        let _ = writeln!(
+            out,
+            "(a remote policy: a chunk's time is the round trip, network and the server's inference; ONNX Runtime runs on the server, so \"in ORT\" and \"overhead\" do not apply here: run `mowam-run profile` on the server for those)"
+        );
+    }
+    if let (true, Some((_, policy))) = (req.ort_profile.is_some(), &mut local) {
         let files = policy.end_profiling()?;
         let mut per_graph = Vec::new();
         for (graph, file) in &files {

@@ -15,8 +15,8 @@ pub use crate::plan::{RunRequest, BUDGET_CANDIDATES};
 use crate::{
     engine::EngineConfig,
     pipeline::{self, MakeProducer, Pipeline, PipelineError, Producer, RunReport},
-    plan::{self, Connected, Mode, RunPlan},
-    policy::{Policy, PolicyError},
+    plan::{self, Connected, Mode, PolicySource, RunPlan},
+    policy::PolicyError,
     robot::RobotError,
     rt::{Clock, RealClock},
 };
@@ -47,15 +47,25 @@ pub fn run_with_reports(
     stop: Arc<AtomicBool>,
 ) -> Result<RunOutcome, crate::Error> {
     let mut plan = RunPlan::new(req)?;
-    let started = plan::start_up(&mut plan, engine_config)?;
+    let started = match plan::start_up(&mut plan, engine_config) {
+        // Ctrl-C while waiting for a policy server: a stop before anything moved.
+        Err(crate::Error::Policy(PolicyError::Interrupted)) => {
+            return Ok(RunOutcome {
+                summary: "stopped    by interrupt while connecting to the policy server; nothing was enabled\n".into(),
+                reports: Vec::new(),
+            })
+        }
+        r => r?,
+    };
     let plan = &plan;
     let sender = started.recording.as_ref().map(|r| r.recorder.sender());
     let mut out = String::new();
     out.push_str(&started.lines);
     let _ = writeln!(
         out,
-        "run        {} on {}, {} candidates, \"{}\", {} transition, {} Hz, {} episode(s) x {}, {}",
+        "run        {}{} on {}, {} candidates, \"{}\", {} transition, {} Hz, {} episode(s) x {}, {}",
         plan.bundle.manifest.name,
+        plan.policy.describe(),
         plan.robot.describe(),
         plan.candidates,
         plan.instruction,
@@ -106,12 +116,12 @@ pub fn run_with_reports(
             let task = connected.task.as_ref().map(|(t, w)| (*t, w.clone()));
             let report = match plan.mode {
                 Mode::RealTime => {
-                    real_time_episode(plan, &started.engine, connected, clock, &sender, &stop)
+                    real_time_episode(plan, &started.source, connected, clock, &sender, &stop)
                 }
                 Mode::Virtual { delay_steps } => {
                     let producer = match virtual_producer.as_mut() {
                         Some(p) => p,
-                        None => virtual_producer.insert(producer(plan, &started.engine)?),
+                        None => virtual_producer.insert(producer(plan, &started.source)?),
                     };
                     virtual_episode(plan, producer, connected, delay_steps, &sender, &stop)
                 }
@@ -138,6 +148,9 @@ pub fn run_with_reports(
             #[cfg(unix)]
             if let Some(l) = &link {
                 let _ = writeln!(out, "{}", indent(&link_summary(l)));
+            }
+            if let Some(m) = started.source.monitor() {
+                let _ = writeln!(out, "  remote           {}", m.take().render());
             }
             if let Some((t, watch)) = task {
                 let line = match watch.done_tick() {
@@ -198,9 +211,9 @@ pub fn run_with_reports(
     })
 }
 
-fn producer(plan: &RunPlan, engine: &crate::engine::Engine) -> Result<Producer, crate::Error> {
+fn producer(plan: &RunPlan, source: &PolicySource) -> Result<Producer, crate::Error> {
     Ok(Producer::new(
-        Policy::load(plan.bundle.clone(), engine)?,
+        source.open(&plan.instruction)?,
         plan.language.clone(),
         plan.candidates,
         plan.spec.config.transition,
@@ -210,24 +223,21 @@ fn producer(plan: &RunPlan, engine: &crate::engine::Engine) -> Result<Producer, 
 
 fn real_time_episode(
     plan: &RunPlan,
-    engine: &crate::engine::Engine,
+    source: &PolicySource,
     robot: Connected,
     clock: Arc<dyn Clock>,
     sender: &Option<crate::record::RecordSender>,
     stop: &Arc<AtomicBool>,
 ) -> Result<RunReport, PipelineError> {
-    let (bundle, engine, language) = (plan.bundle.clone(), engine.clone(), plan.language.clone());
+    let (source, language, instruction) = (
+        source.clone(),
+        plan.language.clone(),
+        plan.instruction.clone(),
+    );
     let (k, transition, seed) = (plan.candidates, plan.spec.config.transition, plan.seed);
     // Built on the inference thread, which has its role already.
-    let make: MakeProducer = Box::new(move || {
-        Producer::new(
-            Policy::load(bundle, &engine)?,
-            language,
-            k,
-            transition,
-            seed,
-        )
-    });
+    let make: MakeProducer =
+        Box::new(move || Producer::new(source.open(&instruction)?, language, k, transition, seed));
     let started = std::time::Instant::now();
     let mut p = Pipeline::start(
         plan.spec.clone(),

@@ -394,7 +394,15 @@ pub fn run_fast(
             if let Some(rec) = recorder {
                 recording::observation(rec, step, time_ns, &obs, &spec.views);
             }
-            let p = match producer.produce(&obs, step, delay, spare.pop()) {
+            // Virtual time stands still while a remote policy reconnects: the same
+            // observation is asked again until it answers or its reconnect window ends.
+            let produced = loop {
+                match producer.produce(&obs, step, delay, spare.pop()) {
+                    Err(e) if e.is_transient() => continue,
+                    r => break r,
+                }
+            };
+            let p = match produced {
                 // Ctrl-C abandoned the chunk in progress: the episode ends as stopped.
                 Err(crate::policy::PolicyError::Interrupted) => {
                     ran = step;

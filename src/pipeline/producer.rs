@@ -8,7 +8,7 @@ use ndarray::Array2;
 use super::executor::{ChunkBuf, Transition};
 use crate::{
     bundle::Language,
-    policy::{Chunk, Guidance, Noise, Observation, Policy, PolicyError},
+    policy::{Chunk, ChunkPolicy, ChunkRequest, Guidance, Noise, Observation, PolicyError},
 };
 
 /// One produced chunk with what the summary and the recording need.
@@ -22,9 +22,9 @@ pub struct Produced {
     pub latency: Duration,
 }
 
-/// Owns the policy on the inference side.
+/// Owns the policy (local or remote) on the inference side.
 pub struct Producer {
-    policy: Policy,
+    policy: Box<dyn ChunkPolicy>,
     language: Language,
     candidates: usize,
     transition: Transition,
@@ -37,7 +37,7 @@ pub struct Producer {
 impl Producer {
     /// A producer for `candidates` candidates per chunk.
     pub fn new(
-        policy: Policy,
+        policy: impl ChunkPolicy + 'static,
         language: Language,
         candidates: usize,
         transition: Transition,
@@ -45,7 +45,7 @@ impl Producer {
     ) -> Result<Self, PolicyError> {
         policy.check_candidates(candidates)?;
         Ok(Self {
-            policy,
+            policy: Box::new(policy),
             language,
             candidates,
             transition,
@@ -55,25 +55,28 @@ impl Producer {
         })
     }
 
-    /// The policy.
-    pub fn policy(&self) -> &Policy {
-        &self.policy
-    }
-
     /// Warms ONNX Runtime up on `obs` and returns the inference delay in control steps of
     /// `period`: the slower of two chunks after a first one (which pays for lazy
     /// initialisation and is not representative), rounded up, plus one step of hand-over.
     pub fn warm_up(&mut self, obs: &Observation, period: Duration) -> Result<u32, PolicyError> {
         let mut worst = Duration::ZERO;
-        for i in 0..3 {
+        let mut i = 0;
+        while i < 3 {
             let started = std::time::Instant::now();
-            self.policy.infer(
+            match self.policy.chunk(&ChunkRequest {
                 obs,
-                &self.language,
-                self.candidates,
-                &Noise::Seeded(self.seed),
-            )?;
-            if i > 0 {
+                lang: &self.language,
+                candidates: self.candidates,
+                noise: &Noise::Seeded(self.seed),
+                guidance: None,
+                step: 0,
+            }) {
+                // A remote policy reconnecting: its reconnect window bounds the retries.
+                Err(e) if e.is_transient() => continue,
+                r => r?,
+            };
+            i += 1;
+            if i > 1 {
                 worst = worst.max(started.elapsed());
             }
         }
@@ -98,13 +101,14 @@ impl Producer {
         };
         let id = self.next_id;
         let started = std::time::Instant::now();
-        let chunk = self.policy.infer_guided(
+        let chunk = self.policy.chunk(&ChunkRequest {
             obs,
-            &self.language,
-            self.candidates,
-            &Noise::Seeded(self.seed.wrapping_add(id)),
-            guidance.as_ref(),
-        )?;
+            lang: &self.language,
+            candidates: self.candidates,
+            noise: &Noise::Seeded(self.seed.wrapping_add(id)),
+            guidance: guidance.as_ref(),
+            step: obs_step,
+        })?;
         let latency = started.elapsed();
         self.next_id += 1;
         let (h, a) = chunk.action.dim();

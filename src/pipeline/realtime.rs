@@ -330,8 +330,11 @@ impl Pipeline {
                 };
                 let _ = ready_tx.send(Ok(delay));
                 let mut latest: Option<(u64, Observation)> = None;
+                // A request a remote policy could not serve (it is reconnecting): asked
+                // again with a fresh observation; the arm holds when the chunk runs out.
+                let mut retry: Option<(u64, u32)> = None;
                 while !s.stop.load(Ordering::Relaxed) {
-                    let Some((_, d95)) = s.requests.pop() else {
+                    let Some((step, d95)) = retry.take().or_else(|| s.requests.pop()) else {
                         std::thread::park_timeout(Duration::from_millis(20));
                         continue;
                     };
@@ -373,6 +376,7 @@ impl Pipeline {
                         }
                         // Ctrl-C abandoned the chunk in progress: a stop, not a failure.
                         Err(PolicyError::Interrupted) => return latencies,
+                        Err(e) if e.is_transient() => retry = Some((step, d95)),
                         Err(e) => {
                             s.fail(e.into());
                             return latencies;

@@ -71,7 +71,12 @@ pub(crate) fn chunk(rec: &RecordSender, p: &Produced, time_ns: u64, motion_views
         motion: c.motion.iter().copied().collect(),
         horizon: c.action.nrows() as u32,
         action_dim: c.action.ncols() as u32,
-        motion_views: motion_views.to_vec(),
+        // A policy server that gives actions only predicts no motion.
+        motion_views: if c.motion.shape()[1] == 0 {
+            Vec::new()
+        } else {
+            motion_views.to_vec()
+        },
         latency_ms: (p.latency.as_secs_f64() * 1e3) as f32,
     });
 }

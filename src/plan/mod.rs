@@ -11,11 +11,13 @@
 //! `run`, `eval` and `profile` take their timing, pipeline spec and simulator configuration
 //! from the same functions here, so the commands cannot drift apart.
 
+mod policy;
 mod robot;
 mod startup;
 
 use std::path::PathBuf;
 
+pub use policy::{PolicySource, PolicySpec};
 pub use robot::{Connected, RobotSpec};
 pub use startup::{
     profile_operators_into, profile_section, start_up, Recording, Started, BUDGET_CANDIDATES,
@@ -39,6 +41,8 @@ pub struct RunRequest {
     pub model: PathBuf,
     /// The robot to drive.
     pub robot: RobotSpec,
+    /// Where chunks come from.
+    pub policy: PolicySpec,
     /// Candidates per chunk.
     pub candidates: usize,
     /// Instruction text (default: the bundle's first).
@@ -79,6 +83,7 @@ impl RunRequest {
         Self {
             model: model.into(),
             robot: RobotSpec::Sim,
+            policy: PolicySpec::Local,
             candidates: 1,
             instruction: None,
             episodes: 1,
@@ -149,6 +154,8 @@ pub struct RunPlan {
     pub instruction: String,
     /// The robot.
     pub robot: RobotSpec,
+    /// Where chunks come from.
+    pub policy: PolicySpec,
     /// Timing, pipeline settings, safety limits, dims, view names and cores.
     pub spec: PipelineSpec,
     /// Control rate (Hz).
@@ -237,6 +244,7 @@ impl RunPlan {
             language,
             instruction,
             robot: req.robot.clone(),
+            policy: req.policy.clone(),
             spec,
             rate_hz,
             candidates: req.candidates,
@@ -333,6 +341,15 @@ pub fn sim_config(
 fn check_outputs(req: &RunRequest, record: Option<&std::path::Path>) -> Result<(), crate::Error> {
     if let Some(ms) = req.latency_budget {
         crate::profiling::check_budget(ms)?;
+    }
+    if let PolicySpec::Remote(_) = req.policy {
+        let local_only = [
+            (req.latency_budget.is_some(), "--latency-budget measures K on the local graphs; with a remote policy give --candidates"),
+            (req.ort_profile.is_some(), "--ort-profile profiles local ONNX Runtime sessions; with a remote policy profile on the server (mowam-run profile there)"),
+        ];
+        if let Some((_, why)) = local_only.iter().find(|(set, _)| *set) {
+            return Err(config_err(*why));
+        }
     }
     if let Some(path) = record {
         crate::output::check_file("--record", path)?;

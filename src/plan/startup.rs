@@ -3,7 +3,7 @@
 
 use std::{fmt::Write, path::PathBuf, time::SystemTime};
 
-use super::{config_err, RunPlan};
+use super::{config_err, PolicySource, PolicySpec, RunPlan};
 use crate::{
     engine::{Engine, EngineConfig},
     pipeline::{self, PipelineError},
@@ -18,8 +18,8 @@ pub const BUDGET_CANDIDATES: [usize; 6] = [1, 2, 4, 8, 16, 32];
 
 /// What start-up produced.
 pub struct Started {
-    /// The loaded ONNX Runtime.
-    pub engine: Engine,
+    /// Opens the run's policy (local graphs on the loaded ONNX Runtime, or the server).
+    pub source: PolicySource,
     /// Report lines: where the graphs run, and K's budget choice.
     pub lines: String,
     /// The MCAP file, when one is asked for.
@@ -35,6 +35,17 @@ pub fn start_up(
     mut engine_config: EngineConfig,
 ) -> Result<Started, crate::Error> {
     let started_at = SystemTime::now();
+    if let PolicySpec::Remote(spec) = plan.policy.clone() {
+        // No ONNX Runtime on this side: the server runs the graphs.
+        let (source, lines) = remote_start(plan, spec)?;
+        let recording = Recording::open(plan)?;
+        return Ok(Started {
+            source,
+            lines,
+            recording,
+            started_at,
+        });
+    }
     profile_operators_into(&mut engine_config, plan.ort_profile.as_deref())?;
     let engine = Engine::load(engine_config)?;
     // A K the machine cannot hold is refused before any chunk of it runs (the placement
@@ -58,11 +69,70 @@ pub fn start_up(
     }
     let recording = Recording::open(plan)?;
     Ok(Started {
-        engine,
+        source: PolicySource::local(plan.bundle.clone(), engine),
         lines,
         recording,
         started_at,
     })
+}
+
+/// Connects to the policy server once to learn what it is, and fits the plan to it: a
+/// server that is not mowam gives actions only, so K is 1 and chunks cannot be inpainted.
+fn remote_start(
+    plan: &mut RunPlan,
+    spec: crate::remote::RemoteSpec,
+) -> Result<(PolicySource, String), crate::Error> {
+    use crate::policy::ChunkPolicy;
+    let monitor = crate::remote::RemoteMonitor::new();
+    let probe = crate::remote::RemotePolicy::connect(
+        &spec,
+        &plan.bundle,
+        &plan.instruction,
+        monitor.clone(),
+    )?;
+    let mut lines = String::new();
+    match &probe.info().mowam {
+        Some(m) => {
+            let _ = writeln!(
+                lines,
+                "policy     remote {}: mowam {} serving {} on {} (verifier: {})",
+                spec.url,
+                m.version,
+                m.bundle,
+                m.provider,
+                if m.verifier { "yes" } else { "no" }
+            );
+        }
+        None => {
+            let mut notes = vec!["K = 1, no verifier, no motion".to_string()];
+            if plan.candidates != 1 {
+                notes.push(format!("--candidates {} does not apply", plan.candidates));
+                plan.candidates = 1;
+            }
+            if plan.spec.config.transition == crate::pipeline::Transition::Inpaint {
+                notes.push(
+                    "chunks switch instead of inpainting (inpainting needs a mowam server; pass --transition blend to cross-fade)".into(),
+                );
+                plan.spec.config.transition = crate::pipeline::Transition::Switch;
+            }
+            let keys = probe.info().keys.join(", ");
+            let _ = writeln!(
+                lines,
+                "policy     remote {}: not a mowam server (metadata keys: {}), so actions only: {}",
+                spec.url,
+                if keys.is_empty() { "none" } else { &keys },
+                notes.join("; ")
+            );
+        }
+    }
+    probe.check_candidates(plan.candidates)?;
+    // The probe's connection closes here; each episode opens its own.
+    drop(probe);
+    monitor.take();
+    Ok((
+        PolicySource::remote(plan.bundle.clone(), spec, monitor),
+        lines,
+    ))
 }
 
 /// `--ort-profile DIR`: creates the folder and has every session profile its operators there.

@@ -40,6 +40,9 @@ pub enum PolicyError {
         /// What the contract says.
         expected: String,
     },
+    /// The policy served elsewhere could not give the chunk.
+    #[error(transparent)]
+    Remote(#[from] crate::remote::RemoteError),
     /// Ctrl-C or SIGTERM arrived between two denoising steps: the chunk was abandoned so
     /// that a stop never waits for a long chunk (large K) to finish.
     #[error("stopped by interrupt in the middle of a chunk; the chunk is discarded")]
@@ -56,4 +59,12 @@ pub enum PolicyError {
         /// First offending element.
         index: usize,
     },
+}
+
+impl PolicyError {
+    /// Whether asking again (with a fresh observation) may succeed: a remote policy that is
+    /// reconnecting. Everything else stops the run.
+    pub fn is_transient(&self) -> bool {
+        matches!(self, PolicyError::Remote(r) if r.is_transient())
+    }
 }

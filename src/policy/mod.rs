@@ -140,6 +140,59 @@ pub struct Chunk {
     pub timing: ChunkTiming,
 }
 
+/// One chunk asked of a [`ChunkPolicy`].
+#[derive(Debug, Clone, Copy)]
+pub struct ChunkRequest<'a> {
+    /// The observation.
+    pub obs: &'a Observation,
+    /// The instruction's embedding.
+    pub lang: &'a Language,
+    /// K (taken from `noise` when it holds tensors).
+    pub candidates: usize,
+    /// Where the initial noise comes from.
+    pub noise: &'a Noise,
+    /// The action prefix to hold to committed actions (inpainting).
+    pub guidance: Option<&'a Guidance>,
+    /// Control step of the observation.
+    pub step: u64,
+}
+
+/// What turns observations into chunks for the pipeline: the local sampler ([`Policy`]) or
+/// a policy served elsewhere ([`crate::remote::RemotePolicy`]). The producer, the executor
+/// and everything after them are the same for both.
+pub trait ChunkPolicy {
+    /// Checks that `k` candidates can be served, before any work is done.
+    fn check_candidates(&self, k: usize) -> Result<(), PolicyError>;
+    /// Produces one chunk.
+    fn chunk(&mut self, req: &ChunkRequest<'_>) -> Result<Chunk, PolicyError>;
+    /// Raw actions `[H, A]` in the model's units (for inpainting guidance).
+    fn actions_to_model(&self, raw: ndarray::ArrayView2<'_, f32>) -> Array2<f32>;
+}
+
+impl ChunkPolicy for Policy {
+    fn check_candidates(&self, k: usize) -> Result<(), PolicyError> {
+        Policy::check_candidates(self, k)
+    }
+    fn chunk(&mut self, r: &ChunkRequest<'_>) -> Result<Chunk, PolicyError> {
+        self.infer_guided(r.obs, r.lang, r.candidates, r.noise, r.guidance)
+    }
+    fn actions_to_model(&self, raw: ndarray::ArrayView2<'_, f32>) -> Array2<f32> {
+        Policy::actions_to_model(self, raw)
+    }
+}
+
+impl<P: ChunkPolicy + ?Sized> ChunkPolicy for Box<P> {
+    fn check_candidates(&self, k: usize) -> Result<(), PolicyError> {
+        (**self).check_candidates(k)
+    }
+    fn chunk(&mut self, req: &ChunkRequest<'_>) -> Result<Chunk, PolicyError> {
+        (**self).chunk(req)
+    }
+    fn actions_to_model(&self, raw: ndarray::ArrayView2<'_, f32>) -> Array2<f32> {
+        (**self).actions_to_model(raw)
+    }
+}
+
 /// A loaded bundle ready to produce chunks.
 pub struct Policy {
     /// The bundle the graphs came from.
@@ -297,14 +350,7 @@ impl Policy {
 
     /// Converts raw actions `[H, A]` to the model's normalised units (inverse of decoding).
     pub fn actions_to_model(&self, raw: ndarray::ArrayView2<'_, f32>) -> Array2<f32> {
-        let a = &self.bundle.manifest.action;
-        let mut out = raw.to_owned();
-        for mut row in out.rows_mut() {
-            for ((v, s), o) in row.iter_mut().zip(&a.scale).zip(&a.offset) {
-                *v = (*v - o) / s;
-            }
-        }
-        out
+        actions_to_model(&self.bundle.manifest, raw)
     }
 
     /// The provider each graph runs on, with the fallback reason if one happened.
@@ -588,6 +634,22 @@ fn check_language(lang: &Language, dims: &Dims) -> Result<(), PolicyError> {
         });
     }
     Ok(())
+}
+
+/// Raw actions `[H, A]` in the model's units: `(raw - offset) / scale` of `manifest`'s
+/// `[action]`.
+pub fn actions_to_model(
+    manifest: &crate::bundle::Manifest,
+    raw: ndarray::ArrayView2<'_, f32>,
+) -> Array2<f32> {
+    let a = &manifest.action;
+    let mut out = raw.to_owned();
+    for mut row in out.rows_mut() {
+        for ((v, s), o) in row.iter_mut().zip(&a.scale).zip(&a.offset) {
+            *v = (*v - o) / s;
+        }
+    }
+    out
 }
 
 /// Index of the first maximum; scores were checked finite.

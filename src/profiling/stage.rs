@@ -22,6 +22,9 @@ pub enum Stage {
     Decode,
     /// A whole chunk, from observation to decoded actions.
     Chunk,
+    /// A remote policy's round trip: the observation sent, the chunk received (network
+    /// and the server's inference).
+    RemoteRoundTrip,
     /// A finished chunk waiting for the control thread to take it.
     HandoffWait,
     /// The safety layer on one command (control thread).
@@ -32,7 +35,7 @@ pub enum Stage {
 
 impl Stage {
     /// Every stage, in pipeline order.
-    pub const ALL: [Stage; 11] = [
+    pub const ALL: [Stage; 12] = [
         Stage::Capture,
         Stage::ObservationWait,
         Stage::Preprocess,
@@ -41,6 +44,7 @@ impl Stage {
         Stage::Verifier,
         Stage::Decode,
         Stage::Chunk,
+        Stage::RemoteRoundTrip,
         Stage::HandoffWait,
         Stage::Safety,
         Stage::RobotIo,
@@ -57,6 +61,7 @@ impl Stage {
             Stage::Verifier => "verifier",
             Stage::Decode => "decode",
             Stage::Chunk => "chunk",
+            Stage::RemoteRoundTrip => "remote_round_trip",
             Stage::HandoffWait => "handoff_wait",
             Stage::Safety => "safety",
             Stage::RobotIo => "robot_io",

@@ -9,7 +9,7 @@ use super::{
 };
 use crate::{
     bundle::Language,
-    policy::{Noise, Observation, Policy},
+    policy::{ChunkPolicy, ChunkRequest, Noise, Observation},
 };
 
 /// What to measure.
@@ -185,7 +185,7 @@ impl SweepReport {
 /// the chunk in progress, or within it between denoising steps: the K values measured whole
 /// are returned, fewer than asked for; none measured is an error.
 pub fn sweep(
-    policy: &mut Policy,
+    policy: &mut dyn ChunkPolicy,
     language: &Language,
     cfg: &SweepConfig,
     profiler: &Profiler,
@@ -206,7 +206,7 @@ pub fn sweep(
     let mut results = Vec::new();
     let mut kept = Vec::new();
     // `None`: stopped by interrupt.
-    let mut one = |policy: &mut Policy, k: usize, i: usize| -> Result<_, crate::Error> {
+    let mut one = |policy: &mut dyn ChunkPolicy, k: usize, i: usize| -> Result<_, crate::Error> {
         if crate::record::interrupted() {
             return Ok(None);
         }
@@ -214,7 +214,21 @@ pub fn sweep(
             let _span = crate::stage_span!("capture").entered();
             capture()?
         };
-        match policy.infer(&obs, language, k, &Noise::Seeded(cfg.seed + i as u64)) {
+        let noise = Noise::Seeded(cfg.seed + i as u64);
+        let request = ChunkRequest {
+            obs: &obs,
+            lang: language,
+            candidates: k,
+            noise: &noise,
+            guidance: None,
+            step: i as u64,
+        };
+        let mut result = policy.chunk(&request);
+        // A remote policy reconnecting: its reconnect window bounds the retries.
+        while matches!(&result, Err(e) if e.is_transient()) {
+            result = policy.chunk(&request);
+        }
+        match result {
             Ok(chunk) => Ok(Some(chunk.timing)),
             Err(crate::policy::PolicyError::Interrupted) => Ok(None),
             Err(e) => Err(e.into()),

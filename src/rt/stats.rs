@@ -95,6 +95,13 @@ pub fn percentile(sorted: &[f64], q: f64) -> f64 {
     sorted[rank.clamp(1, sorted.len()) - 1]
 }
 
+/// [`percentile`] of values in any order, finite ones only (NaN when there are none).
+pub fn percentile_of(values: &[f64], q: f64) -> f64 {
+    let mut v: Vec<f64> = values.iter().copied().filter(|x| x.is_finite()).collect();
+    v.sort_by(f64::total_cmp);
+    percentile(&v, q)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
