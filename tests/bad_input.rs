@@ -276,6 +276,12 @@ fn every_refusal_has_a_documented_exit_code() {
     // clap's own usage errors.
     fails(mowam_run().arg("--bogus"), 2, &["--bogus"]);
     fails(mowam_run().args(["emulate-controller"]), 2, &["--pty"]);
+    // CUDA graph replay cannot be correct with per-step buffers: refused, with the reason.
+    fails(
+        mowam_run().args(["--cuda-graph", "doctor"]),
+        2,
+        &["cuda_graph is not supported", "stale inputs"],
+    );
     for flag in ["--intra-threads", "--inter-threads"] {
         fails(
             mowam_run().args([flag, "0", "doctor"]),

@@ -106,7 +106,7 @@ fn the_placement_check_counts_every_node_of_every_graph() {
     for r in &rows {
         assert_eq!(r.provider, Provider::Cpu);
         assert!(r.placement.total() > 10, "{r:?}");
-        assert_eq!(r.placement.foreign(Provider::Cpu), vec![], "{r:?}");
+        assert!(r.placement.foreign(Provider::Cpu).is_empty(), "{r:?}");
         assert!(r.placement.verify(Provider::Cuda).is_err());
     }
 }

@@ -76,7 +76,7 @@ struct RuntimeArgs {
     /// TensorRT int8 kernels ([runtime.tensorrt] int8; needs calibration).
     #[arg(long, global = true)]
     int8: bool,
-    /// Capture CUDA graphs on cuda/tensorrt ([runtime] cuda_graph).
+    /// CUDA graph capture: refused with the reason (buffers change every step; see docs/jetson.md).
     #[arg(long, global = true)]
     cuda_graph: bool,
 }

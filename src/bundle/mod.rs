@@ -28,9 +28,12 @@ pub use manifest::{
     MAX_LANG_VALUES, MAX_MANIFEST_BYTES, MAX_RATE_HZ, MAX_SAMPLER_STEPS, MAX_SHIFT, MAX_TIME_SCALE,
     MAX_TOKENS, MAX_VIEWS, MIN_RATE_HZ, MOTION_COMPONENTS, SUPPORTED_FORMAT,
 };
-pub use onnx::{Dim, ElemType, GraphSignature, TensorSig};
+pub use onnx::{
+    Dim, ElemType, GraphSignature, ProbeTensor, TensorSig, ARITHMETIC_PROBE_INPUTS,
+    ARITHMETIC_PROBE_OUTPUT,
+};
 
-pub(crate) use onnx::{euler_model_bytes, identity_model_bytes};
+pub(crate) use onnx::{arithmetic_probe_model_bytes, euler_model_bytes};
 
 /// Highest ONNX IR version the targeted ONNX Runtime (1.31) reads.
 pub const MAX_IR_VERSION: i64 = 13;

@@ -379,37 +379,103 @@ fn push_location(tensor: &TensorProto, out: &mut Vec<String>) {
     }
 }
 
-/// A one-node `Identity` model (float32 [N] → [N]), built in memory.
+/// One float32 tensor of the arithmetic probe: name, shape and row-major values.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ProbeTensor {
+    /// Graph input or output name.
+    pub name: &'static str,
+    /// Shape (rank 2).
+    pub shape: [usize; 2],
+    /// Values, row-major.
+    pub values: &'static [f32],
+}
+
+/// Inputs of [`arithmetic_probe_model_bytes`]: `a` [2, 3], `b` [3, 2], `c` [2, 2], `s` [2, 2].
 ///
-/// `doctor` registers each execution provider on it to learn whether the provider really
-/// works here, without needing any bundle on disk.
-pub(crate) fn identity_model_bytes() -> Vec<u8> {
-    let tensor = |name: &str| ValueInfoProto {
-        name: name.to_string(),
+/// Every value, product and partial sum of `(a·b + c) ⊙ s` is a multiple of 0.5 no larger
+/// than 24 in magnitude, so it is exact in float32 and in every reduced precision a GPU may
+/// use for it (TF32's 10-bit and float16's 10-bit mantissas, bfloat16's 7 bits), in any
+/// summation order: the result must equal [`ARITHMETIC_PROBE_OUTPUT`] bit for bit, with no
+/// tolerance. The values are distinct and asymmetric, so zeros, stale memory, an identity
+/// copy, a transposed operand or a skipped `Add`/`Mul` all give other numbers.
+pub const ARITHMETIC_PROBE_INPUTS: [ProbeTensor; 4] = [
+    ProbeTensor {
+        name: "a",
+        shape: [2, 3],
+        values: &[1.0, 2.0, 3.0, 4.0, 5.0, 6.0],
+    },
+    ProbeTensor {
+        name: "b",
+        shape: [3, 2],
+        values: &[1.0, -2.0, 0.0, 1.0, 3.0, 2.0],
+    },
+    ProbeTensor {
+        name: "c",
+        shape: [2, 2],
+        values: &[0.5, -1.0, 2.0, -3.0],
+    },
+    ProbeTensor {
+        name: "s",
+        shape: [2, 2],
+        values: &[2.0, -1.0, 0.5, 3.0],
+    },
+];
+
+/// The exact output `y = (a·b + c) ⊙ s` of [`arithmetic_probe_model_bytes`] for
+/// [`ARITHMETIC_PROBE_INPUTS`]: a·b = [[10, 6], [22, 9]], + c = [[10.5, 5], [24, 6]].
+pub const ARITHMETIC_PROBE_OUTPUT: ProbeTensor = ProbeTensor {
+    name: "y",
+    shape: [2, 2],
+    values: &[21.0, -5.0, 12.0, 18.0],
+};
+
+/// `y = (a·b + c) ⊙ s` (MatMul, Add, Mul) with fixed float32 shapes, built in memory.
+///
+/// `doctor` runs it on each execution provider to learn whether the provider really computes
+/// here: unlike a copy, it launches real kernels (a matrix product and the provider's own
+/// element-wise kernels), so a library without kernels for this GPU's architecture fails or
+/// gives wrong numbers, and the result is compared with [`ARITHMETIC_PROBE_OUTPUT`]. Every
+/// operand is a graph input, never an initializer, so no optimisation can fold the arithmetic
+/// away at load time; the fixed shapes leave no shape computation for the CPU.
+pub(crate) fn arithmetic_probe_model_bytes() -> Vec<u8> {
+    let tensor = |t: &ProbeTensor| ValueInfoProto {
+        name: t.name.to_string(),
         r#type: Some(TypeProto {
             tensor_type: Some(TensorTypeProto {
                 elem_type: ElemType::F32.onnx_code(),
                 shape: Some(TensorShapeProto {
-                    dim: vec![DimensionProto {
-                        value: Some(DimValue::Param("N".into())),
-                    }],
+                    dim: t
+                        .shape
+                        .iter()
+                        .map(|&n| DimensionProto {
+                            value: Some(DimValue::Fixed(n as i64)),
+                        })
+                        .collect(),
                 }),
             }),
         }),
     };
+    let node = |op: &str, a: &str, b: &str, out: &str| NodeProto {
+        input: vec![a.into(), b.into()],
+        output: vec![out.into()],
+        op_type: op.into(),
+        name: format!("probe_{}", op.to_lowercase()),
+        ..Default::default()
+    };
+    let [a, b, c, s] = &ARITHMETIC_PROBE_INPUTS;
+    let y = &ARITHMETIC_PROBE_OUTPUT;
     let model = ModelProto {
         ir_version: 10,
         producer_name: "mowam-doctor".into(),
         graph: Some(GraphProto {
             name: "probe".into(),
-            node: vec![NodeProto {
-                input: vec!["x".into()],
-                output: vec!["y".into()],
-                op_type: "Identity".into(),
-                ..Default::default()
-            }],
-            input: vec![tensor("x")],
-            output: vec![tensor("y")],
+            node: vec![
+                node("MatMul", a.name, b.name, "ab"),
+                node("Add", "ab", c.name, "abc"),
+                node("Mul", "abc", s.name, y.name),
+            ],
+            input: ARITHMETIC_PROBE_INPUTS.iter().map(tensor).collect(),
+            output: vec![tensor(y)],
             ..Default::default()
         }),
         opset_import: vec![OperatorSetIdProto {
@@ -482,13 +548,60 @@ mod tests {
     use super::*;
 
     #[test]
-    fn identity_model_round_trips_through_the_decoder() {
-        let sig = GraphSignature::from_bytes(&identity_model_bytes()).unwrap();
+    fn arithmetic_probe_round_trips_through_the_decoder() {
+        let sig = GraphSignature::from_bytes(&arithmetic_probe_model_bytes()).unwrap();
         assert_eq!(sig.ir_version, 10);
         assert_eq!(sig.default_opset, Some(18));
-        assert_eq!(sig.inputs.len(), 1);
-        assert_eq!(sig.inputs[0].describe(), "float32 [N]");
-        assert_eq!(sig.output("y").unwrap().dtype, Some(ElemType::F32));
+        let inputs: Vec<String> = sig.inputs.iter().map(|t| t.describe()).collect();
+        assert_eq!(
+            inputs,
+            [
+                "float32 [2, 3]",
+                "float32 [3, 2]",
+                "float32 [2, 2]",
+                "float32 [2, 2]"
+            ]
+        );
+        assert_eq!(sig.output("y").unwrap().describe(), "float32 [2, 2]");
+    }
+
+    #[test]
+    fn the_probe_expectation_is_the_exact_arithmetic() {
+        // Recompute (a·b + c) ⊙ s in f64 from the inputs, so a typo in either constant fails.
+        let [a, b, c, s] = &ARITHMETIC_PROBE_INPUTS;
+        let (n, k, m) = (a.shape[0], a.shape[1], b.shape[1]);
+        assert_eq!(b.shape[0], k);
+        let mut want = Vec::new();
+        for i in 0..n {
+            for j in 0..m {
+                let dot: f64 = (0..k)
+                    .map(|l| f64::from(a.values[i * k + l]) * f64::from(b.values[l * m + j]))
+                    .sum();
+                want.push((dot + f64::from(c.values[i * m + j])) * f64::from(s.values[i * m + j]));
+            }
+        }
+        let got: Vec<f64> = ARITHMETIC_PROBE_OUTPUT
+            .values
+            .iter()
+            .map(|&v| f64::from(v))
+            .collect();
+        assert_eq!(got, want);
+        assert_eq!(ARITHMETIC_PROBE_OUTPUT.shape, [n, m]);
+        // Exact in bfloat16 too (8 significant bits): every value and partial sum is a
+        // multiple of 0.5 below 128.
+        for t in ARITHMETIC_PROBE_INPUTS
+            .iter()
+            .chain([&ARITHMETIC_PROBE_OUTPUT])
+        {
+            assert_eq!(t.values.len(), t.shape[0] * t.shape[1], "{}", t.name);
+            for v in t.values {
+                assert!(
+                    (v * 2.0).fract() == 0.0 && v.abs() < 128.0,
+                    "{}: {v}",
+                    t.name
+                );
+            }
+        }
     }
 
     #[test]

@@ -215,6 +215,9 @@ pub fn run(req: &EvalRequest, engine_config: EngineConfig) -> Result<String, cra
     let source = match &req.policy {
         PolicySpec::Local => {
             let engine = Engine::load(engine_config)?;
+            let k_max = req.candidates.iter().copied().max().unwrap_or(1);
+            let placement = super::placement::gpu_check(&bundle, &engine, k_max)?;
+            notes.extend(placement.lines().map(str::to_string));
             let mut probe_policy = Policy::load(bundle.clone(), &engine)?;
             if let (Some(&k_max), Some(lang)) = (req.candidates.iter().max(), languages.first()) {
                 probe_policy.check_candidates(k_max)?;

@@ -81,6 +81,8 @@ pub fn run(req: &InferRequest, engine_config: EngineConfig) -> Result<String, cr
     };
 
     let engine = Engine::load(engine_config)?;
+    // On a GPU provider: every node where it may run, before the chunk is trusted.
+    let placement = super::placement::gpu_check(&bundle, &engine, k)?;
     let mut policy = Policy::load(bundle, &engine)?;
     policy.check_candidates(k)?;
     crate::profiling::memory::check_candidates_fit(&mut policy, &obs, &language, k)?;
@@ -88,6 +90,7 @@ pub fn run(req: &InferRequest, engine_config: EngineConfig) -> Result<String, cr
     npz::write_chunk(&req.out, &chunk)?;
 
     let mut s = String::new();
+    s.push_str(&placement);
     let _ = writeln!(s, "bundle     {}", policy.bundle().manifest.name);
     for (graph, provider, fallback) in policy.providers() {
         let note = fallback

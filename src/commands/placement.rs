@@ -37,6 +37,15 @@ pub fn startup_check(bundle: &Bundle, engine: &Engine, k: usize) -> Result<Strin
                 .into(),
         );
     }
+    gpu_check(bundle, engine, k)
+}
+
+/// [`startup_check`] for commands that say nothing about the CPU: the rendered check on
+/// cuda and tensorrt, empty on the CPU.
+pub fn gpu_check(bundle: &Bundle, engine: &Engine, k: usize) -> Result<String, crate::Error> {
+    if engine.config().provider == Provider::Cpu {
+        return Ok(String::new());
+    }
     Ok(render(&check(bundle, engine, k)?))
 }
 
@@ -75,20 +84,25 @@ fn check_in(
             mask: Array1::from_elem(d.tokens, true),
         },
     };
-    // The verifier only runs with K > 1; the check must see every graph run.
-    let k = match (
-        bundle.graph(crate::bundle::Role::Verifier),
-        &bundle.routing.fixed_candidates,
-    ) {
-        (Some(_), Some((_, _, n))) => usize::try_from(*n).unwrap_or(k),
-        (Some(_), None) => k.max(2),
-        (None, _) => k,
-    };
+    let (k, verifier_runs) = check_candidates(
+        bundle.graph(crate::bundle::Role::Verifier).is_some(),
+        bundle.routing.fixed_candidates.as_ref().map(|(_, _, n)| *n),
+        k,
+        |k| policy.check_candidates(k).is_ok(),
+    );
     policy.infer(&obs, &language, k, &Noise::Seeded(0))?;
     let providers = policy.providers();
     let files = policy.end_profiling()?;
+    let verifier_file = bundle
+        .graph(crate::bundle::Role::Verifier)
+        .map(|g| g.file.clone());
     let mut out = Vec::new();
     for ((graph, provider, fallback_reason), (_, file)) in providers.into_iter().zip(files) {
+        if !verifier_runs && verifier_file.as_deref() == Some(graph.as_str()) {
+            // K is at most 1 in this process: the verifier never runs, so nothing to check.
+            let _ = std::fs::remove_file(&file);
+            continue;
+        }
         let placement =
             Placement::from_profile_file(&file).map_err(|reason| EngineError::Placement {
                 graph: graph.clone(),
@@ -112,6 +126,27 @@ fn check_in(
     Ok(out)
 }
 
+/// The K of the check chunk, and whether the verifier runs in it. The verifier only runs
+/// with K > 1, so the check uses K ≥ 2 when it can; when the bundle fixes K, that K; and when
+/// no K above 1 can be served (TensorRT engines built for `candidates_max = 1`), `k`, with
+/// the verifier left out: it then never runs in this process.
+fn check_candidates(
+    has_verifier: bool,
+    fixed: Option<i64>,
+    k: usize,
+    can_serve: impl Fn(usize) -> bool,
+) -> (usize, bool) {
+    match (has_verifier, fixed) {
+        (false, _) => (k, false),
+        (true, Some(n)) => {
+            let n = usize::try_from(n).unwrap_or(k);
+            (n, n > 1)
+        }
+        (true, None) if can_serve(k.max(2)) => (k.max(2), true),
+        (true, None) => (k, k > 1),
+    }
+}
+
 /// `placement  encoder.onnx  57 nodes, all on CPUExecutionProvider` lines for reports.
 pub fn render(rows: &[GraphPlacement]) -> String {
     let mut s = String::new();
@@ -129,4 +164,20 @@ pub fn render(rows: &[GraphPlacement]) -> String {
         );
     }
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::check_candidates;
+
+    #[test]
+    fn the_check_runs_the_verifier_when_any_k_above_one_can_run() {
+        assert_eq!(check_candidates(true, None, 1, |_| true), (2, true));
+        assert_eq!(check_candidates(true, None, 8, |_| true), (8, true));
+        // Engines built for candidates_max = 1 refuse K = 2: check K = 1 without the verifier.
+        assert_eq!(check_candidates(true, None, 1, |k| k <= 1), (1, false));
+        assert_eq!(check_candidates(true, Some(4), 1, |_| true), (4, true));
+        assert_eq!(check_candidates(true, Some(1), 1, |_| true), (1, false));
+        assert_eq!(check_candidates(false, None, 3, |_| true), (3, false));
+    }
 }

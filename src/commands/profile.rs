@@ -92,10 +92,13 @@ pub fn run(
     let mut images = ndarray::Array4::<u8>::zeros((dims.views, dims.height, dims.width, 3));
     // Local: the graphs here. Remote: the same sweep over the server's round trips.
     let mut local: Option<(Engine, Policy)> = None;
+    let mut placement_lines = String::new();
     let mut remote: Option<Box<dyn ChunkPolicy>> = None;
     match &req.policy {
         PolicySpec::Local => {
             let engine = Engine::load(engine_config)?;
+            let k_max = req.candidates.iter().copied().max().unwrap_or(1);
+            placement_lines = super::placement::gpu_check(&bundle, &engine, k_max)?;
             let mut policy = Policy::load(bundle.clone(), &engine)?;
             for &k in &req.candidates {
                 policy.check_candidates(k)?;
@@ -198,7 +201,8 @@ pub fn run(
             }
         }
     }
-    let mut out = report.render();
+    let mut out = placement_lines;
+    out.push_str(&report.render());
     if remote.is_some() {
         let _ = writeln!(
             out,

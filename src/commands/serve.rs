@@ -70,6 +70,10 @@ pub fn run(
         .transpose()?;
     let bundle = Bundle::open(&req.model)?;
     let engine = Engine::load(engine_config)?;
+    // On a GPU provider: every node where it may run, before anything is served.
+    for line in super::placement::gpu_check(&bundle, &engine, req.candidates)?.lines() {
+        announce(line).map_err(crate::Error::Output)?;
+    }
     let options = ServeOptions {
         listen: req.listen.clone(),
         api_key,

@@ -68,19 +68,8 @@ pub enum EngineError {
     },
     /// TensorRT engines for this bundle and machine were never built, and building them now
     /// would stall start-up for minutes.
-    #[error("no prebuilt TensorRT engines for {bundle} in {} (cache key {key}: bundle checksums, {components}, candidates_max {k_max}). Build them once with `mowam-run engines build --model {bundle} --candidates-max {k_max}` (same --config and provider settings), or pass --allow-engine-build to build them now", dir.display())]
-    EnginesNotBuilt {
-        /// The bundle folder.
-        bundle: String,
-        /// The cache folder that should hold them.
-        dir: PathBuf,
-        /// Its key.
-        key: String,
-        /// The rest of the key: ONNX Runtime, TensorRT, GPU, precision.
-        components: String,
-        /// Largest K in the key.
-        k_max: usize,
-    },
+    #[error("no prebuilt TensorRT engines for {} in {} (cache key {}: bundle checksums, {}, candidates_max {}): {}. Build them once with `mowam-run engines build --model {} --candidates-max {}` (same --config and provider settings), or pass --allow-engine-build to build them now", .0.bundle, .0.dir.display(), .0.key, .0.components, .0.k_max, .0.detail, .0.bundle, .0.k_max)]
+    EnginesNotBuilt(Box<NotBuilt>),
     /// The start-up check found nodes on a provider other than the requested one.
     #[error("placement check of {graph} on {provider} failed: {detail}. The graph does not run where it was asked to; `mowam-run doctor` shows what this machine supports")]
     Placement {
@@ -107,4 +96,21 @@ impl EngineError {
             _ => 4,
         }
     }
+}
+
+/// What [`EngineError::EnginesNotBuilt`] reports (boxed: it is the largest error).
+#[derive(Debug)]
+pub struct NotBuilt {
+    /// The bundle folder.
+    pub bundle: String,
+    /// The cache folder that should hold them.
+    pub dir: std::path::PathBuf,
+    /// Its key.
+    pub key: String,
+    /// The rest of the key: ONNX Runtime, TensorRT, GPU, precision.
+    pub components: String,
+    /// Largest K in the key.
+    pub k_max: usize,
+    /// What is missing (the marker, or which graph's engine files).
+    pub detail: String,
 }

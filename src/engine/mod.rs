@@ -5,6 +5,7 @@
 //! warning and recorded on the session, so reports can show it.
 
 mod error;
+pub mod jetson;
 mod library;
 pub mod placement;
 mod provider;
@@ -15,7 +16,7 @@ use std::path::{Path, PathBuf};
 use ort::session::{builder::GraphOptimizationLevel, Session};
 use serde::Deserialize;
 
-pub use error::EngineError;
+pub use error::{EngineError, NotBuilt};
 pub use library::{
     candidates, locate, project_local_dir, LibrarySource, LoadedLibrary, ThreadPools, LIB_NAME,
     MIN_ORT_MINOR,
@@ -42,7 +43,8 @@ pub struct EngineConfig {
     pub ort_lib: Option<PathBuf>,
     /// IoBinding between graphs: `auto` (on for cuda/tensorrt), `on`, `off`.
     pub io_binding: IoBindingMode,
-    /// Capture CUDA graphs on cuda/tensorrt (static shapes only: one K per process).
+    /// CUDA graph capture: refused at load ([`CUDA_GRAPH_REFUSED`] says why); kept so that a
+    /// config or flag asking for it gets that reason instead of "unknown key".
     pub cuda_graph: bool,
     /// Let TensorRT build missing engines while loading (minutes on a Jetson); otherwise a
     /// missing engine cache is an error that says how to prebuild.
@@ -116,6 +118,12 @@ impl std::fmt::Debug for Engine {
     }
 }
 
+/// Why `cuda_graph` is refused: a captured CUDA graph replays fixed device addresses and
+/// shapes, but the sampler binds fresh `t`, candidate and output buffers at every step, and K
+/// changes within one process (engine builds run K = 1 and the largest K, the placement check
+/// K ≥ 2, the latency budget several), so replay would compute with stale buffers.
+pub const CUDA_GRAPH_REFUSED: &str = "--cuda-graph / [runtime] cuda_graph is not supported: CUDA graph replay needs fixed device buffers and one K per session, but mowam binds new buffers at every denoising step and changes K within a run, so a replay would silently compute with stale inputs; leave it off";
+
 /// The most threads a pool may be given: ONNX Runtime pins each to cores with an affinity
 /// string of bounded length, and far fewer than this already oversubscribe any machine.
 pub const MAX_THREADS: usize = 256;
@@ -138,6 +146,9 @@ impl Engine {
                     "--{flag} / [runtime] {name} is {n}; give at most {MAX_THREADS} (one per core is the useful most), or leave it unset for the default"
                 )));
             }
+        }
+        if config.cuda_graph {
+            return Err(EngineError::Config(CUDA_GRAPH_REFUSED.into()));
         }
         let pools = ThreadPools::new(
             config.intra_threads,
@@ -311,7 +322,6 @@ impl Engine {
         }
         let provider_options = provider::ProviderOptions {
             tensorrt: options.tensorrt.as_ref(),
-            cuda_graph: self.config.cuda_graph,
         };
         let mut builder =
             provider::register(builder, provider, self.config.device_id, &provider_options)
@@ -382,8 +392,9 @@ pub struct ProviderProbe {
     pub provider: Provider,
     /// Compiled into the loaded library.
     pub compiled_in: bool,
-    /// `Ok` with where its nodes ran when a one-node graph was built, run and profiled on it
-    /// with every node on the provider; otherwise why not.
+    /// `Ok` with where its nodes ran when the arithmetic probe graph was built, run and
+    /// profiled on it, gave the exact result and had every node on the provider; otherwise
+    /// why not.
     pub works: Result<placement::Placement, String>,
 }
 
@@ -406,10 +417,12 @@ pub fn profile_dir(tag: &str) -> Result<PathBuf, EngineError> {
 }
 
 impl Engine {
-    /// Builds, runs and profiles a one-node graph on each provider, with no fallback, and
-    /// checks from the profile that the node ran on that provider.
+    /// Builds, runs and profiles a small arithmetic graph (`(a·b + c) ⊙ s`, see
+    /// `crate::bundle::arithmetic_probe_model_bytes`) on each provider, with no fallback;
+    /// checks that the result is exactly [`crate::bundle::ARITHMETIC_PROBE_OUTPUT`] (with
+    /// [`check_probe_output`]) and, from the profile, that every node ran on that provider.
     pub fn probe_providers(&self) -> Vec<ProviderProbe> {
-        let model = crate::bundle::identity_model_bytes();
+        let model = crate::bundle::arithmetic_probe_model_bytes();
         Provider::ALL
             .iter()
             .map(|&provider| {
@@ -442,23 +455,60 @@ impl Engine {
                 EngineError::ProviderUnavailable { reason, .. } => reason,
                 other => other.to_string(),
             })?;
-        let x = ort::value::Tensor::from_array(([3usize], vec![1.0f32, 2.0, 3.0]))
-            .map_err(|e| e.to_string())?;
+        let mut inputs = Vec::new();
+        for t in &crate::bundle::ARITHMETIC_PROBE_INPUTS {
+            let value = ort::value::Tensor::from_array((t.shape, t.values.to_vec()))
+                .map_err(|e| e.to_string())?;
+            inputs.push((t.name, value));
+        }
         {
             let out = s
                 .session
-                .run(ort::inputs!["x" => x])
-                .map_err(|e| e.to_string())?;
-            let (_, y) = out["y"]
+                .run(inputs)
+                .map_err(|e| format!("running the arithmetic probe failed: {e}"))?;
+            let y = crate::bundle::ARITHMETIC_PROBE_OUTPUT.name;
+            let (shape, values) = out[y]
                 .try_extract_tensor::<f32>()
-                .map_err(|e| e.to_string())?;
-            if y != [1.0, 2.0, 3.0] {
-                return Err(format!("ran but returned {y:?} for an identity graph"));
-            }
+                .map_err(|e| format!("the arithmetic probe's output {y}: {e}"))?;
+            check_probe_output(shape, values)?;
         }
         let file = s.session.end_profiling().map_err(|e| e.to_string())?;
         let placement = placement::Placement::from_profile_file(Path::new(&file))?;
         placement.verify(provider)?;
         Ok(placement)
     }
+}
+
+/// Checks the arithmetic probe's output against [`crate::bundle::ARITHMETIC_PROBE_OUTPUT`]:
+/// same shape and every value equal, with no tolerance (the probe's numbers are exact in every
+/// precision a provider may use, so any difference, NaN included, is a wrong result). The
+/// error says what was computed and what was expected.
+pub fn check_probe_output(shape: &[i64], values: &[f32]) -> Result<(), String> {
+    let want = &crate::bundle::ARITHMETIC_PROBE_OUTPUT;
+    let want_shape: Vec<i64> = want.shape.iter().map(|&n| n as i64).collect();
+    if shape != want_shape.as_slice() {
+        return Err(format!(
+            "the arithmetic probe returned shape {shape:?}, expected {want_shape:?}"
+        ));
+    }
+    let exact = values.len() == want.values.len()
+        && values
+            .iter()
+            .zip(want.values)
+            .all(|(got, want)| got == want);
+    if exact {
+        Ok(())
+    } else {
+        Err(format!(
+            "computed (a·b + c)·s = {} but the exact result is {}: this provider's kernels give wrong numbers here (e.g. a build without kernels for this GPU's architecture)",
+            probe_values(values),
+            probe_values(want.values)
+        ))
+    }
+}
+
+/// `[21, -5, 12, 18]`: the probe's values as `doctor` prints them.
+pub fn probe_values(values: &[f32]) -> String {
+    let v: Vec<String> = values.iter().map(f32::to_string).collect();
+    format!("[{}]", v.join(", "))
 }

@@ -1,4 +1,4 @@
-//! Execution providers: which one to use, and registering it without silent CPU fallback.
+//! Execution providers: which one to use, and registering it so that a failure is an error.
 
 use std::fmt;
 
@@ -88,12 +88,15 @@ pub enum Fallback {
 pub(crate) struct ProviderOptions<'a> {
     /// TensorRT options of this graph (caches, profile, precision).
     pub tensorrt: Option<&'a super::tensorrt::GraphOptions>,
-    /// Capture CUDA graphs (static shapes only).
-    pub cuda_graph: bool,
 }
 
-/// Registers `provider` on `builder` so that a failure is an error, and forbids ONNX Runtime
-/// from quietly placing nodes on the CPU.
+/// Registers `provider` on `builder` so that a failure to register is an error.
+///
+/// ONNX Runtime's CPU fallback stays allowed on CUDA and TensorRT: the CUDA provider itself
+/// puts shape arithmetic on the CPU (a graph with a dynamic K has such a chain), and with the
+/// fallback disabled such a session cannot be created at all. That no other node ends on
+/// the CPU is checked instead from a profiled chunk ([`super::placement::Placement::verify`]),
+/// before any command uses the sessions.
 pub(crate) fn register(
     builder: SessionBuilder,
     provider: Provider,
@@ -103,7 +106,6 @@ pub(crate) fn register(
     let cuda = || {
         ep::CUDA::default()
             .with_device_id(device_id)
-            .with_cuda_graph(options.cuda_graph)
             .build()
             .error_on_failure()
     };
@@ -111,20 +113,15 @@ pub(crate) fn register(
         Provider::Cpu => return Ok(builder),
         Provider::Cuda => vec![cuda()],
         Provider::Tensorrt => {
-            let mut trt = ep::TensorRT::default()
-                .with_device_id(device_id)
-                .with_cuda_graph(options.cuda_graph);
+            let mut trt = ep::TensorRT::default().with_device_id(device_id);
             if let Some(o) = options.tensorrt {
                 trt = o.apply(trt);
             }
-            // Nodes TensorRT cannot take go to CUDA (registered after it), never the CPU.
+            // Nodes TensorRT cannot take go to CUDA (registered after it).
             vec![trt.build().error_on_failure(), cuda()]
         }
     };
-    let builder = builder
-        .with_execution_providers(eps)
-        .map_err(|e| e.to_string())?;
     builder
-        .with_disable_cpu_fallback()
+        .with_execution_providers(eps)
         .map_err(|e| e.to_string())
 }

@@ -195,6 +195,8 @@ pub struct RunReport {
     /// Every thread of the process with its class and cores, taken during the episode (real
     /// time only).
     pub threads: Vec<ThreadInfo>,
+    /// Memory locked and resident (KiB) during the episode (real time, Linux).
+    pub memory: Option<(u64, u64)>,
 }
 
 impl RunReport {
@@ -258,6 +260,14 @@ impl RunReport {
         );
         if !self.threads.is_empty() {
             let _ = writeln!(s, "threads          {}", threads_line(&self.threads));
+        }
+        if let Some((locked, resident)) = self.memory {
+            let _ = writeln!(
+                s,
+                "memory           {:.1} MiB locked of {:.1} MiB resident (pages lock as the process touches them)",
+                locked as f64 / 1024.0,
+                resident as f64 / 1024.0
+            );
         }
         s
     }

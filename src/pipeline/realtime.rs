@@ -176,6 +176,8 @@ pub struct Pipeline {
     /// Real-time settings of the control thread that were not granted (after [`Pipeline::run`]).
     pub rt: RtStatus,
     threads: Vec<ThreadInfo>,
+    /// Memory locked and resident (KiB) during the episode.
+    memory: Option<(u64, u64)>,
 }
 
 /// Builds the producer on the inference thread; returns it ready to produce.
@@ -441,6 +443,7 @@ impl Pipeline {
             worker: Some(worker),
             rt: RtStatus::default(),
             threads: Vec::new(),
+            memory: None,
         })
     }
 
@@ -463,7 +466,7 @@ impl Pipeline {
                     }
                     let ran = control.run(steps, stop);
                     // Every thread of the episode is still running: see what each really got.
-                    (ran, status, threads::census())
+                    (ran, status, (threads::census(), threads::memory_status()))
                 })
                 .map_err(|e| {
                     PipelineError::Config(format!("cannot start the control thread: {e}"))
@@ -472,7 +475,7 @@ impl Pipeline {
                 .map_err(|_| PipelineError::Config("the control thread panicked".into()))
         })?;
         self.rt = status;
-        self.threads = census;
+        (self.threads, self.memory) = census;
         Ok(ran)
     }
 
@@ -512,6 +515,7 @@ impl Pipeline {
             commands_dropped: s.commands_dropped.load(Ordering::Relaxed),
             wall,
             threads: std::mem::take(&mut self.threads),
+            memory: self.memory,
         })
     }
 }

@@ -1,7 +1,8 @@
 //! The IoBinding backend of the sampler: encoder outputs stay where the provider put them.
 //!
-//! On CUDA and TensorRT the plain path hands encoder outputs to the denoiser as values that
-//! already live on the GPU too, but every `run` re-validates and re-binds all inputs. Here each
+//! On CUDA and TensorRT the plain path copies every output to the host and every input back
+//! to the device on each `run`: the encoder's K/V cache crosses the bus at every denoising
+//! step. Here each
 //! graph gets one binding per chunk: the observation tensors and the encoder's K/V cache are
 //! bound once and reused by all denoising steps and the verifier; only `x_action`, `x_motion`
 //! and `t` are re-bound per step. Outputs are re-bound before every run, because a binding
@@ -16,7 +17,10 @@
 //! the same arithmetic as `scaled_add`, so on the CPU both paths give bit-identical chunks.
 //!
 //! Only owned tensors are ever bound: binding a borrowed `TensorRef` takes ONNX Runtime's
-//! global lock twice and deadlocks.
+//! global lock twice and deadlocks. Inputs bound from host memory are copied to the device
+//! asynchronously, so every run first waits for those copies (`synchronize_inputs`); without
+//! that a kernel may read a half-copied `t` or candidate tensor and silently give wrong
+//! numbers. Binding is only used when every graph runs on the same provider.
 
 use std::collections::HashMap;
 
@@ -197,6 +201,7 @@ impl Backend for Binding<'_> {
                 .bind_output_to_device(name, &self.bound.device)
                 .map_err(|e| bind_err(label, name, e))?;
         }
+        sync(&binding, label)?;
         let mut out = session
             .session
             .run_binding(&binding)
@@ -290,6 +295,7 @@ impl Backend for Binding<'_> {
                 .bind_output_to_device(name, &self.bound.device)
                 .map_err(|e| bind_err(label, name, e))?;
         }
+        sync(binding, label)?;
         let (va, vm) = {
             let mut out = session
                 .session
@@ -323,6 +329,7 @@ impl Backend for Binding<'_> {
                 .bind_output_to_device(name, target)
                 .map_err(|e| bind_err("euler", name, e))?;
         }
+        sync(euler_binding, "euler")?;
         let mut out = self
             .bound
             .euler
@@ -392,6 +399,13 @@ impl Backend for Binding<'_> {
     }
 }
 
+/// Waits for the asynchronous copies of `binding`'s host inputs to the device to finish.
+fn sync(binding: &IoBinding, graph: &str) -> Result<(), PolicyError> {
+    binding
+        .synchronize_inputs()
+        .map_err(|e| bind_err(graph, "its inputs (synchronising the copies)", e))
+}
+
 /// A freshly owned tensor: the only kind ever bound (a borrowed one deadlocks).
 fn owned(a: ndarray::ArrayD<f32>, graph: &str, what: &str) -> Result<DynValue, PolicyError> {
     Tensor::from_array(a)
@@ -448,6 +462,7 @@ fn run_bound<'s>(
     label: &'s str,
     binding: &'s IoBinding,
 ) -> Result<Outputs<'s>, PolicyError> {
+    sync(binding, label)?;
     let values = session
         .session
         .run_binding(binding)

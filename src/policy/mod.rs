@@ -248,21 +248,26 @@ impl Policy {
         let plan = engine.engine_plan(&bundle)?;
         if let Some(plan) = &plan {
             if !plan.is_built() && !engine.config().allow_engine_build {
-                return Err(crate::engine::EngineError::EnginesNotBuilt {
-                    bundle: bundle.dir.display().to_string(),
-                    dir: plan.dir.clone(),
-                    key: plan.key.clone(),
-                    components: format!(
-                        "ONNX Runtime {}, TensorRT {}, GPU {}, fp16={} bf16={} int8={}",
-                        plan.platform.ort_version,
-                        plan.platform.tensorrt_version,
-                        plan.platform.gpu,
-                        plan.config.fp16,
-                        plan.config.bf16,
-                        plan.config.int8
-                    ),
-                    k_max: plan.config.candidates_max,
-                }
+                return Err(crate::engine::EngineError::EnginesNotBuilt(Box::new(
+                    crate::engine::NotBuilt {
+                        bundle: bundle.dir.display().to_string(),
+                        dir: plan.dir.clone(),
+                        key: plan.key.clone(),
+                        components: format!(
+                            "ONNX Runtime {}, TensorRT {}, GPU {}, fp16={} bf16={} int8={}",
+                            plan.platform.ort_version,
+                            plan.platform.tensorrt_version,
+                            plan.platform.gpu,
+                            plan.config.fp16,
+                            plan.config.bf16,
+                            plan.config.int8
+                        ),
+                        k_max: plan.config.candidates_max,
+                        detail: plan
+                            .not_built_reason()
+                            .unwrap_or_else(|| "not built".into()),
+                    },
+                ))
                 .into());
             }
             plan.create_dirs()?;
@@ -299,20 +304,41 @@ impl Policy {
             .ok_or_else(|| PolicyError::Request("bundle has no denoiser".into()))?;
         let verifier = stage(Role::Verifier)?;
         if let Some(plan) = &plan {
-            // Every session was committed, so TensorRT built (or loaded) all engines.
-            if !plan.is_built() && encoder.session.fallback_reason.is_none() {
-                plan.mark_built(&bundle)?;
+            // Every session was committed: TensorRT built (or loaded) its engines, unless a
+            // graph fell back. Marked built only when every graph's engine files are there.
+            if !plan.is_built() {
+                let stages: Vec<(String, Provider, Option<String>)> =
+                    [Some(&encoder), Some(&denoiser), verifier.as_ref()]
+                        .into_iter()
+                        .flatten()
+                        .map(|s| {
+                            (
+                                s.plan.label.clone(),
+                                s.session.provider,
+                                s.session.fallback_reason.clone(),
+                            )
+                        })
+                        .collect();
+                // After an allowed fallback there are no engines for some graph: say so.
+                if let Err(e) = plan.mark_built_checked(&bundle, &stages) {
+                    tracing::warn!("TensorRT engines not marked built: {e}");
+                }
             }
         }
         let engine_k_max = plan
             .as_ref()
             .filter(|_| encoder.session.fallback_reason.is_none())
             .map(|p| p.config.candidates_max);
-        let on = encoder.session.provider;
-        let binding = if engine.config().io_binding.enabled_for(on) {
-            Some(bound::Bound::new(engine, on)?)
-        } else {
-            None
+        let stages: Vec<(&str, Provider)> = [Some(&encoder), Some(&denoiser), verifier.as_ref()]
+            .into_iter()
+            .flatten()
+            .map(|st| (st.plan.label.as_str(), st.session.provider))
+            .collect();
+        let binding = match binding_provider(engine.config().io_binding, &stages)
+            .map_err(PolicyError::Request)?
+        {
+            Some(on) => Some(bound::Bound::new(engine, on)?),
+            None => None,
         };
         let mut kept_outputs: Vec<String> = bundle
             .routing
@@ -636,6 +662,39 @@ fn check_language(lang: &Language, dims: &Dims) -> Result<(), PolicyError> {
     Ok(())
 }
 
+/// The provider IoBinding binds for, or `None` for plain runs. Binding puts every stage's
+/// tensors in one provider's memory, so it is used only when every graph runs on the same
+/// provider: after a `--fallback cpu` that moved some graphs to the CPU, `auto` uses plain
+/// runs (with a warning) and `on` is an error naming where each graph runs.
+fn binding_provider(
+    mode: crate::engine::IoBindingMode,
+    stages: &[(&str, Provider)],
+) -> Result<Option<Provider>, String> {
+    let Some(&(_, first)) = stages.first() else {
+        return Ok(None);
+    };
+    if !mode.enabled_for(first) {
+        return Ok(None);
+    }
+    if stages.iter().all(|&(_, p)| p == first) {
+        return Ok(Some(first));
+    }
+    let placed: Vec<String> = stages.iter().map(|(g, p)| format!("{g} on {p}")).collect();
+    match mode {
+        crate::engine::IoBindingMode::On => Err(format!(
+            "--io-binding on needs every graph on one provider, but {}; use --io-binding auto or off",
+            placed.join(", ")
+        )),
+        _ => {
+            tracing::warn!(
+                "IoBinding off: the graphs run on different providers ({}), so tensors cannot stay in one device's memory",
+                placed.join(", ")
+            );
+            Ok(None)
+        }
+    }
+}
+
 /// Raw actions `[H, A]` in the model's units: `(raw - offset) / scale` of `manifest`'s
 /// `[action]`.
 pub fn actions_to_model(
@@ -667,6 +726,32 @@ pub fn first_argmax(scores: &Array1<f32>) -> usize {
 mod tests {
     use super::*;
     use ndarray::Array4;
+
+    #[test]
+    fn io_binding_only_when_every_graph_shares_a_provider() {
+        use crate::engine::IoBindingMode as M;
+        let cuda = [
+            ("e", Provider::Cuda),
+            ("d", Provider::Cuda),
+            ("v", Provider::Cuda),
+        ];
+        assert_eq!(binding_provider(M::Auto, &cuda), Ok(Some(Provider::Cuda)));
+        assert_eq!(binding_provider(M::Off, &cuda), Ok(None));
+        let cpu = [("e", Provider::Cpu), ("d", Provider::Cpu)];
+        assert_eq!(binding_provider(M::Auto, &cpu), Ok(None));
+        assert_eq!(binding_provider(M::On, &cpu), Ok(Some(Provider::Cpu)));
+        // After --fallback cpu moved the denoiser: a CPU session must never get CUDA tensors.
+        let mixed = [
+            ("e", Provider::Cuda),
+            ("d", Provider::Cpu),
+            ("v", Provider::Cuda),
+        ];
+        assert_eq!(binding_provider(M::Auto, &mixed), Ok(None));
+        let e = binding_provider(M::On, &mixed).unwrap_err();
+        assert!(e.contains("d on cpu"), "{e}");
+        let first_cpu = [("e", Provider::Cpu), ("d", Provider::Cuda)];
+        assert!(binding_provider(M::On, &first_cpu).is_err());
+    }
 
     #[test]
     fn argmax_takes_the_first_of_equal_maxima() {

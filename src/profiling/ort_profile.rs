@@ -23,6 +23,31 @@ pub struct NodeEvent {
     pub provider: String,
     /// Duration in microseconds.
     pub dur_us: u64,
+    /// Element type (`float`, `int64`, …) and shape of each input, as profiled.
+    pub inputs: Vec<TypeShape>,
+    /// Likewise for each output.
+    pub outputs: Vec<TypeShape>,
+}
+
+/// An input or output of a profiled node: ONNX Runtime's element type name and the shape.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct TypeShape {
+    /// `float`, `int64`, `bool`, …
+    pub dtype: String,
+    /// Dimensions.
+    pub shape: Vec<i64>,
+}
+
+impl TypeShape {
+    /// Elements (0 for a shape with a negative dimension).
+    pub fn elements(&self) -> u64 {
+        self.shape
+            .iter()
+            .try_fold(1u64, |n, &d| {
+                u64::try_from(d).ok().map(|d| n.saturating_mul(d))
+            })
+            .unwrap_or(0)
+    }
 }
 
 #[derive(Deserialize)]
@@ -41,6 +66,20 @@ struct RawEvent {
 struct RawArgs {
     op_name: Option<String>,
     provider: Option<String>,
+    /// `[{"float": [1, 16]}, …]`, one single-entry map per input.
+    #[serde(default)]
+    input_type_shape: Vec<HashMap<String, Vec<i64>>>,
+    #[serde(default)]
+    output_type_shape: Vec<HashMap<String, Vec<i64>>>,
+}
+
+fn type_shapes(raw: Vec<HashMap<String, Vec<i64>>>) -> Vec<TypeShape> {
+    raw.into_iter()
+        .flat_map(|m| {
+            m.into_iter()
+                .map(|(dtype, shape)| TypeShape { dtype, shape })
+        })
+        .collect()
 }
 
 /// Reads the kernel events of a profile file.
@@ -69,6 +108,8 @@ pub fn parse(bytes: &[u8]) -> Result<Vec<NodeEvent>, String> {
                 op: e.args.op_name?,
                 provider: e.args.provider.unwrap_or_else(|| "unknown".into()),
                 dur_us: e.dur,
+                inputs: type_shapes(e.args.input_type_shape),
+                outputs: type_shapes(e.args.output_type_shape),
             })
         })
         .collect())

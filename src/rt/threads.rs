@@ -241,10 +241,7 @@ pub fn apply(role: ThreadRole, plan: &CorePlan) -> RtStatus {
                 ),
             });
         }
-        let locked = role != ThreadRole::Control || {
-            // SAFETY: mlockall takes flags only.
-            unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) == 0 }
-        };
+        let locked = role != ThreadRole::Control || lock_memory();
         if !locked {
             status.warnings.push(format!(
                 "mlockall not granted ({}); pages may be swapped or faulted on the control path (raise memlock)",
@@ -297,6 +294,41 @@ pub struct ThreadInfo {
     pub realtime: bool,
     /// Cores it may run on.
     pub cores: Vec<usize>,
+}
+
+/// `MCL_ONFAULT` (Linux ≥ 4.4; the generic value, used by x86-64 and aarch64): lock pages
+/// as they are first touched instead of populating every mapping.
+#[cfg(target_os = "linux")]
+const MCL_ONFAULT: libc::c_int = 4;
+
+/// Locks the process's memory for the control loop: what is resident now and what is touched
+/// later. On fault: a GPU driver maps large ranges (on a Jetson's unified memory, gigabytes)
+/// that are never touched; populating and locking them all would take memory from everything
+/// else. Falls back to a plain lock on kernels without `MCL_ONFAULT`.
+#[cfg(target_os = "linux")]
+fn lock_memory() -> bool {
+    // SAFETY: mlockall takes flags only.
+    unsafe {
+        libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE | MCL_ONFAULT) == 0
+            || libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) == 0
+    }
+}
+
+/// Memory locked and resident (KiB): resident pages of locked mappings (`Locked`) and all
+/// resident pages (`Rss`), from `/proc/self/smaps_rollup`. (`VmLck` of `/proc/self/status`
+/// counts whole locked mappings, touched or not, which with `MCL_ONFAULT` says nothing.)
+pub fn memory_status() -> Option<(u64, u64)> {
+    let text = std::fs::read_to_string("/proc/self/smaps_rollup").ok()?;
+    parse_memory_status(&text)
+}
+
+fn parse_memory_status(text: &str) -> Option<(u64, u64)> {
+    let field = |name: &str| {
+        text.lines()
+            .find_map(|l| l.strip_prefix(name))
+            .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<u64>().ok())
+    };
+    Some((field("Locked:")?, field("Rss:")?))
 }
 
 /// Every thread of this process with its class and mask (Linux; empty elsewhere).
@@ -357,6 +389,16 @@ pub fn parse_core_list(list: &str) -> Vec<usize> {
 
 #[cfg(test)]
 mod tests {
+
+    #[test]
+    fn locked_and_resident_memory_are_read_from_smaps_rollup() {
+        let rollup = "55e0-7ffd ---p 00000000 00:00 0  [rollup]\nRss:              204800 kB\nPss:     1 kB\nLocked:            12288 kB\n";
+        assert_eq!(parse_memory_status(rollup), Some((12288, 204800)));
+        assert_eq!(parse_memory_status("Rss: 1 kB\n"), None);
+        #[cfg(target_os = "linux")]
+        assert!(memory_status().is_some_and(|(_, rss)| rss > 0));
+    }
+
     use super::*;
 
     #[test]
