@@ -6,30 +6,6 @@ mod common;
 
 use common::*;
 use ndarray::ArrayD;
-use ndarray_npy::NpzReader;
-use std::{fs::File, path::Path};
-
-fn arrays(path: &Path) -> Vec<(String, ArrayD<f64>)> {
-    let mut npz = NpzReader::new(File::open(path).unwrap()).unwrap();
-    let mut names = npz.names().unwrap();
-    names.sort();
-    names
-        .into_iter()
-        .map(|n| {
-            let key = n.trim_end_matches(".npy").to_string();
-            let v: ArrayD<f64> = if key == "chosen" {
-                npz.by_name::<ndarray::OwnedRepr<i64>, _>(&n)
-                    .unwrap()
-                    .mapv(|x| x as f64)
-            } else {
-                npz.by_name::<ndarray::OwnedRepr<f32>, _>(&n)
-                    .unwrap()
-                    .mapv(|x| x as f64)
-            };
-            (key, v)
-        })
-        .collect()
-}
 
 fn parity(k: usize, instruction: &str) {
     let tmp = tempfile::tempdir().unwrap();
@@ -64,7 +40,7 @@ fn parity(k: usize, instruction: &str) {
         String::from_utf8_lossy(&status.stderr)
     );
 
-    let (a, b) = (arrays(&ours), arrays(&theirs));
+    let (a, b) = (npz_arrays(&ours), npz_arrays(&theirs));
     let names = |v: &[(String, ArrayD<f64>)]| v.iter().map(|(n, _)| n.clone()).collect::<Vec<_>>();
     assert_eq!(names(&a), names(&b), "same set of arrays");
     if k == 1 {

@@ -8,7 +8,6 @@
 mod common;
 
 use std::{
-    fs::File,
     io::{BufRead, BufReader, Read, Write},
     net::{Shutdown, SocketAddr, TcpListener, TcpStream},
     path::{Path, PathBuf},
@@ -23,7 +22,6 @@ use std::{
 use common::*;
 use mowam::remote::{protocol, wire};
 use ndarray::ArrayD;
-use ndarray_npy::NpzReader;
 use rmpv::Value;
 use tungstenite::{Message, WebSocket};
 
@@ -355,32 +353,10 @@ fn served(summary: &str) -> (u64, u64, u64, u64) {
 // ---------------------------------------------------------------------------------------------
 // npz outputs
 
-fn arrays(path: &Path) -> Vec<(String, ArrayD<f64>)> {
-    let mut npz = NpzReader::new(File::open(path).unwrap()).unwrap();
-    let mut names = npz.names().unwrap();
-    names.sort();
-    names
-        .into_iter()
-        .map(|n| {
-            let key = n.trim_end_matches(".npy").to_string();
-            let v: ArrayD<f64> = if key == "chosen" {
-                npz.by_name::<ndarray::OwnedRepr<i64>, _>(&n)
-                    .unwrap()
-                    .mapv(|x| x as f64)
-            } else {
-                npz.by_name::<ndarray::OwnedRepr<f32>, _>(&n)
-                    .unwrap()
-                    .mapv(f64::from)
-            };
-            (key, v)
-        })
-        .collect()
-}
-
 /// The two files hold the same arrays: same names and shapes, `chosen` equal, the rest within
 /// `tol`.
 fn assert_same_arrays(remote: &Path, local: &Path, tol: f64, want: &[&str]) {
-    let (r, l) = (arrays(remote), arrays(local));
+    let (r, l) = (npz_arrays(remote), npz_arrays(local));
     let names = |v: &[(String, ArrayD<f64>)]| v.iter().map(|(n, _)| n.clone()).collect::<Vec<_>>();
     assert_eq!(
         names(&r),
@@ -693,7 +669,7 @@ fn python_client_gets_the_local_chunk() {
     // Another seed gives another chunk: the seed travelled.
     let other = tmp.path().join("r8.npz");
     python_infer(&url, &other, &["--seed", "8", "--candidates", "1"]);
-    let (a, b) = (arrays(&remote), arrays(&other));
+    let (a, b) = (npz_arrays(&remote), npz_arrays(&other));
     assert!(a
         .iter()
         .zip(&b)

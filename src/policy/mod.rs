@@ -307,18 +307,7 @@ impl Policy {
             // Every session was committed: TensorRT built (or loaded) its engines, unless a
             // graph fell back. Marked built only when every graph's engine files are there.
             if !plan.is_built() {
-                let stages: Vec<(String, Provider, Option<String>)> =
-                    [Some(&encoder), Some(&denoiser), verifier.as_ref()]
-                        .into_iter()
-                        .flatten()
-                        .map(|s| {
-                            (
-                                s.plan.label.clone(),
-                                s.session.provider,
-                                s.session.fallback_reason.clone(),
-                            )
-                        })
-                        .collect();
+                let stages = placements(&encoder, &denoiser, verifier.as_ref());
                 // After an allowed fallback there are no engines for some graph: say so.
                 if let Err(e) = plan.mark_built_checked(&bundle, &stages) {
                     tracing::warn!("TensorRT engines not marked built: {e}");
@@ -329,11 +318,7 @@ impl Policy {
             .as_ref()
             .filter(|_| encoder.session.fallback_reason.is_none())
             .map(|p| p.config.candidates_max);
-        let stages: Vec<(&str, Provider)> = [Some(&encoder), Some(&denoiser), verifier.as_ref()]
-            .into_iter()
-            .flatten()
-            .map(|st| (st.plan.label.as_str(), st.session.provider))
-            .collect();
+        let stages = placements(&encoder, &denoiser, verifier.as_ref());
         let binding = match binding_provider(engine.config().io_binding, &stages)
             .map_err(PolicyError::Request)?
         {
@@ -381,21 +366,7 @@ impl Policy {
 
     /// The provider each graph runs on, with the fallback reason if one happened.
     pub fn providers(&self) -> Vec<(String, Provider, Option<String>)> {
-        [
-            Some(&self.encoder),
-            Some(&self.denoiser),
-            self.verifier.as_ref(),
-        ]
-        .into_iter()
-        .flatten()
-        .map(|s| {
-            (
-                s.plan.label.clone(),
-                s.session.provider,
-                s.session.fallback_reason.clone(),
-            )
-        })
-        .collect()
+        placements(&self.encoder, &self.denoiser, self.verifier.as_ref())
     }
 
     /// Ends ONNX Runtime's per-operator profiling (`--ort-profile`) and returns each graph's
@@ -662,24 +633,46 @@ fn check_language(lang: &Language, dims: &Dims) -> Result<(), PolicyError> {
     Ok(())
 }
 
+/// Each graph's file, the provider its session runs on and why it fell back, if it did.
+fn placements(
+    encoder: &Stage,
+    denoiser: &Stage,
+    verifier: Option<&Stage>,
+) -> Vec<(String, Provider, Option<String>)> {
+    [Some(encoder), Some(denoiser), verifier]
+        .into_iter()
+        .flatten()
+        .map(|s| {
+            (
+                s.plan.label.clone(),
+                s.session.provider,
+                s.session.fallback_reason.clone(),
+            )
+        })
+        .collect()
+}
+
 /// The provider IoBinding binds for, or `None` for plain runs. Binding puts every stage's
 /// tensors in one provider's memory, so it is used only when every graph runs on the same
 /// provider: after a `--fallback cpu` that moved some graphs to the CPU, `auto` uses plain
 /// runs (with a warning) and `on` is an error naming where each graph runs.
 fn binding_provider(
     mode: crate::engine::IoBindingMode,
-    stages: &[(&str, Provider)],
+    stages: &[(String, Provider, Option<String>)],
 ) -> Result<Option<Provider>, String> {
-    let Some(&(_, first)) = stages.first() else {
+    let Some(&(_, first, _)) = stages.first() else {
         return Ok(None);
     };
     if !mode.enabled_for(first) {
         return Ok(None);
     }
-    if stages.iter().all(|&(_, p)| p == first) {
+    if stages.iter().all(|&(_, p, _)| p == first) {
         return Ok(Some(first));
     }
-    let placed: Vec<String> = stages.iter().map(|(g, p)| format!("{g} on {p}")).collect();
+    let placed: Vec<String> = stages
+        .iter()
+        .map(|(g, p, _)| format!("{g} on {p}"))
+        .collect();
     match mode {
         crate::engine::IoBindingMode::On => Err(format!(
             "--io-binding on needs every graph on one provider, but {}; use --io-binding auto or off",
@@ -730,26 +723,29 @@ mod tests {
     #[test]
     fn io_binding_only_when_every_graph_shares_a_provider() {
         use crate::engine::IoBindingMode as M;
-        let cuda = [
+        let st = |v: &[(&str, Provider)]| -> Vec<(String, Provider, Option<String>)> {
+            v.iter().map(|&(g, p)| (g.to_string(), p, None)).collect()
+        };
+        let cuda = st(&[
             ("e", Provider::Cuda),
             ("d", Provider::Cuda),
             ("v", Provider::Cuda),
-        ];
+        ]);
         assert_eq!(binding_provider(M::Auto, &cuda), Ok(Some(Provider::Cuda)));
         assert_eq!(binding_provider(M::Off, &cuda), Ok(None));
-        let cpu = [("e", Provider::Cpu), ("d", Provider::Cpu)];
+        let cpu = st(&[("e", Provider::Cpu), ("d", Provider::Cpu)]);
         assert_eq!(binding_provider(M::Auto, &cpu), Ok(None));
         assert_eq!(binding_provider(M::On, &cpu), Ok(Some(Provider::Cpu)));
         // After --fallback cpu moved the denoiser: a CPU session must never get CUDA tensors.
-        let mixed = [
+        let mixed = st(&[
             ("e", Provider::Cuda),
             ("d", Provider::Cpu),
             ("v", Provider::Cuda),
-        ];
+        ]);
         assert_eq!(binding_provider(M::Auto, &mixed), Ok(None));
         let e = binding_provider(M::On, &mixed).unwrap_err();
         assert!(e.contains("d on cpu"), "{e}");
-        let first_cpu = [("e", Provider::Cpu), ("d", Provider::Cuda)];
+        let first_cpu = st(&[("e", Provider::Cpu), ("d", Provider::Cuda)]);
         assert!(binding_provider(M::On, &first_cpu).is_err());
     }
 

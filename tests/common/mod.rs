@@ -176,3 +176,27 @@ pub fn catches_sigint(pid: u32) -> bool {
         })
         .is_some_and(|mask| mask & (1 << (libc::SIGINT - 1)) != 0)
 }
+
+/// Every array of an `.npz` (as `mowam-run infer --out` writes), sorted by name, as f64:
+/// `chosen` from int64, the rest from float32.
+pub fn npz_arrays(path: &Path) -> Vec<(String, ndarray::ArrayD<f64>)> {
+    let mut npz = ndarray_npy::NpzReader::new(std::fs::File::open(path).unwrap()).unwrap();
+    let mut names = npz.names().unwrap();
+    names.sort();
+    names
+        .into_iter()
+        .map(|n| {
+            let key = n.trim_end_matches(".npy").to_string();
+            let v: ndarray::ArrayD<f64> = if key == "chosen" {
+                npz.by_name::<ndarray::OwnedRepr<i64>, _>(&n)
+                    .unwrap()
+                    .mapv(|x| x as f64)
+            } else {
+                npz.by_name::<ndarray::OwnedRepr<f32>, _>(&n)
+                    .unwrap()
+                    .mapv(|x| x as f64)
+            };
+            (key, v)
+        })
+        .collect()
+}
