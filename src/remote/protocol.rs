@@ -847,4 +847,62 @@ mod tests {
             .unwrap_err()
             .contains("not candidate 0"));
     }
+
+    /// Hostile bytes never panic either decoder: every single-byte change, truncation and
+    /// random splice of a valid request and reply gives a value or an error.
+    #[test]
+    fn mutated_messages_are_errors_never_panics() {
+        use rand::{Rng, SeedableRng};
+        let b = tiny();
+        let valid_req = wire::pack(&{
+            let bytes = encode_request(
+                &observation(&b),
+                &b.manifest.observation.views,
+                &b.instructions[0].text,
+                Some(Extensions {
+                    candidates: 1,
+                    noise: &Noise::Seeded(1),
+                    guidance: None,
+                    step: 3,
+                    time_ns: 4,
+                }),
+            );
+            wire::unpack(&bytes).unwrap()
+        });
+        let d = b.dims;
+        let chunk = Chunk {
+            action: Array2::zeros((d.horizon, d.action_dim)),
+            motion: Array3::zeros((d.horizon, d.motion_views, MOTION_COMPONENTS)),
+            scores: None,
+            chosen: 0,
+            candidates_action: Array3::zeros((1, d.horizon, d.action_dim)),
+            timing: Default::default(),
+        };
+        let req = decode_request(&valid_req, &b).unwrap();
+        let valid_reply = encode_reply(&chunk, ServerTiming::default(), &req);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(17);
+        for valid in [&valid_req, &valid_reply] {
+            // The headers and keys are in the first few hundred bytes; images follow.
+            let head = valid.len().min(400);
+            for _ in 0..4000 {
+                let mut m = valid.clone();
+                match rng.random_range(0..3) {
+                    0 => {
+                        let at = rng.random_range(0..head);
+                        m[at] = rng.random();
+                    }
+                    1 => m.truncate(rng.random_range(0..valid.len())),
+                    _ => {
+                        let at = rng.random_range(0..head);
+                        let junk: Vec<u8> =
+                            (0..rng.random_range(1..16)).map(|_| rng.random()).collect();
+                        m.splice(at..at, junk);
+                    }
+                }
+                let _ = decode_request(&m, &b);
+                let _ = decode_reply(&m, &b, true);
+                let _ = decode_reply(&m, &b, false);
+            }
+        }
+    }
 }
