@@ -26,6 +26,7 @@
 #![warn(missing_docs, unreachable_pub, clippy::undocumented_unsafe_blocks)]
 
 pub mod bundle;
+pub mod camera;
 pub mod commands;
 pub mod config;
 pub mod engine;

@@ -1,6 +1,7 @@
 """Export the reference MoWAM to a format-1 bundle (see models/README.md).
 
     python -m mowam_ref.export --preset tiny|medium --out DIR [--seed N] [--name NAME]
+                               [--resize stretch|crop|pad]
 
 Writes encoder.onnx, denoiser.onnx, verifier.onnx (dynamo exporter, opset 18, IR <= 10,
 batch dim of the candidate tensors symbolic `K`), the stand-in instruction embeddings, and
@@ -28,7 +29,7 @@ from torch import nn
 from . import config as C
 from .config import PRESETS, ModelConfig
 from .language import HashingEmbedder, slug
-from .manifest import MANIFEST, bundle_sections, toml_value, write_manifest
+from .manifest import DEFAULT_RESIZE, MANIFEST, RESIZE_MODES, bundle_sections, toml_value, write_manifest
 from .model import MoWAM, param_count
 from .npz import write_npz
 
@@ -232,7 +233,7 @@ def write_instructions(out: Path, cfg: ModelConfig) -> list[dict]:
     return entries
 
 
-def manifest_text(name: str, preset: str, seed: int, cfg: ModelConfig, instructions: list[dict], model: MoWAM) -> str:
+def manifest_text(name: str, preset: str, seed: int, cfg: ModelConfig, instructions: list[dict], model: MoWAM, resize: str = DEFAULT_RESIZE) -> str:
     v = toml_value
     lines = [
         f"# MoWAM model bundle, format 1. Written by `python -m mowam_ref.export --preset {preset} --seed {seed}`",
@@ -262,7 +263,7 @@ def manifest_text(name: str, preset: str, seed: int, cfg: ModelConfig, instructi
         "motion_offset": C.MOTION_OFFSET,
         "motion_scale": C.MOTION_SCALE,
     }
-    lines += bundle_sections(cfg, C.OBSERVATION_VIEWS, C.MOTION_VIEWS, normalisers, C.SAMPLER, C.CONTROL, instructions)
+    lines += bundle_sections(cfg, C.OBSERVATION_VIEWS, C.MOTION_VIEWS, normalisers, C.SAMPLER, C.CONTROL, instructions, resize)
     return "\n".join(lines)
 
 
@@ -304,7 +305,7 @@ def export_graphs(model: MoWAM, cfg: ModelConfig, out: Path, seed: int, doc: str
     return report
 
 
-def export_bundle(preset: str, out: Path, seed: int = 0, name: str | None = None, log=print) -> dict:
+def export_bundle(preset: str, out: Path, seed: int = 0, name: str | None = None, log=print, resize: str = DEFAULT_RESIZE) -> dict:
     """Build, export, check and write a bundle. Returns per-graph timings, diffs and sizes."""
     cfg = PRESETS[preset]
     name = name or f"mowam-{preset}"
@@ -313,7 +314,7 @@ def export_bundle(preset: str, out: Path, seed: int = 0, name: str | None = None
     prepare_out(out)
     report = export_graphs(model, cfg, out, seed, "MoWAM {graph} (reference model, untrained)", log)
     instructions = write_instructions(out, cfg)
-    text = manifest_text(name, preset, seed, cfg, instructions, model)
+    text = manifest_text(name, preset, seed, cfg, instructions, model, resize)
     write_manifest(out, text)
     return report
 
@@ -327,10 +328,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0, help="weight init and example-input seed")
     parser.add_argument("--name", help="manifest name (default mowam-PRESET)")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
+    parser.add_argument("--resize", choices=RESIZE_MODES, default=DEFAULT_RESIZE, help="observation.resize: how camera frames are fitted to the image size (default stretch)")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     start = time.perf_counter()
-    export_bundle(args.preset, args.out, args.seed, args.name)
+    export_bundle(args.preset, args.out, args.seed, args.name, resize=args.resize)
     print(f"wrote {args.out} in {time.perf_counter() - start:.1f} s")
     return 0
 

@@ -1,6 +1,7 @@
 """Export a trained checkpoint (mowam_ref.train) to a format-1 bundle.
 
     python -m mowam_ref.export_trained --checkpoint RUN/checkpoint.pt --out DIR [--name NAME]
+                                       [--resize stretch|crop|pad]
 
 Same graphs and checks as mowam_ref.export (dynamo exporter, opset 18, torch vs onnxruntime),
 but with the trained weights, the normalisers fitted to the training data and one
@@ -22,7 +23,7 @@ from . import config as C
 from .config import ModelConfig
 from .export import export_graphs
 from .language import HashingEmbedder, slug
-from .manifest import MANIFEST, bundle_sections, toml_value, write_manifest
+from .manifest import DEFAULT_RESIZE, MANIFEST, RESIZE_MODES, bundle_sections, toml_value, write_manifest
 from .model import MoWAM, param_count
 from .npz import write_npz
 
@@ -50,7 +51,7 @@ def clear_bundle(out: Path) -> None:
     out.mkdir(parents=True, exist_ok=True)
 
 
-def manifest_text(name: str, checkpoint: Path, cfg: ModelConfig, model: MoWAM, ckpt: dict, instructions: list[dict]) -> str:
+def manifest_text(name: str, checkpoint: Path, cfg: ModelConfig, model: MoWAM, ckpt: dict, instructions: list[dict], resize: str = DEFAULT_RESIZE) -> str:
     v = toml_value
     n = ckpt["normalisers"]
     d = ckpt["data"]
@@ -75,11 +76,11 @@ def manifest_text(name: str, checkpoint: Path, cfg: ModelConfig, model: MoWAM, c
         "",
     ]
     normalisers = {k: r(xs) for k, xs in n.items()}
-    lines += bundle_sections(cfg, C.OBSERVATION_VIEWS, C.MOTION_VIEWS, normalisers, sampler, C.CONTROL, instructions)
+    lines += bundle_sections(cfg, C.OBSERVATION_VIEWS, C.MOTION_VIEWS, normalisers, sampler, C.CONTROL, instructions, resize)
     return "\n".join(lines)
 
 
-def export_checkpoint(checkpoint: Path, out: Path, name: str, log=print) -> None:
+def export_checkpoint(checkpoint: Path, out: Path, name: str, log=print, resize: str = DEFAULT_RESIZE) -> None:
     model, cfg, ckpt = load(checkpoint)
     clear_bundle(out)
     export_graphs(model, cfg, out, 0, f"MoWAM {{graph}} ({name}, trained {ckpt['steps']} steps)", log)
@@ -91,7 +92,7 @@ def export_checkpoint(checkpoint: Path, out: Path, name: str, log=print) -> None
         rel = f"instructions/{slug(text)}.npz"
         write_npz(out / rel, lang=lang, mask=mask)
         entries.append({"text": text, "file": rel})
-    write_manifest(out, manifest_text(name, checkpoint, cfg, model, ckpt, entries))
+    write_manifest(out, manifest_text(name, checkpoint, cfg, model, ckpt, entries, resize))
     log(f"wrote {out}")
 
 
@@ -101,9 +102,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--checkpoint", type=Path, required=True)
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--name", default="mowam-mini")
+    # The built-in simulator renders at the bundle's size, so its training data needs no fitting.
+    parser.add_argument("--resize", choices=RESIZE_MODES, default=DEFAULT_RESIZE, help="observation.resize: how the training images were fitted to the image size (default stretch)")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
-    export_checkpoint(args.checkpoint, args.out, args.name)
+    export_checkpoint(args.checkpoint, args.out, args.name, resize=args.resize)
     return 0
 
 

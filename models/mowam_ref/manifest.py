@@ -16,6 +16,11 @@ from pathlib import Path
 
 MANIFEST = "mowam.toml"
 
+# `observation.resize`: how a camera frame is fitted to the bundle's image size (optional
+# key; a bundle without it means "stretch"). docs/bundle-format.md gives the exact rules.
+RESIZE_MODES = ("stretch", "crop", "pad")
+DEFAULT_RESIZE = "stretch"
+
 
 def sha256_file(path: Path) -> str:
     digest = hashlib.sha256()
@@ -28,6 +33,20 @@ def sha256_file(path: Path) -> str:
 def read_manifest(bundle: Path) -> dict:
     with open(Path(bundle) / MANIFEST, "rb") as f:
         return tomllib.load(f)
+
+
+def check_resize(value) -> str:
+    """`value` if it is a resize mode, else ValueError naming the key and the choices."""
+    if not isinstance(value, str) or value not in RESIZE_MODES:
+        raise ValueError(
+            f"observation.resize is {value!r}; it must be one of \"stretch\" (the default), \"crop\" or \"pad\""
+        )
+    return value
+
+
+def observation_resize(manifest: dict) -> str:
+    """The manifest's `observation.resize`, "stretch" when absent (bundles older than the key)."""
+    return check_resize(manifest.get("observation", {}).get("resize", DEFAULT_RESIZE))
 
 
 def named_files(manifest: dict) -> list[str]:
@@ -90,11 +109,12 @@ def rewrite_checksums(bundle: Path, extra: list[str] = ()) -> None:
     path.write_text(replace_checksums(path.read_text(), checksums_table(bundle, files)))
 
 
-def bundle_sections(cfg, views: list[str], motion_views: list[str], normalisers: dict, sampler: dict, control: dict, instructions: list[dict]) -> list[str]:
+def bundle_sections(cfg, views: list[str], motion_views: list[str], normalisers: dict, sampler: dict, control: dict, instructions: list[dict], resize: str = DEFAULT_RESIZE) -> list[str]:
     """Manifest lines from `format` down to `[graphs]`, shared by both exporters.
 
     cfg: a ModelConfig; normalisers: state/action/motion offset and scale lists; sampler:
-    steps, shift, time_scale; control: rate_hz, execute; instructions: {text, file} entries.
+    steps, shift, time_scale; control: rate_hz, execute; instructions: {text, file} entries;
+    resize: how camera frames were fitted to height x width in training (RESIZE_MODES).
     """
     v = toml_value
     n = normalisers
@@ -107,6 +127,8 @@ def bundle_sections(cfg, views: list[str], motion_views: list[str], normalisers:
         "# tcp xyz (m, base frame), tcp axis-angle (rad), finger positions (m); model state = (raw - offset) / scale",
         f"state_offset = {v(n['state_offset'])}",
         f"state_scale = {v(n['state_scale'])}",
+        "# how a camera frame is fitted to height x width: stretch | crop | pad (docs/bundle-format.md)",
+        f"resize = {v(check_resize(resize))}",
         "",
         "[language]",
         f"tokens = {cfg.lang_tokens}",

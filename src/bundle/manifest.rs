@@ -7,6 +7,8 @@ use std::collections::BTreeMap;
 
 use serde::Deserialize;
 
+use crate::camera::convert::ResizeMode;
+
 /// The only manifest format this runtime reads.
 pub const SUPPORTED_FORMAT: u32 = 1;
 
@@ -86,6 +88,23 @@ pub struct ObservationSpec {
     pub state_offset: Vec<f32>,
     /// See `state_offset`.
     pub state_scale: Vec<f32>,
+    /// How a camera frame of another size is fitted to `height` × `width` (optional key,
+    /// default [`ResizeMode::Stretch`]: bundles written before the key existed mean that).
+    #[serde(default)]
+    pub resize: ResizeMode,
+}
+
+// `observation.resize`. The type lives with the code that applies it (camera::convert); the
+// manifest's spelling and its error are here.
+impl<'de> Deserialize<'de> for ResizeMode {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let s = String::deserialize(d)?;
+        s.parse().map_err(|_| {
+            serde::de::Error::custom(format!(
+                "observation.resize is {s:?}; it must be one of \"stretch\" (the default), \"crop\" or \"pad\""
+            ))
+        })
+    }
 }
 
 /// `[language]`.
@@ -562,5 +581,44 @@ denoiser = "denoiser.onnx"
         let wrong = VALID.replace("height = 8", "height = \"eight\"");
         let e = toml::from_str::<Manifest>(&wrong).unwrap_err().to_string();
         assert!(e.contains("height"), "{e}");
+    }
+
+    #[test]
+    fn resize_defaults_to_stretch_and_takes_each_mode() {
+        let m: Manifest = toml::from_str(VALID).unwrap();
+        assert_eq!(m.observation.resize, ResizeMode::Stretch);
+        for mode in ResizeMode::ALL {
+            let text = VALID.replacen(
+                "state_dim = 2",
+                &format!("state_dim = 2\nresize = \"{mode}\""),
+                1,
+            );
+            let m: Manifest = toml::from_str(&text).unwrap();
+            assert_eq!(m.observation.resize, mode);
+            assert_eq!(m.check_fields(), vec![]);
+            assert_eq!(mode.as_str().parse::<ResizeMode>(), Ok(mode));
+        }
+    }
+
+    #[test]
+    fn an_unknown_resize_names_the_key_and_the_choices() {
+        for bad in ["\"fit\"", "\"Stretch\"", "\"\"", "3"] {
+            let text = VALID.replacen(
+                "state_dim = 2",
+                &format!("state_dim = 2\nresize = {bad}"),
+                1,
+            );
+            let e = toml::from_str::<Manifest>(&text).unwrap_err().to_string();
+            assert!(e.contains("resize"), "{bad}: {e}");
+            if bad.starts_with('"') {
+                for choice in ["observation.resize", "\"stretch\"", "\"crop\"", "\"pad\""] {
+                    assert!(e.contains(choice), "{bad}: {e}");
+                }
+            }
+        }
+        // In another table it is an unknown key there, as before.
+        let text = VALID.replacen("tokens = 4", "tokens = 4\nresize = \"pad\"", 1);
+        let e = toml::from_str::<Manifest>(&text).unwrap_err().to_string();
+        assert!(e.contains("unknown field `resize`"), "{e}");
     }
 }

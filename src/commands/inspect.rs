@@ -13,8 +13,8 @@ pub fn render(bundle: &Bundle) -> String {
     let _ = writeln!(s, "format    {}", m.format);
     let _ = writeln!(
         s,
-        "observe   views {:?} at {}x{} RGB, state_dim {}",
-        m.observation.views, d.height, d.width, d.state_dim
+        "observe   views {:?} at {}x{} RGB (camera frames fitted by {}), state_dim {}",
+        m.observation.views, d.height, d.width, m.observation.resize, d.state_dim
     );
     let _ = writeln!(s, "language  L = {} tokens, D = {}", d.tokens, d.lang_dim);
     let _ = writeln!(
