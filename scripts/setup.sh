@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# One-time (idempotent) set-up: a project-local Python env with ONNX Runtime, and the
-# ONNX Runtime shared library linked where mowam-run looks for it (.ort/lib).
+# One-time (idempotent) set-up: a project-local Python env with ONNX Runtime, the ONNX Runtime
+# shared library linked where mowam-run looks for it (.ort/lib), and Debian's GStreamer
+# development packages and test plugins for the `gstreamer` feature (installed when missing).
 #   scripts/setup.sh            test/runtime env (.venv: onnxruntime, numpy, onnx)
 #   scripts/setup.sh --export   also the exporter env (.venv-export: torch, onnxscript)
 set -euo pipefail
@@ -25,6 +26,28 @@ make_venv() { # dir requirements
   "$dir/bin/python" -m pip install --quiet --disable-pip-version-check -r "$req"
   cp "$req" "$stamp"
 }
+
+# GStreamer for the `gstreamer` feature (scripts/test.sh builds with it): the headers and
+# pkg-config files the -sys crates link against, and the plugins tests/camera_gst.rs uses
+# (videotestsrc, videoconvert, appsink: plugins-base; jpegenc: plugins-good).
+gst_packages=(pkg-config libgstreamer1.0-dev libgstreamer-plugins-base1.0-dev
+              gstreamer1.0-plugins-base gstreamer1.0-plugins-good)
+missing=()
+for p in "${gst_packages[@]}"; do
+  dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q 'install ok installed' || missing+=("$p")
+done
+if [ ${#missing[@]} -gt 0 ]; then
+  if ! command -v apt-get >/dev/null; then
+    echo "setup: install GStreamer 1.x development files and plugins (${missing[*]})" >&2
+    exit 1
+  fi
+  sudo=()
+  [ "$(id -u)" = 0 ] || sudo=(sudo)
+  echo "setup: installing ${missing[*]}" >&2
+  "${sudo[@]}" apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive "${sudo[@]}" apt-get install -y -qq --no-install-recommends \
+    "${missing[@]}" >/dev/null
+fi
 
 make_venv .venv models/requirements-test.txt
 if [ "$want_export" = 1 ]; then

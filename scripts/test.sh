@@ -4,6 +4,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh
-cargo test --workspace --all-targets
-cargo test --workspace --doc
+# With the GStreamer camera source (its packages come from setup.sh); the doc tests take the
+# same features, so the library is built once.
+cargo test --workspace --all-targets --features mowam/gstreamer
+cargo test --workspace --doc --features mowam/gstreamer
 (cd models && ../.venv/bin/python -m unittest discover -s tests)

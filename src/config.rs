@@ -43,10 +43,70 @@ pub struct Config {
     /// `--record` defaults.
     #[serde(default)]
     pub record: RecordConfig,
-    /// Camera placement and fields of view (the simulator's cameras; real cameras calibrated
-    /// to the same model would read these too).
+    /// `[cameras]`: the simulator's camera placement and fields of view (plain keys), the
+    /// sync and stall settings, and one `[cameras.<view>]` table per real camera.
     #[serde(default)]
-    pub cameras: crate::sim::CameraConfig,
+    pub cameras: CamerasConfig,
+}
+
+/// `[cameras]`. Plain keys are the simulator's cameras (`agentview_fovy_deg`, `wrist_eye`, …)
+/// or the rig's settings (`max_spread_ms`, `stall_after_ms`, `stall_timeout_ms`); each table
+/// `[cameras.<view>]` names the source of one of the bundle's views.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct CamerasConfig {
+    /// The simulator's cameras.
+    pub sim: crate::sim::CameraConfig,
+    /// Real sources by view name (empty: the robot's own cameras, i.e. the simulator's).
+    pub views: std::collections::BTreeMap<String, crate::camera::ViewConfig>,
+    /// Sync and stall settings.
+    pub rig: crate::camera::RigSettings,
+}
+
+impl<'de> Deserialize<'de> for CamerasConfig {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        use serde::de::Error as _;
+        let table = toml::Table::deserialize(d)?;
+        let mut sim = toml::Table::new();
+        let mut out = CamerasConfig::default();
+        let ms = |key: &str, v: &toml::Value| -> Result<std::time::Duration, D::Error> {
+            match v.as_integer() {
+                Some(n) if (1..=3_600_000).contains(&n) => {
+                    Ok(std::time::Duration::from_millis(n as u64))
+                }
+                _ => Err(D::Error::custom(format!(
+                    "[cameras] {key} = {v}: give whole milliseconds from 1 to 3600000"
+                ))),
+            }
+        };
+        for (key, value) in table {
+            match key.as_str() {
+                "max_spread_ms" => out.rig.max_spread = Some(ms(&key, &value)?),
+                "stall_after_ms" => out.rig.stall_after = ms(&key, &value)?,
+                "stall_timeout_ms" => out.rig.stall_timeout = ms(&key, &value)?,
+                _ if value.is_table() => {
+                    let view: crate::camera::ViewConfig = value
+                        .try_into()
+                        .map_err(|e| D::Error::custom(format!("[cameras.{key}] {e}")))?;
+                    view.validate(&key).map_err(D::Error::custom)?;
+                    out.views.insert(key, view);
+                }
+                _ => {
+                    sim.insert(key, value);
+                }
+            }
+        }
+        if out.rig.stall_timeout < out.rig.stall_after {
+            return Err(D::Error::custom(format!(
+                "[cameras] stall_timeout_ms ({}) is shorter than stall_after_ms ({}); a camera is reported stopped before the run gives up on it",
+                out.rig.stall_timeout.as_millis(),
+                out.rig.stall_after.as_millis()
+            )));
+        }
+        out.sim = toml::Value::Table(sim)
+            .try_into()
+            .map_err(|e| D::Error::custom(format!("[cameras] {e}")))?;
+        Ok(out)
+    }
 }
 
 /// `[robot]`.
@@ -150,6 +210,13 @@ impl Config {
                 *p = base.join(&*p);
             }
         }
+        for view in config.cameras.views.values_mut() {
+            if let crate::camera::SourceSpec::Replay(p) = &mut view.source {
+                if p.is_relative() {
+                    *p = base.join(&*p);
+                }
+            }
+        }
         Ok(config)
     }
 }
@@ -174,7 +241,7 @@ mod tests {
         assert_eq!(c.runtime.intra_threads, Some(3));
         assert_eq!(c.model.dir, Some(dir.path().join("bundle")));
         assert_eq!(c.model.candidates, Some(8));
-        assert_eq!(c.cameras, crate::sim::CameraConfig::default());
+        assert_eq!(c.cameras, CamerasConfig::default());
     }
 
     #[test]
@@ -188,14 +255,51 @@ mod tests {
         .unwrap();
         let c = Config::load(&file).unwrap();
         let d = crate::sim::CameraConfig::default();
-        assert_eq!(c.cameras.agentview_fovy_deg, 40.0);
-        assert_eq!(c.cameras.wrist_eye, [-0.05, 0.0, 0.03]);
-        assert_eq!(c.cameras.agentview_eye, d.agentview_eye);
+        assert_eq!(c.cameras.sim.agentview_fovy_deg, 40.0);
+        assert_eq!(c.cameras.sim.wrist_eye, [-0.05, 0.0, 0.03]);
+        assert_eq!(c.cameras.sim.agentview_eye, d.agentview_eye);
         std::fs::write(&file, "[cameras]\nagentview_fov = 40.0\n").unwrap();
         assert!(Config::load(&file)
             .unwrap_err()
             .to_string()
             .contains("agentview_fov"));
+    }
+
+    #[test]
+    fn camera_tables_are_views_and_plain_keys_the_simulators() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("robot.toml");
+        std::fs::write(
+            &file,
+            "[cameras]\nagentview_fovy_deg = 40.0\nstall_timeout_ms = 5000\n[cameras.agentview]\nsource = \"v4l2:/dev/video0\"\nformat = \"mjpeg\"\nwidth = 640\nheight = 480\nfps = 30\n[cameras.wrist]\nsource = \"replay:run.mcap\"\n",
+        )
+        .unwrap();
+        let c = Config::load(&file).unwrap();
+        assert_eq!(c.cameras.sim.agentview_fovy_deg, 40.0);
+        assert_eq!(
+            c.cameras.rig.stall_timeout,
+            std::time::Duration::from_secs(5)
+        );
+        assert_eq!(c.cameras.views.len(), 2);
+        assert_eq!(c.cameras.views["agentview"].width, Some(640));
+        // A replay path is relative to the config file, like every other path in it.
+        assert_eq!(
+            c.cameras.views["wrist"].source,
+            crate::camera::SourceSpec::Replay(dir.path().join("run.mcap"))
+        );
+        for (bad, named) in [
+            ("[cameras.wrist]\nsource = \"usb:0\"\n", "usb:0"),
+            ("[cameras.wrist]\nsource = \"sim\"\nfsp = 30\n", "fsp"),
+            ("[cameras]\nstall_timeout_ms = -1\n", "stall_timeout_ms"),
+            (
+                "[cameras]\nstall_after_ms = 900\nstall_timeout_ms = 800\n",
+                "shorter",
+            ),
+        ] {
+            std::fs::write(&file, bad).unwrap();
+            let e = Config::load(&file).unwrap_err().to_string();
+            assert!(e.contains(named), "{bad}: {e}");
+        }
     }
 
     #[test]

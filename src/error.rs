@@ -104,6 +104,7 @@ impl Error {
                 _ => 5,
             },
             Error::Pipeline(Pl::Config(_)) => 2,
+            Error::Pipeline(Pl::Camera(c)) if c.is_config() => 2,
             Error::Pipeline(_) => 6,
         }
     }

@@ -303,14 +303,20 @@ fn the_recording_reader_survives_arbitrary_and_cut_files() {
     for step in 0..200u64 {
         let a = Record::action(step, step * 1000, &[step as f32; 7], ActionSource::Hold).unwrap();
         let _ = sender.try_record(a);
-        let _ = sender.record_observation(step, step * 1000, &[0.5; 8], || {
-            Some(Images {
-                views: vec!["agentview".into()],
-                height: 8,
-                width: 8,
-                data: vec![step as u8; 8 * 8 * 3],
-            })
-        });
+        let _ = sender.record_observation(
+            step,
+            step * 1000,
+            &[0.5; 8],
+            vec![(step * 1000, step)],
+            || {
+                Some(Images {
+                    views: vec!["agentview".into()],
+                    height: 8,
+                    width: 8,
+                    data: vec![step as u8; 8 * 8 * 3],
+                })
+            },
+        );
     }
     recorder.finish().unwrap();
     let base = std::fs::read(&path).unwrap();

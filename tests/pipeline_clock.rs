@@ -16,6 +16,7 @@ use std::{
 use common::*;
 use mowam::{
     bundle::Bundle,
+    camera::{CameraError, Cameras, FrameStamp, ViewCounters},
     engine::{Engine, EngineConfig},
     pipeline::{
         MakeProducer, Pipeline, PipelineConfig, PipelineSpec, Producer, SafetyConfig, Timing,
@@ -23,10 +24,7 @@ use mowam::{
     },
     policy::Policy,
     record::{RecordOptions, Recorder},
-    robot::{
-        sim::{sim_pair, SimCameras},
-        Cameras, RobotError,
-    },
+    robot::sim::{sim_pair, SimCameras},
     rt::{Clock, ManualClock},
     sim::SimConfig,
 };
@@ -39,12 +37,29 @@ struct GatedCameras {
 }
 
 impl Cameras for GatedCameras {
-    fn capture(&mut self, out: &mut [u8]) -> Result<(), RobotError> {
+    fn attach(&mut self, clock: &Arc<dyn Clock>) -> Result<(), CameraError> {
+        self.inner.attach(clock)
+    }
+
+    fn capture(
+        &mut self,
+        now: Duration,
+        out: &mut [u8],
+        stamps: &mut [FrameStamp],
+    ) -> Result<bool, CameraError> {
         while !self.open.load(Ordering::SeqCst) {
             std::thread::sleep(Duration::from_millis(1));
         }
         self.captures.fetch_add(1, Ordering::SeqCst);
-        self.inner.capture(out)
+        self.inner.capture(now, out, stamps)
+    }
+
+    fn counters(&self) -> Vec<ViewCounters> {
+        self.inner.counters()
+    }
+
+    fn describe(&self) -> Vec<String> {
+        self.inner.describe()
     }
 }
 

@@ -55,12 +55,14 @@ fn one_of_each() -> Vec<Record> {
             step: 4,
             time_ns: 2_000,
             state: vec![0.1, -0.2, f32::NAN],
+            frames: vec![(1_900, 11), (1_950, 12)],
             images: Some(images(&["front", "wrist"], 3, 4)),
         },
         Record::Observation {
             step: 5,
             time_ns: 2_500,
             state: vec![0.3],
+            frames: vec![],
             images: None,
         },
         chunk(7, 3_000),
@@ -145,7 +147,13 @@ fn every_record_kind_round_trips() {
 
     let state = messages_on(&msgs, topics::OBSERVATION_STATE);
     assert_eq!(state[0].1, 2_000);
-    assert_eq!(state[0].2, json!({"step": 4, "state": [0.1, -0.2, null]}));
+    assert_eq!(
+        state[0].2,
+        json!({"step": 4, "state": [0.1, -0.2, null], "frames": [
+            {"exposure_ns": 1_900, "sequence": 11},
+            {"exposure_ns": 1_950, "sequence": 12},
+        ]})
+    );
 
     let wrist = messages_on(&msgs, "/mowam/camera/wrist")[0];
     assert_eq!(wrist.2["encoding"], "rgb8");
@@ -155,7 +163,9 @@ fn every_record_kind_round_trips() {
     );
     assert_eq!(wrist.2["step"], 12);
     assert_eq!(wrist.2["frame_id"], "wrist");
-    assert_eq!(wrist.2["timestamp"], json!({"sec": 0, "nsec": 2_000}));
+    // Each view's image carries its own exposure time; the message's log time is the
+    // observation's.
+    assert_eq!(wrist.2["timestamp"], json!({"sec": 0, "nsec": 1_950}));
     let data = wrist.2["data"].as_str().unwrap();
     // 36 bytes -> 48 base64 characters; the second view starts at byte 36 of the batch.
     assert_eq!(data.len(), 48);

@@ -75,7 +75,7 @@ fn one_minute(image_every: u32, pure_noise: bool) -> u64 {
         let phase = step as f32 * 0.05;
         let state: Vec<f32> = (0..8).map(|j| (phase + j as f32).sin()).collect();
         sender
-            .record_observation(step, t, &state, || {
+            .record_observation(step, t, &state, vec![(t, step)], || {
                 Some(frame(step, &mut noise, pure_noise))
             })
             .unwrap();

@@ -111,6 +111,36 @@ enum Command {
     /// Serve a bundle over openpi's websocket protocol, for `run --policy remote:` on a
     /// robot or any openpi client (docs/remote-policy.md).
     Serve(ServeArgs),
+    /// Cameras: list the V4L2 devices with their formats, sizes and rates (and stable
+    /// names), or `check` the configured sources (docs/cameras.md).
+    Cameras(CamerasArgs),
+}
+
+#[derive(Args)]
+struct CamerasArgs {
+    #[command(subcommand)]
+    what: Option<CamerasCommand>,
+}
+
+#[derive(Subcommand)]
+enum CamerasCommand {
+    /// List the V4L2 capture devices (the default).
+    List,
+    /// Open every `[cameras.<view>]` source of `--config FILE` (or `--cameras SOURCE` for
+    /// every view) for a while and report fps, drops, exposure → buffer latency and the
+    /// views' sync spread.
+    Check {
+        /// Bundle whose views and image size the cameras feed (default: [model] dir, else the
+        /// committed mini bundle).
+        #[arg(long, value_name = "DIR")]
+        model: Option<PathBuf>,
+        /// Every view's source (overrides the config's tables).
+        #[arg(long, value_name = "SOURCE", value_parser = parse_camera_source)]
+        cameras: Option<mowam::camera::SourceSpec>,
+        /// How long to watch, seconds.
+        #[arg(long, default_value_t = 5.0)]
+        seconds: f64,
+    },
 }
 
 #[derive(Args)]
@@ -207,6 +237,10 @@ fn parse_robot(s: &str) -> Result<mowam::plan::RobotSpec, String> {
     s.parse()
 }
 
+fn parse_camera_source(s: &str) -> Result<mowam::camera::SourceSpec, String> {
+    s.parse()
+}
+
 fn parse_policy(s: &str) -> Result<mowam::plan::PolicySpec, String> {
     s.parse()
         .map_err(|e: mowam::remote::RemoteError| e.to_string())
@@ -290,6 +324,11 @@ struct RunArgs {
     /// (`mowam-run serve`, or openpi's; docs/remote-policy.md).
     #[arg(long, value_parser = parse_policy)]
     policy: Option<mowam::plan::PolicySpec>,
+    /// Every view's camera source (overrides `[cameras.<view>]`): `sim`, `replay:FILE.mcap`
+    /// (an earlier recording's frames), `v4l2:/dev/PATH` or `gst:PIPELINE ! appsink`
+    /// (docs/cameras.md).
+    #[arg(long, value_name = "SOURCE", value_parser = parse_camera_source)]
+    cameras: Option<mowam::camera::SourceSpec>,
     /// Candidates K per chunk.
     #[arg(long, short = 'k')]
     candidates: Option<usize>,
@@ -527,6 +566,7 @@ fn run(cli: Cli, profiler: &Profiler) -> anyhow::Result<String> {
                     .or_else(|| config.robot.kind.clone())
                     .unwrap_or(mowam::plan::RobotSpec::Sim),
                 policy: a.policy.unwrap_or_default(),
+                cameras: a.cameras,
                 candidates: a.candidates.or(config.model.candidates).unwrap_or(1),
                 instruction: a.instruction.or_else(|| config.model.instruction.clone()),
                 episodes: a.episodes.unwrap_or(1),
@@ -601,6 +641,29 @@ fn run(cli: Cli, profiler: &Profiler) -> anyhow::Result<String> {
                 policy: a.policy.unwrap_or_default(),
             };
             Ok(mowam::commands::eval::run(&req, engine)?)
+        }
+        Command::Cameras(a) => {
+            let text = match a.what.unwrap_or(CamerasCommand::List) {
+                CamerasCommand::List => mowam::commands::cameras::list(),
+                CamerasCommand::Check {
+                    model,
+                    cameras,
+                    seconds,
+                } => {
+                    let model = model
+                        .or_else(|| config.model.dir.clone())
+                        .unwrap_or_else(default_bundle);
+                    let stop = interrupt_flag()?;
+                    mowam::commands::cameras::check(
+                        &model,
+                        &config,
+                        cameras.as_ref(),
+                        seconds,
+                        &stop,
+                    )?
+                }
+            };
+            Ok(text)
         }
         Command::Serve(a) => {
             let req = mowam::commands::serve::ServeRequest {

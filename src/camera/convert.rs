@@ -188,6 +188,13 @@ impl FromStr for PixelFormat {
     }
 }
 
+impl<'de> serde::Deserialize<'de> for PixelFormat {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let s = String::deserialize(d)?;
+        s.parse().map_err(serde::de::Error::custom)
+    }
+}
+
 /// The quantisation range of a YUV source.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Hash)]
 pub enum YuvRange {

@@ -1,5 +1,6 @@
 //! The commands of `mowam-run`, as library functions returning text reports.
 
+pub mod cameras;
 pub mod collect;
 pub mod doctor;
 #[cfg(unix)]

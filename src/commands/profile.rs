@@ -7,7 +7,7 @@ use std::{fmt::Write, path::PathBuf, time::Instant};
 use crate::{
     bundle::Bundle,
     engine::{Engine, EngineConfig},
-    pipeline::{observe, PipelineError},
+    pipeline::{observe_once, PipelineError},
     plan::{PolicySource, PolicySpec},
     policy::{ChunkPolicy, Policy, PolicyError},
     profiling::{
@@ -88,8 +88,6 @@ pub fn run(
 
     let (arm, mut cameras) =
         sim_pair(sim_config, req.seed).map_err(|e| PipelineError::Config(e.to_string()))?;
-    let dims = bundle.dims;
-    let mut images = ndarray::Array4::<u8>::zeros((dims.views, dims.height, dims.width, 3));
     // Local: the graphs here. Remote: the same sweep over the server's round trips.
     let mut local: Option<(Engine, Policy)> = None;
     let mut placement_lines = String::new();
@@ -104,8 +102,7 @@ pub fn run(
                 policy.check_candidates(k)?;
             }
             if let Some(&k_max) = req.candidates.iter().max() {
-                let obs = observe(&mut cameras, &arm.state(), &mut images)
-                    .map_err(PipelineError::from)?;
+                let obs = observe_once(&mut cameras, &arm.state(), &bundle.dims)?;
                 crate::profiling::memory::check_candidates_fit(
                     &mut policy,
                     &obs,
@@ -131,8 +128,7 @@ pub fn run(
         }
     }
     let mut capture = || -> Result<_, crate::Error> {
-        observe(&mut cameras, &arm.state(), &mut images)
-            .map_err(|e| crate::Error::from(PipelineError::from(e)))
+        observe_once(&mut cameras, &arm.state(), &bundle.dims).map_err(crate::Error::from)
     };
     let started = Instant::now();
     let mut last_print = Instant::now();

@@ -83,8 +83,11 @@ pub fn run_with_reports(
             ),
         }
     );
-    if let Some(note) = plan.robot.camera_note() {
-        let _ = writeln!(out, "cameras    {note}");
+    // Real cameras have their own `camera` lines from start-up; the robot's own get a note.
+    if plan.cameras == plan::CameraPlan::Robot {
+        if let Some(note) = plan.robot.camera_note() {
+            let _ = writeln!(out, "cameras    {note}");
+        }
     }
     // Virtual time keeps one producer (and its sessions) for every episode.
     let mut virtual_producer: Option<Producer> = None;
@@ -101,7 +104,9 @@ pub fn run_with_reports(
             }
             // One clock for the pipeline and the link, so link events line up with the rest.
             let clock: Arc<dyn Clock> = Arc::new(RealClock::new());
-            let Some(connected) = plan.connect(episode, &clock, sender.as_ref())? else {
+            let Some(connected) =
+                plan.connect(episode, &clock, sender.as_ref(), started.cameras.as_ref())?
+            else {
                 break; // interrupted while connecting
             };
             connected_any = true;

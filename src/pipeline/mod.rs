@@ -31,8 +31,9 @@ pub use realtime::{ControlLoop, MakeProducer, Pipeline, Progress};
 pub use safety::{SafetyConfig, SafetyCounts, SafetyEvent, TrackingFault};
 
 use crate::{
+    camera::{Cameras, FrameStamp},
     policy::{Observation, PolicyError},
-    robot::{Arm, ArmState, Cameras, Command, RobotError},
+    robot::{Arm, ArmState, Command, RobotError},
     rt::{stats, threads::ThreadInfo, CorePlan},
 };
 
@@ -153,6 +154,9 @@ pub enum PipelineError {
     /// A setting that cannot work.
     #[error("{0}")]
     Config(String),
+    /// A camera cannot be opened or stopped delivering (the message names view and device).
+    #[error(transparent)]
+    Camera(#[from] crate::camera::CameraError),
     /// The arm stopped following its commands; it was left holding.
     #[error("the arm did not follow its commands: {:.3} m from the commanded position for {} ticks in a row (worst {:.3} m, limit {:.3} m, [safety] max_tracking_error / tracking_ticks); the arm was left holding. Check for a collision or a controller that stopped following, then restart", .0.error_m, .0.ticks, .0.worst_m, .0.limit_m)]
     Tracking(TrackingFault),
@@ -197,6 +201,68 @@ pub struct RunReport {
     pub threads: Vec<ThreadInfo>,
     /// Memory locked and resident (KiB) during the episode (real time, Linux).
     pub memory: Option<(u64, u64)>,
+    /// The cameras: per view frames, drops, latency and sync rejections (real time).
+    pub cameras: CaptureReport,
+}
+
+/// What the observation thread saw of the cameras in one episode.
+#[derive(Debug, Clone, Default)]
+pub struct CaptureReport {
+    /// Per view, in the bundle's order.
+    pub views: Vec<ViewReport>,
+    /// Frame sets that became observations.
+    pub sets: u64,
+}
+
+/// One view's counts and its exposure → observation latency.
+#[derive(Debug, Clone, Default)]
+pub struct ViewReport {
+    /// The camera's counts.
+    pub counters: crate::camera::ViewCounters,
+    /// From a frame's exposure to its observation being published.
+    pub latency: LatencySamples,
+}
+
+/// Exact latency samples with room for a fixed number, allocated once: recording one never
+/// allocates (the oldest is overwritten when full), so the observation thread can keep them.
+#[derive(Debug, Clone, Default)]
+pub struct LatencySamples {
+    us: Vec<u32>,
+    seen: u64,
+}
+
+impl LatencySamples {
+    /// Room for `n` samples.
+    pub fn with_capacity(n: usize) -> Self {
+        LatencySamples {
+            us: Vec::with_capacity(n),
+            seen: 0,
+        }
+    }
+
+    /// Adds one (µs resolution, saturating at about 71 minutes).
+    pub fn record(&mut self, d: Duration) {
+        let v = u32::try_from(d.as_micros()).unwrap_or(u32::MAX);
+        let cap = self.us.capacity();
+        if self.us.len() < cap {
+            self.us.push(v);
+        } else if cap > 0 {
+            self.us[(self.seen % cap as u64) as usize] = v;
+        }
+        self.seen += 1;
+    }
+
+    /// Samples recorded (including overwritten ones).
+    pub fn count(&self) -> u64 {
+        self.seen
+    }
+
+    /// Exact quantile `q` of the samples kept, ms (NaN when there are none).
+    pub fn quantile_ms(&self, q: f64) -> f64 {
+        let mut v: Vec<f64> = self.us.iter().map(|&u| f64::from(u) / 1e3).collect();
+        v.sort_by(f64::total_cmp);
+        stats::percentile(&v, q)
+    }
 }
 
 impl RunReport {
@@ -258,6 +324,24 @@ impl RunReport {
             "observations     {} too old to use; commands dropped {}",
             self.stale_observations, self.commands_dropped
         );
+        for v in &self.cameras.views {
+            let c = &v.counters;
+            let ms = |q| v.latency.quantile_ms(q);
+            let _ = writeln!(
+                s,
+                "camera {:<9} {} frames in {} observations, dropped {}, corrupt {}; exposure -> observation p50 {:.1} ms p99 {:.1} ms; sync rejections {}, too old {}, stalls {}",
+                c.view,
+                c.source_counts.delivered,
+                v.latency.count(),
+                c.source_counts.dropped,
+                c.source_counts.corrupt,
+                ms(0.5),
+                ms(0.99),
+                c.sync_rejections,
+                c.stale,
+                c.stalls
+            );
+        }
         if !self.threads.is_empty() {
             let _ = writeln!(s, "threads          {}", threads_line(&self.threads));
         }
@@ -337,20 +421,59 @@ impl Timing {
     }
 }
 
-/// Observation from the cameras and the arm state, in the bundle's layout.
+/// One observation from the cameras and the arm state, into `obs`'s own buffers: the frame
+/// set the cameras have as of `now`, with each view's stamp in `stamps`. Returns the set's
+/// time (its oldest exposure, on the pipeline clock), or `None` when the cameras have no new
+/// set that passes the sync rule. Allocation-free.
 pub fn observe(
     cameras: &mut dyn Cameras,
+    now: Duration,
     state: &ArmState,
-    images: &mut ndarray::Array4<u8>,
-) -> Result<Observation, RobotError> {
-    let buf = images
+    obs: &mut Observation,
+    stamps: &mut [FrameStamp],
+) -> Result<Option<Duration>, PipelineError> {
+    let buf = obs
+        .images
         .as_slice_mut()
-        .ok_or_else(|| RobotError("image buffer not contiguous".into()))?;
-    cameras.capture(buf)?;
-    Ok(Observation {
-        images: images.clone(),
-        state: ndarray::Array1::from(state.vector().to_vec()),
-    })
+        .ok_or_else(|| PipelineError::Config("image buffer not contiguous".into()))?;
+    if !cameras.capture(now, buf, stamps)? {
+        return Ok(None);
+    }
+    if obs.state.len() == state.len {
+        obs.state
+            .iter_mut()
+            .zip(state.vector())
+            .for_each(|(d, s)| *d = *s);
+    } else {
+        obs.state = ndarray::Array1::from(state.vector().to_vec());
+    }
+    Ok(stamps.iter().map(|s| s.exposure).min())
+}
+
+/// One observation of `cameras` now, in a fresh buffer: for the checks before a run (the
+/// budget, the placement check, profiling), not for the loop. Cameras that have no set are
+/// an error.
+pub fn observe_once(
+    cameras: &mut dyn Cameras,
+    state: &ArmState,
+    dims: &crate::bundle::Dims,
+) -> Result<Observation, PipelineError> {
+    let mut obs = observation_buffer(dims);
+    let mut stamps = vec![FrameStamp::default(); dims.views];
+    match observe(cameras, Duration::ZERO, state, &mut obs, &mut stamps)? {
+        Some(_) => Ok(obs),
+        None => Err(PipelineError::Config(
+            "the cameras gave no frame set".into(),
+        )),
+    }
+}
+
+/// An observation buffer of the bundle's dims (zero images, zero state).
+pub fn observation_buffer(dims: &crate::bundle::Dims) -> Observation {
+    Observation {
+        images: ndarray::Array4::<u8>::zeros((dims.views, dims.height, dims.width, 3)),
+        state: ndarray::Array1::zeros(dims.state_dim),
+    }
 }
 
 /// Runs `steps` control steps in virtual time, single-threaded and deterministic: a chunk
@@ -374,7 +497,8 @@ pub fn run_fast(
         .map_err(PipelineError::Config)?;
     let started = std::time::Instant::now();
     let dims = spec.dims;
-    let mut images = ndarray::Array4::<u8>::zeros((dims.views, dims.height, dims.width, 3));
+    let mut obs = observation_buffer(&dims);
+    let mut stamps = vec![FrameStamp::default(); dims.views];
     let mut core =
         control::ControlCore::new(timing, &spec.config, spec.safety, dims.action_dim, delay);
     let mut report = RunReport::default();
@@ -397,12 +521,24 @@ pub fn run_fast(
         let state = arm.state();
         let out = core.tick(step, &state, false, |b| spare.push(b));
         if out.request.is_some() {
-            let obs = {
+            let taken = {
                 let _span = crate::stage_span!("capture").entered();
-                observe(cameras, &state, &mut images)?
+                observe(
+                    cameras,
+                    timing.deadline(step),
+                    &state,
+                    &mut obs,
+                    &mut stamps,
+                )?
             };
+            // Virtual time has only the simulator's cameras, which always have a set.
+            if taken.is_none() {
+                return Err(PipelineError::Config(
+                    "the cameras gave no frame set in virtual time; --fast runs only with the simulator's cameras".into(),
+                ));
+            }
             if let Some(rec) = recorder {
-                recording::observation(rec, step, time_ns, &obs, &spec.views);
+                recording::observation(rec, step, time_ns, &obs, &stamps, &spec.views);
             }
             // Virtual time stands still while a remote policy reconnects: the same
             // observation is asked again until it answers or its reconnect window ends.

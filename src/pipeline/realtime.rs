@@ -22,24 +22,35 @@ use std::{
 use crossbeam_queue::ArrayQueue;
 
 use super::{
-    control::ControlCore, observe, recording, schedule, ChunkBuf, PipelineError, PipelineSpec,
-    Producer, RunReport,
+    control::ControlCore, observe, recording, schedule, CaptureReport, ChunkBuf, LatencySamples,
+    PipelineError, PipelineSpec, Producer, RunReport, ViewReport,
 };
 use crate::{
+    camera::{Cameras, FrameStamp},
     policy::{Observation, PolicyError},
     profiling::{self, Stage},
     record::RecordSender,
-    robot::{Arm, ArmState, Cameras, Command},
+    robot::{Arm, ArmState, Command},
     rt::{
         threads::{self, ThreadInfo},
         Clock, DurationHistogram, RtStatus, ThreadRole,
     },
 };
 
+/// Exposure → observation latencies kept per view for the summary (the latest this many).
+const LATENCY_SAMPLES: usize = 8192;
+
+/// Observation buffers: one in the latest-value slot, one the worker uses, one being filled.
+const OBSERVATION_BUFFERS: usize = 3;
+
 /// Everything the threads share: lock-free queues and atomic counters. The failure slot is
 /// only written by a thread that is about to stop, never by the control thread.
 struct Shared {
-    observation: ArrayQueue<(u64, Observation)>,
+    /// The latest observation and its time (the oldest exposure of its frame set).
+    observation: ArrayQueue<(Duration, Observation)>,
+    /// Observation buffers not in use: the capture thread fills one, the worker gives each
+    /// back when done, so no observation is allocated after start-up.
+    observation_free: ArrayQueue<Observation>,
     chunks: ArrayQueue<ChunkBuf>,
     recycle: ArrayQueue<ChunkBuf>,
     /// (step of the request, p95 delay in steps).
@@ -172,6 +183,7 @@ pub struct Pipeline {
     /// Progress counters for a display.
     pub progress: Progress,
     handles: Vec<JoinHandle<()>>,
+    capture: Option<JoinHandle<CaptureReport>>,
     worker: Option<JoinHandle<Vec<f64>>>,
     /// Real-time settings of the control thread that were not granted (after [`Pipeline::run`]).
     pub rt: RtStatus,
@@ -196,6 +208,7 @@ impl Pipeline {
     ) -> Result<Self, PipelineError> {
         let shared = Arc::new(Shared {
             observation: ArrayQueue::new(1),
+            observation_free: ArrayQueue::new(OBSERVATION_BUFFERS),
             chunks: ArrayQueue::new(4),
             recycle: ArrayQueue::new(8),
             requests: ArrayQueue::new(1),
@@ -242,21 +255,31 @@ impl Pipeline {
             .map_err(|e| spawn_err("robot", e))?
         };
 
+        for _ in 0..OBSERVATION_BUFFERS {
+            let _ = shared
+                .observation_free
+                .push(super::observation_buffer(&spec.dims));
+        }
+        cameras.attach(&clock)?;
         // Observation capture: one frame set per control period into the latest-value slot.
         let capture = {
             let s = shared.clone();
             let clock = clock.clone();
             let rec = recorder.clone();
-            let (dims, views) = (spec.dims, spec.views.clone());
+            let views = spec.views.clone();
             threads::spawn(
                 "mowam-observe",
                 ThreadRole::Worker,
                 &spec.cores,
                 move || {
-                    let mut images =
-                        ndarray::Array4::<u8>::zeros((dims.views, dims.height, dims.width, 3));
+                    let mut stamps = vec![FrameStamp::default(); views.len()];
                     let mut state = initial;
                     let mut next = Duration::ZERO;
+                    // Each built, not cloned: a clone of an empty Vec has no capacity.
+                    let mut latency: Vec<_> = (0..views.len())
+                        .map(|_| LatencySamples::with_capacity(LATENCY_SAMPLES))
+                        .collect();
+                    let mut sets = 0u64;
                     while !s.stop.load(Ordering::Relaxed) {
                         if !clock.sleep_until_unless(next, &s.stop) {
                             break;
@@ -267,29 +290,54 @@ impl Pipeline {
                         while let Some(st) = s.state_for_capture.pop() {
                             state = st;
                         }
-                        let step = timing.step_at(clock.now());
+                        // Three buffers: one in the slot, one with the worker, one filled
+                        // here; an empty pool means the worker still holds two, so wait.
+                        let Some(mut obs) = s.observation_free.pop() else {
+                            continue;
+                        };
                         let captured = {
                             let _span = crate::stage_span!("capture").entered();
-                            observe(cameras.as_mut(), &state, &mut images)
+                            observe(cameras.as_mut(), clock.now(), &state, &mut obs, &mut stamps)
                         };
                         match captured {
-                            Ok(obs) => {
+                            Ok(Some(time)) => {
+                                let now = clock.now();
+                                for (h, st) in latency.iter_mut().zip(&stamps) {
+                                    h.record(now.saturating_sub(st.exposure));
+                                }
+                                sets += 1;
                                 if let Some(rec) = &rec {
                                     recording::observation(
                                         rec,
-                                        step,
-                                        clock.now().as_nanos() as u64,
+                                        timing.step_at(time),
+                                        now.as_nanos() as u64,
                                         &obs,
+                                        &stamps,
                                         &views,
                                     );
                                 }
-                                s.observation.force_push((step, obs));
+                                if let Some((_, old)) = s.observation.force_push((time, obs)) {
+                                    let _ = s.observation_free.push(old);
+                                }
+                            }
+                            Ok(None) => {
+                                let _ = s.observation_free.push(obs);
                             }
                             Err(e) => {
-                                s.fail(e.into());
-                                return;
+                                let _ = s.observation_free.push(obs);
+                                s.fail(e);
+                                break;
                             }
                         }
+                    }
+                    let counters = cameras.counters();
+                    CaptureReport {
+                        views: counters
+                            .into_iter()
+                            .zip(latency)
+                            .map(|(counters, latency)| ViewReport { counters, latency })
+                            .collect(),
+                        sets,
                     }
                 },
             )
@@ -323,7 +371,9 @@ impl Pipeline {
                     }
                     std::thread::park_timeout(Duration::from_millis(1));
                 };
-                let delay = match producer.warm_up(&first, timing.period) {
+                let warmed = producer.warm_up(&first, timing.period);
+                let _ = s.observation_free.push(first);
+                let delay = match warmed {
                     Ok(d) => d,
                     Err(e) => {
                         let _ = ready_tx.send(Err(e.into()));
@@ -331,7 +381,7 @@ impl Pipeline {
                     }
                 };
                 let _ = ready_tx.send(Ok(delay));
-                let mut latest: Option<(u64, Observation)> = None;
+                let mut latest: Option<(Duration, Observation)> = None;
                 // A request a remote policy could not serve (it is reconnecting): asked
                 // again with a fresh observation; the arm holds when the chunk runs out.
                 let mut retry: Option<(u64, u32)> = None;
@@ -341,16 +391,21 @@ impl Pipeline {
                         continue;
                     };
                     let waiting = crate::stage_span!("observation_wait").entered();
+                    // Age and step come from the frames' exposure, not from when capture
+                    // returned: a frame that sat in a driver queue is as old as it is.
                     let (obs_step, obs) = loop {
                         if let Some(o) = s.observation.pop() {
-                            latest = Some(o);
+                            if let Some((_, old)) = latest.replace(o) {
+                                let _ = s.observation_free.push(old);
+                            }
                         }
-                        if let Some((step, obs)) = latest.take() {
-                            let age = clock.now().saturating_sub(timing.deadline(step));
+                        if let Some((time, obs)) = latest.take() {
+                            let age = clock.now().saturating_sub(time);
                             if age <= max_age {
-                                break (step, obs);
+                                break (timing.step_at(time), obs);
                             }
                             s.stale.fetch_add(1, Ordering::Relaxed);
+                            let _ = s.observation_free.push(obs);
                         }
                         if s.stop.load(Ordering::Relaxed) {
                             return latencies;
@@ -358,7 +413,9 @@ impl Pipeline {
                         std::thread::park_timeout(Duration::from_millis(1));
                     };
                     drop(waiting);
-                    match producer.produce(&obs, obs_step, d95, s.recycle.pop()) {
+                    let produced = producer.produce(&obs, obs_step, d95, s.recycle.pop());
+                    let _ = s.observation_free.push(obs);
+                    match produced {
                         Ok(mut p) => {
                             latencies.push(p.latency.as_secs_f64() * 1e3);
                             if let Some(rec) = &rec {
@@ -439,7 +496,8 @@ impl Pipeline {
         Ok(Self {
             control,
             progress: Progress(shared),
-            handles: vec![robot, capture],
+            handles: vec![robot],
+            capture: Some(capture),
             worker: Some(worker),
             rt: RtStatus::default(),
             threads: Vec::new(),
@@ -494,6 +552,11 @@ impl Pipeline {
         for h in self.handles.drain(..) {
             let _ = h.join();
         }
+        let cameras = self
+            .capture
+            .take()
+            .and_then(|h| h.join().ok())
+            .unwrap_or_default();
         if let Some(f) = self.control.core.fault() {
             return Err(PipelineError::Tracking(f));
         }
@@ -516,6 +579,7 @@ impl Pipeline {
             wall,
             threads: std::mem::take(&mut self.threads),
             memory: self.memory,
+            cameras,
         })
     }
 }

@@ -81,21 +81,35 @@ pub(crate) fn chunk(rec: &RecordSender, p: &Produced, time_ns: u64, motion_views
     });
 }
 
-/// Records an observation (images only every `image_every`th, as the sender decides).
+/// Records an observation (images only every `image_every`th, as the sender decides), each
+/// view's image stamped with its exposure time.
 pub(crate) fn observation(
     rec: &RecordSender,
     step: u64,
     time_ns: u64,
     obs: &crate::policy::Observation,
+    stamps: &[crate::camera::FrameStamp],
     views: &[String],
 ) {
     let (_, h, w, _) = obs.images.dim();
-    let _ = rec.record_observation(step, time_ns, obs.state.as_slice().unwrap_or(&[]), || {
-        Some(Images {
-            views: views.to_vec(),
-            height: h as u32,
-            width: w as u32,
-            data: obs.images.iter().copied().collect(),
-        })
-    });
+    let frames = || {
+        stamps
+            .iter()
+            .map(|s| (s.exposure.as_nanos() as u64, s.sequence))
+            .collect()
+    };
+    let _ = rec.record_observation(
+        step,
+        time_ns,
+        obs.state.as_slice().unwrap_or(&[]),
+        frames(),
+        || {
+            Some(Images {
+                views: views.to_vec(),
+                height: h as u32,
+                width: w as u32,
+                data: obs.images.iter().copied().collect(),
+            })
+        },
+    );
 }

@@ -11,12 +11,14 @@
 //! `run`, `eval` and `profile` take their timing, pipeline spec and simulator configuration
 //! from the same functions here, so the commands cannot drift apart.
 
+mod cameras;
 mod policy;
 mod robot;
 mod startup;
 
 use std::path::PathBuf;
 
+pub use cameras::{open_source, CameraPlan};
 pub use policy::{PolicySource, PolicySpec};
 pub use robot::{Connected, RobotSpec};
 pub use startup::{
@@ -43,6 +45,8 @@ pub struct RunRequest {
     pub robot: RobotSpec,
     /// Where chunks come from.
     pub policy: PolicySpec,
+    /// `--cameras SOURCE`: every view from this source (overrides `[cameras.<view>]`).
+    pub cameras: Option<crate::camera::SourceSpec>,
     /// Candidates per chunk.
     pub candidates: usize,
     /// Instruction text (default: the bundle's first).
@@ -84,6 +88,7 @@ impl RunRequest {
             model: model.into(),
             robot: RobotSpec::Sim,
             policy: PolicySpec::Local,
+            cameras: None,
             candidates: 1,
             instruction: None,
             episodes: 1,
@@ -156,6 +161,8 @@ pub struct RunPlan {
     pub robot: RobotSpec,
     /// Where chunks come from.
     pub policy: PolicySpec,
+    /// Where images come from.
+    pub cameras: CameraPlan,
     /// Timing, pipeline settings, safety limits, dims, view names and cores.
     pub spec: PipelineSpec,
     /// Control rate (Hz).
@@ -239,12 +246,19 @@ impl RunPlan {
             Mode::RealTime
         };
         let sim = sim_config(&bundle, rate_hz, c.robot.sim_seed.unwrap_or(req.seed), c)?;
+        let cameras = CameraPlan::resolve(
+            &bundle,
+            &c.cameras,
+            req.cameras.as_ref(),
+            matches!(mode, Mode::Virtual { .. }),
+        )?;
         Ok(Self {
             bundle,
             language,
             instruction,
             robot: req.robot.clone(),
             policy: req.policy.clone(),
+            cameras,
             spec,
             rate_hz,
             candidates: req.candidates,
@@ -327,7 +341,7 @@ pub fn sim_config(
         width: m.observation.width,
         rate_hz,
         seed,
-        cameras: config.cameras,
+        cameras: config.cameras.sim,
         state_frame_base: config.robot.state_frame_base.unwrap_or_default(),
         ..SimConfig::default()
     };

@@ -10,9 +10,10 @@ use crate::robot::serial::{
     host_limits, serial_pair, LinkMonitor, LinkRecorder, SerialConfig, SerialError,
 };
 use crate::{
+    camera::Cameras,
     pipeline::PipelineError,
     record::RecordSender,
-    robot::{sim::sim_pair, Arm, Cameras},
+    robot::{sim::sim_pair, Arm},
     rt::Clock,
     tasks::{Task, Watch, WatchedArm},
 };
@@ -23,8 +24,8 @@ use crate::{
 pub enum RobotSpec {
     /// The built-in simulated 7-DoF arm and its cameras.
     Sim,
-    /// A controller speaking the firmware-bridge protocol; images come from a simulator twin
-    /// rendered at the measured joints until a camera source exists.
+    /// A controller speaking the firmware-bridge protocol; without real cameras configured,
+    /// images come from a simulator twin rendered at the measured joints.
     #[cfg(unix)]
     Serial(Box<SerialConfig>),
 }
@@ -107,9 +108,27 @@ pub struct Connected {
 
 impl RunPlan {
     /// Connects the robot for episode `episode`: a simulator scene reset with the episode's
-    /// seed, or the serial controller (a fresh handshake) with its twin. `clock` and
-    /// `recorder` time-stamp and record link events. `None`: Ctrl-C came while connecting.
+    /// seed, or the serial controller (a fresh handshake) with its twin, and the cameras
+    /// (`cameras`, the run's real ones, when it has them). `clock` and `recorder` time-stamp
+    /// and record link events. `None`: Ctrl-C came while connecting.
     pub fn connect(
+        &self,
+        episode: u32,
+        clock: &Arc<dyn Clock>,
+        recorder: Option<&RecordSender>,
+        cameras: Option<&crate::camera::SharedRig>,
+    ) -> Result<Option<Connected>, crate::Error> {
+        let connected = self.connect_robot(episode, clock, recorder)?;
+        // Real cameras replace the robot's own; the rig lives across episodes.
+        Ok(connected.map(|mut c| {
+            if let Some(rig) = cameras {
+                c.cameras = Box::new(rig.clone());
+            }
+            c
+        }))
+    }
+
+    fn connect_robot(
         &self,
         episode: u32,
         clock: &Arc<dyn Clock>,

@@ -6,7 +6,7 @@ use std::{fmt::Write, path::PathBuf, time::SystemTime};
 use super::{config_err, PolicySource, PolicySpec, RunPlan};
 use crate::{
     engine::{Engine, EngineConfig},
-    pipeline::{self, PipelineError},
+    pipeline,
     policy::{Observation, Policy},
     profiling::{self, ProfilingError},
     record::{RecordOptions, Recorder},
@@ -26,6 +26,8 @@ pub struct Started {
     pub recording: Option<Recording>,
     /// When the run started (ONNX Runtime profiles written after it belong to it).
     pub started_at: SystemTime,
+    /// The real cameras, opened once for every episode (`None`: the robot's own).
+    pub cameras: Option<crate::camera::SharedRig>,
 }
 
 /// Loads ONNX Runtime, checks that every graph runs on the requested provider, lets the
@@ -35,15 +37,29 @@ pub fn start_up(
     mut engine_config: EngineConfig,
 ) -> Result<Started, crate::Error> {
     let started_at = SystemTime::now();
+    // Cameras first: a missing device is named before ONNX Runtime or a server is touched.
+    let cameras = plan.cameras.open(
+        &plan.bundle,
+        plan.spec.config.max_observation_age,
+        &plan.spec.cores,
+    )?;
+    let mut camera_lines = String::new();
+    if let Some(rig) = &cameras {
+        use crate::camera::Cameras;
+        for line in rig.describe() {
+            let _ = writeln!(camera_lines, "camera     {line}");
+        }
+    }
     if let PolicySpec::Remote(spec) = plan.policy.clone() {
         // No ONNX Runtime on this side: the server runs the graphs.
         let (source, lines) = remote_start(plan, spec)?;
         let recording = Recording::open(plan)?;
         return Ok(Started {
             source,
-            lines,
+            lines: camera_lines + &lines,
             recording,
             started_at,
+            cameras,
         });
     }
     profile_operators_into(&mut engine_config, plan.ort_profile.as_deref())?;
@@ -70,9 +86,10 @@ pub fn start_up(
     let recording = Recording::open(plan)?;
     Ok(Started {
         source: PolicySource::local(plan.bundle.clone(), engine),
-        lines,
+        lines: camera_lines + &lines,
         recording,
         started_at,
+        cameras,
     })
 }
 
@@ -232,9 +249,11 @@ fn apply_budget(plan: &mut RunPlan, engine: &Engine) -> Result<Option<String>, c
 pub(crate) fn first_observation(plan: &RunPlan) -> Result<Observation, crate::Error> {
     let (arm, mut cameras) =
         sim_pair(plan.sim.clone(), plan.seed).map_err(|e| config_err(e.to_string()))?;
-    let d = plan.bundle.dims;
-    let mut images = ndarray::Array4::<u8>::zeros((d.views, d.height, d.width, 3));
-    Ok(pipeline::observe(&mut cameras, &arm.state(), &mut images).map_err(PipelineError::from)?)
+    Ok(pipeline::observe_once(
+        &mut cameras,
+        &arm.state(),
+        &plan.bundle.dims,
+    )?)
 }
 
 /// The stage table of the whole run, the trace file and ONNX Runtime's operator profile.

@@ -47,9 +47,17 @@ pub(crate) fn fixed_channels() -> Vec<ChannelSpec> {
         object(
             topics::OBSERVATION_STATE,
             "mowam.ObservationState",
-            "Proprioceptive state of one observation",
-            json!({"step": count, "state": floats}),
-            &[],
+            "Proprioceptive state of one observation and, per view in the bundle's order, its frame's exposure time (run clock, ns) and source sequence number",
+            json!({
+                "step": count,
+                "state": floats,
+                "frames": {"type": "array", "items": {
+                    "type": "object",
+                    "properties": {"exposure_ns": count, "sequence": count},
+                    "required": ["exposure_ns", "sequence"],
+                }},
+            }),
+            &["frames"],
         ),
         object(
             topics::CHUNK,
@@ -225,14 +233,26 @@ pub(crate) fn encode(record: &Record, out: &mut Vec<Outgoing>) -> Result<(), Str
             step,
             time_ns,
             state,
+            frames,
             images,
         } => {
             // Check the images before writing anything, so a bad record is skipped whole.
             let image_msgs = match images {
-                Some(images) => encode_images(images, *time_ns)?,
+                Some(images) => encode_images(images, *time_ns, frames)?,
                 None => Vec::new(),
             };
-            let body = to_json(&StateMsg { step: *step, state })?;
+            let frames: Vec<FrameMsg> = frames
+                .iter()
+                .map(|&(exposure_ns, sequence)| FrameMsg {
+                    exposure_ns,
+                    sequence,
+                })
+                .collect();
+            let body = to_json(&StateMsg {
+                step: *step,
+                state,
+                frames,
+            })?;
             out.push(fixed(topics::OBSERVATION_STATE, body));
             out.extend(image_msgs);
         }
@@ -361,7 +381,13 @@ pub(crate) fn log_body(time_ns: u64, level: LogLevel, text: &str) -> Result<Vec<
     })
 }
 
-fn encode_images(images: &Images, time_ns: u64) -> Result<Vec<Outgoing>, String> {
+/// One camera message per view, stamped with the view's exposure time when `frames` has one
+/// (else the observation's time).
+fn encode_images(
+    images: &Images,
+    time_ns: u64,
+    frames: &[(u64, u64)],
+) -> Result<Vec<Outgoing>, String> {
     let Images {
         views,
         height,
@@ -384,9 +410,11 @@ fn encode_images(images: &Images, time_ns: u64) -> Result<Vec<Outgoing>, String>
     views
         .iter()
         .zip(data.chunks_exact(per_view))
-        .map(|(view, pixels)| {
+        .enumerate()
+        .map(|(v, (view, pixels))| {
+            let exposure = frames.get(v).map_or(time_ns, |f| f.0);
             let body = to_json(&RawImageMsg {
-                timestamp: Time::from_ns(time_ns),
+                timestamp: Time::from_ns(exposure),
                 frame_id: view,
                 width: *width,
                 height: *height,
@@ -411,6 +439,13 @@ fn to_json<T: Serialize + ?Sized>(value: &T) -> Result<Vec<u8>, String> {
 struct StateMsg<'a> {
     step: u64,
     state: &'a [f32],
+    frames: Vec<FrameMsg>,
+}
+
+#[derive(Serialize)]
+struct FrameMsg {
+    exposure_ns: u64,
+    sequence: u64,
 }
 
 #[derive(Serialize)]
@@ -533,6 +568,7 @@ mod tests {
             step: 0,
             time_ns: 0,
             state: vec![],
+            frames: vec![],
             images: Some(Images {
                 views: vec!["a".into()],
                 height: u32::MAX,
@@ -552,6 +588,7 @@ mod tests {
             step: 4,
             time_ns: 1_500_000_000,
             state: vec![1.0],
+            frames: vec![(1_400_000_000, 7), (1_500_000_000, 9)],
             images: Some(Images {
                 views: vec!["front".into(), "wrist".into()],
                 height: 1,
@@ -564,6 +601,13 @@ mod tests {
         assert_eq!(out[2].topic, OutTopic::Camera("wrist".into()));
         let v: Value = serde_json::from_slice(&out[2].body).unwrap();
         assert_eq!(v["timestamp"], json!({"sec": 1, "nsec": 500_000_000}));
+        let front: Value = serde_json::from_slice(&out[1].body).unwrap();
+        assert_eq!(front["timestamp"], json!({"sec": 1, "nsec": 400_000_000}));
+        let state: Value = serde_json::from_slice(&out[0].body).unwrap();
+        assert_eq!(
+            state["frames"][1],
+            json!({"exposure_ns": 1_500_000_000u64, "sequence": 9})
+        );
         assert_eq!(v["step"], 6);
         let bytes = base64::engine::general_purpose::STANDARD
             .decode(v["data"].as_str().unwrap())

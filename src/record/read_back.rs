@@ -64,10 +64,29 @@ pub fn read_back(path: &Path) -> Result<Vec<(String, u64, Value)>, RecordError> 
 /// Fails only when the file cannot be opened, does not start like an MCAP file, or holds a
 /// message that is not JSON; a file that ends early (or is empty) yields what it holds.
 pub fn read_recording(path: &Path) -> Result<Recording, RecordError> {
-    let buf = std::fs::read(path).map_err(|source| RecordError::Open {
+    let open_err = |source| RecordError::Open {
         path: path.to_owned(),
         source,
-    })?;
+    };
+    // Only a regular file of a sane size: /dev/zero or a FIFO would be read for ever.
+    let meta = std::fs::metadata(path).map_err(open_err)?;
+    if !meta.is_file() {
+        return Err(open_err(std::io::Error::new(
+            std::io::ErrorKind::InvalidInput,
+            "not a regular file; a recording is an .mcap file",
+        )));
+    }
+    if meta.len() > MAX_FILE_BYTES {
+        return Err(open_err(std::io::Error::new(
+            std::io::ErrorKind::InvalidInput,
+            format!(
+                "{} GiB, more than the {} GiB this reader loads; split the run into shorter recordings",
+                meta.len() >> 30,
+                MAX_FILE_BYTES >> 30
+            ),
+        )));
+    }
+    let buf = std::fs::read(path).map_err(open_err)?;
     let mut recording = Recording {
         messages: Vec::new(),
         channels: BTreeMap::new(),
@@ -166,6 +185,9 @@ pub fn read_recording(path: &Path) -> Result<Recording, RecordError> {
 /// The most a chunk may hold uncompressed: the writer's chunks are about 1 MiB; anything
 /// far beyond is a damaged size field.
 const MAX_CHUNK: u64 = 256 << 20;
+
+/// The largest recording file read (it is read into memory whole).
+const MAX_FILE_BYTES: u64 = 16 << 30;
 
 /// The largest record the reader buffers (an image message is a few MiB at most).
 const MAX_RECORD: usize = 256 << 20;

@@ -23,6 +23,9 @@ pub enum Record {
         time_ns: u64,
         /// Proprioceptive state.
         state: Vec<f32>,
+        /// Per view, in the bundle's order: the frame's exposure time (run clock, ns) and its
+        /// source's sequence number.
+        frames: Vec<(u64, u64)>,
         /// Camera images, when this observation's images are recorded.
         images: Option<Images>,
     },

@@ -67,6 +67,7 @@ impl RecordSender {
         step: u64,
         time_ns: u64,
         state: &[f32],
+        frames: Vec<(u64, u64)>,
         images: impl FnOnce() -> Option<Images>,
     ) -> Result<(), Record> {
         let n = self.shared.observations.fetch_add(1, Ordering::Relaxed);
@@ -80,6 +81,7 @@ impl RecordSender {
             step,
             time_ns,
             state: state.to_vec(),
+            frames,
             images,
         })
     }
@@ -122,7 +124,7 @@ mod tests {
         let mut asked = Vec::new();
         for step in 0..7u64 {
             clones[step as usize % 2]
-                .record_observation(step, step, &[1.0], || {
+                .record_observation(step, step, &[1.0], vec![], || {
                     asked.push(step);
                     Some(Images {
                         views: vec!["front".into()],
@@ -154,7 +156,7 @@ mod tests {
         let (tx, _rx) = crossbeam_channel::bounded(8);
         let s = RecordSender::new(tx, 0);
         for step in 0..4 {
-            s.record_observation(step, 0, &[], || panic!("asked for images"))
+            s.record_observation(step, 0, &[], vec![], || panic!("asked for images"))
                 .unwrap();
         }
     }

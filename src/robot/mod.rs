@@ -1,8 +1,8 @@
-//! Robots the pipeline can drive: an arm that takes one command per control step, and the
-//! cameras that observe it.
+//! Robots the pipeline can drive: an arm that takes one command per control step.
 //!
-//! The arm side runs on the robot I/O thread, the cameras on the observation thread; for the
-//! built-in simulator the cameras render snapshots the arm side publishes.
+//! The arm side runs on the robot I/O thread; the cameras that observe it are the camera
+//! stage's ([`crate::camera`]). For the built-in simulator they render snapshots the arm side
+//! publishes.
 
 #[cfg(unix)]
 pub mod emulator;
@@ -64,10 +64,4 @@ pub trait Arm: Send {
     fn apply(&mut self, command: &Command) -> Result<(), RobotError>;
     /// The latest state.
     fn state(&self) -> ArmState;
-}
-
-/// The cameras: images `[V, H, W, 3]` uint8 RGB in the bundle's view order.
-pub trait Cameras: Send {
-    /// Captures one frame set into `out`.
-    fn capture(&mut self, out: &mut [u8]) -> Result<(), RobotError>;
 }

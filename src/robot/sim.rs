@@ -1,25 +1,20 @@
-//! The built-in simulated arm as a pipeline [`Arm`] and [`Cameras`].
+//! The built-in simulated arm as a pipeline [`Arm`], with its cameras.
 //!
 //! The arm side steps the simulator once per command and publishes a snapshot of it; the
-//! camera side renders the latest snapshot, so images show the arm as it is, from its own
-//! thread, without sharing a lock with the control path.
+//! camera side ([`SimCameras`], in the camera stage) renders the latest snapshot, so images
+//! show the arm as it is, from its own thread, without sharing a lock with the control path.
 
 use std::sync::Arc;
 
 use crossbeam_queue::ArrayQueue;
 
-use super::{Arm, ArmState, Cameras, Command, RobotError};
+use super::{Arm, ArmState, Command, RobotError};
+pub use crate::camera::sim::SimCameras;
 use crate::sim::{SimArm, SimConfig, SimError, SimSnapshot};
 
 /// Arm side of the simulator.
 pub struct SimArmIo {
     arm: SimArm,
-    snapshots: Arc<ArrayQueue<SimSnapshot>>,
-}
-
-/// Camera side of the simulator.
-pub struct SimCameras {
-    current: SimArm,
     snapshots: Arc<ArrayQueue<SimSnapshot>>,
 }
 
@@ -33,10 +28,7 @@ pub fn sim_pair(config: SimConfig, seed: u64) -> Result<(SimArmIo, SimCameras), 
             arm: arm.clone(),
             snapshots: snapshots.clone(),
         },
-        SimCameras {
-            current: arm,
-            snapshots,
-        },
+        SimCameras::new(arm, snapshots, false),
     ))
 }
 
@@ -79,19 +71,6 @@ impl Arm for SimArmIo {
 
     fn state(&self) -> ArmState {
         arm_state(&self.arm)
-    }
-}
-
-impl Cameras for SimCameras {
-    fn capture(&mut self, out: &mut [u8]) -> Result<(), RobotError> {
-        while let Some(s) = self.snapshots.pop() {
-            self.current
-                .restore(&s)
-                .map_err(|e| RobotError(format!("simulator snapshot: {e}")))?;
-        }
-        self.current
-            .render(out)
-            .map_err(|e| RobotError(format!("simulator render: {e}")))
     }
 }
 

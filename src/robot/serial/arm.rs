@@ -21,7 +21,7 @@ use super::{
 };
 use crate::{
     pipeline::SafetyConfig,
-    robot::{Arm, ArmState, Cameras, Command, RobotError},
+    robot::{Arm, ArmState, Command, RobotError},
     robot_model::kinematics::{self as kin, JOINTS},
     sim::{hand, SimArm, SimConfig, SimSnapshot, ACTION_DIM},
 };
@@ -148,10 +148,7 @@ impl SerialArm {
 
     /// A camera stand-in that renders this arm's twin at the measured joints.
     pub fn cameras(&self) -> TwinCameras {
-        TwinCameras {
-            current: self.twin.clone(),
-            snapshots: self.snapshots.clone(),
-        }
+        TwinCameras::new(self.twin.clone(), self.snapshots.clone(), true)
     }
 
     /// The link (status, counters, the controller's hello).
@@ -330,22 +327,6 @@ impl Arm for SerialArm {
 }
 
 /// Camera stand-in for a serial robot: the simulator's scene rendered with the arm at the
-/// measured joints. Objects are the simulator's, not the real ones; replace with real cameras
-/// when the robot has them.
-pub struct TwinCameras {
-    current: SimArm,
-    snapshots: Arc<ArrayQueue<SimSnapshot>>,
-}
-
-impl Cameras for TwinCameras {
-    fn capture(&mut self, out: &mut [u8]) -> Result<(), RobotError> {
-        while let Some(s) = self.snapshots.pop() {
-            self.current
-                .restore(&s)
-                .map_err(|e| RobotError(format!("camera twin snapshot: {e}")))?;
-        }
-        self.current
-            .render(out)
-            .map_err(|e| RobotError(format!("camera twin render: {e}")))
-    }
-}
+/// measured joints. Objects are the simulator's, not the real ones; configure real cameras
+/// (`[cameras.<view>]`) for a real robot.
+pub type TwinCameras = crate::camera::sim::SimCameras;

@@ -19,8 +19,8 @@
 //! from the measured joints. A link that stays down for `give_up_after` fails, and the next
 //! [`Arm::apply`](super::Arm::apply) returns an error naming why, which stops the run.
 //!
-//! [`TwinCameras`] render the simulator at the measured joints: a stand-in until the robot has
-//! a camera source of its own.
+//! [`TwinCameras`] render the simulator at the measured joints: the stand-in a run uses when
+//! no real cameras are configured (`[cameras.<view>]`, see `crate::camera`).
 
 #![warn(missing_docs)]
 
