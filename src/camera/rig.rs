@@ -202,6 +202,11 @@ fn grab(mut source: Box<dyn ViewSource>, mut reopen: Option<Reopen>, link: Arc<G
             }
             Err(e) => {
                 let _ = link.free.push(buf);
+                // A stream that ended (a file, a replay) stays ended: opening it again would
+                // play it again from the start.
+                if matches!(e, CameraError::Ended { .. }) {
+                    reopen = None;
+                }
                 mark_down(&link, e);
                 healthy = false;
             }

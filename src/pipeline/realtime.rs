@@ -224,6 +224,8 @@ impl Pipeline {
             chunks_started: AtomicU64::new(0),
             holds: AtomicU64::new(0),
         });
+        // Before any thread starts: a camera that cannot take the clock leaves nothing running.
+        cameras.attach(&clock)?;
         let initial = arm.state();
         let _ = shared.state_for_capture.push(initial);
         let timing = spec.timing;
@@ -260,7 +262,6 @@ impl Pipeline {
                 .observation_free
                 .push(super::observation_buffer(&spec.dims));
         }
-        cameras.attach(&clock)?;
         // Observation capture: one frame set per control period into the latest-value slot.
         let capture = {
             let s = shared.clone();
