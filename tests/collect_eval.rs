@@ -146,6 +146,58 @@ fn eval_reports_every_k_and_scene_set_and_is_reproducible() {
 }
 
 #[test]
+fn eval_runs_the_papers_setting_with_intervals_and_paired_tests() {
+    // The paper executes synchronously and switches chunks: --delay-steps 0 --transition switch.
+    let tmp = tempfile::tempdir().unwrap();
+    let doc = eval_json(
+        &[
+            "--task",
+            "reach-red-cube",
+            "--episodes",
+            "3",
+            "--candidates",
+            "1,2",
+            "--transition",
+            "switch",
+            "--delay-steps",
+            "0",
+        ],
+        &tmp.path().join("paper.json"),
+    );
+    assert_eq!(doc["transition"], "switch");
+    assert_eq!(doc["delay_steps"], 0);
+    let rows = doc["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 2);
+    for r in rows {
+        let outcomes: Vec<bool> = r["outcomes"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|o| o.as_bool().unwrap())
+            .collect();
+        assert_eq!(outcomes.len(), 3);
+        assert_eq!(
+            outcomes.iter().filter(|&&o| o).count() as u64,
+            r["successes"].as_u64().unwrap()
+        );
+        let (lo, hi) = (
+            r["success_ci95"][0].as_f64().unwrap(),
+            r["success_ci95"][1].as_f64().unwrap(),
+        );
+        let rate = r["success_rate"].as_f64().unwrap();
+        assert!(lo <= rate && rate <= hi && hi - lo > 0.2, "{r}");
+    }
+    // K = 1 is the reference; K = 2 is tested against it on the same scenes.
+    assert!(rows[0]["paired"].is_null());
+    let p = &rows[1]["paired"];
+    assert_eq!(p["against_candidates"], 1);
+    let discordant = p["only_this"].as_u64().unwrap() + p["only_other"].as_u64().unwrap();
+    assert!(discordant <= 3);
+    let pv = p["p_value"].as_f64().unwrap();
+    assert!(pv > 0.0 && pv <= 1.0, "{p}");
+}
+
+#[test]
 fn mini_reaches_the_red_cube_in_most_episodes() {
     // The committed policy's skill through the runtime (encoder, sampler, executor, safety,
     // simulator): a regression here means preprocessing, sampling or execution no longer

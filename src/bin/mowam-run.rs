@@ -189,9 +189,13 @@ struct EvalArgs {
     /// Scene seed of the first episode.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Inference delay assumed in virtual time, in control steps.
+    /// Inference delay assumed in virtual time, in control steps (0: synchronous, the
+    /// paper's setting).
     #[arg(long, value_name = "STEPS", default_value_t = 2)]
     delay_steps: u32,
+    /// How consecutive chunks join: `switch` (the paper's), `blend` or `inpaint`.
+    #[arg(long, default_value = "inpaint")]
+    transition: mowam::pipeline::Transition,
     /// Also write the results as JSON.
     #[arg(long, value_name = "FILE")]
     json: Option<PathBuf>,
@@ -637,6 +641,7 @@ fn run(cli: Cli, profiler: &Profiler) -> anyhow::Result<String> {
                 ood: a.ood,
                 seed: a.seed,
                 delay_steps: a.delay_steps,
+                transition: a.transition,
                 json: a.json,
                 policy: a.policy.unwrap_or_default(),
             };

@@ -43,8 +43,11 @@ pub struct EvalRequest {
     pub ood: bool,
     /// Episode i uses scene seed `seed + i` (the same scenes for every K).
     pub seed: u64,
-    /// Inference delay assumed in virtual time (control steps).
+    /// Inference delay assumed in virtual time (control steps; 0 = synchronous, as the paper
+    /// executes).
     pub delay_steps: u32,
+    /// How consecutive chunks join (the paper's setting is `switch` with 0 delay).
+    pub transition: crate::pipeline::Transition,
     /// Write the results as JSON here.
     pub json: Option<PathBuf>,
     /// Where chunks come from (the same scenes and noise either way).
@@ -66,6 +69,13 @@ pub struct EvalRow {
     pub successes: u32,
     /// successes / episodes.
     pub success_rate: f64,
+    /// 95 % Wilson score interval of the success rate.
+    pub success_ci95: [f64; 2],
+    /// Success per episode, in scene order (episode i is scene seed `seed + i` in every row).
+    pub outcomes: Vec<bool>,
+    /// McNemar's exact test against the row of the same task and scenes with the first K
+    /// asked for (`None` for that row itself).
+    pub paired: Option<Paired>,
     /// Median over episodes of the best progress: closest approach to the reach point, or
     /// furthest push toward +y (m).
     pub median_best_progress_m: f64,
@@ -77,6 +87,40 @@ pub struct EvalRow {
     pub action_proj_ade_px: f64,
     /// Motion probes averaged (two per episode).
     pub probes: u32,
+}
+
+/// A paired comparison of two rows on the same scenes.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Paired {
+    /// K of the row compared against.
+    pub against_candidates: usize,
+    /// Scenes this row solved and the other did not.
+    pub only_this: u32,
+    /// Scenes the other row solved and this one did not.
+    pub only_other: u32,
+    /// Two-sided exact McNemar p-value.
+    pub p_value: f64,
+}
+
+/// Fills each row's paired test against the row of its task and scene set with `k_ref`.
+fn pair_rows(rows: &mut [EvalRow], k_ref: usize) {
+    let refs: Vec<(String, &'static str, Vec<bool>)> = rows
+        .iter()
+        .filter(|r| r.candidates == k_ref)
+        .map(|r| (r.task.clone(), r.set, r.outcomes.clone()))
+        .collect();
+    for r in rows.iter_mut().filter(|r| r.candidates != k_ref) {
+        if let Some((_, _, other)) = refs.iter().find(|(t, s, _)| *t == r.task && *s == r.set) {
+            let (only_this, only_other, p_value) =
+                crate::tasks::stats::mcnemar_exact(&r.outcomes, other);
+            r.paired = Some(Paired {
+                against_candidates: k_ref,
+                only_this,
+                only_other,
+                p_value,
+            });
+        }
+    }
 }
 
 fn observe(sim: &mut SimArm) -> Result<Observation, TaskError> {
@@ -201,6 +245,7 @@ pub fn run(req: &EvalRequest, engine_config: EngineConfig) -> Result<String, cra
         rate,
         PipelineConfig {
             simulated_delay_steps: Some(req.delay_steps),
+            transition: req.transition,
             ..PipelineConfig::default()
         },
         SafetyConfig::default(),
@@ -299,6 +344,9 @@ pub fn run(req: &EvalRequest, engine_config: EngineConfig) -> Result<String, cra
         }
     }
     rows.retain(|r| r.episodes > 0);
+    if let Some(&k_ref) = req.candidates.first() {
+        pair_rows(&mut rows, k_ref);
+    }
     let interrupted = crate::record::interrupted();
     let mut out = notes.iter().map(|n| format!("{n}\n")).collect::<String>();
     out.push_str(&render(req, &m.name, &rows));
@@ -310,10 +358,11 @@ pub fn run(req: &EvalRequest, engine_config: EngineConfig) -> Result<String, cra
     }
     let _ = writeln!(
         out,
-        "\n{} episodes in {:.0} s wall (virtual time, inference delay fixed at {} steps)",
+        "\n{} episodes in {:.0} s wall (virtual time, inference delay fixed at {} steps, {} transition)",
         rows.iter().map(|r| r.episodes).sum::<u32>(),
         started.elapsed().as_secs_f64(),
-        req.delay_steps
+        req.delay_steps,
+        spec.config.transition
     );
     if let Some(path) = &req.json {
         let doc = serde_json::json!({
@@ -352,6 +401,7 @@ fn evaluate(
     motion_view: usize,
 ) -> Result<EvalRow, crate::Error> {
     let mut successes = 0u32;
+    let mut outcomes = Vec::new();
     let mut ticks = Vec::new();
     let mut best = Vec::new();
     let (mut motion_ade, mut proj_ade, mut probes) = (0.0, 0.0, 0u32);
@@ -411,6 +461,7 @@ fn evaluate(
             other => crate::Error::from(other),
         })?;
         ran += 1;
+        outcomes.push(done.done_tick().is_some());
         if let Some(t) = done.done_tick() {
             successes += 1;
             ticks.push(t as f64);
@@ -425,6 +476,9 @@ fn evaluate(
         episodes: ran,
         successes,
         success_rate: f64::from(successes) / f64::from(ran.max(1)),
+        success_ci95: crate::tasks::stats::wilson95(successes, ran),
+        outcomes,
+        paired: None,
         median_best_progress_m: median(&mut best),
         mean_success_tick: (!ticks.is_empty())
             .then(|| ticks.iter().sum::<f64>() / ticks.len() as f64),
@@ -450,19 +504,27 @@ fn render(req: &EvalRequest, name: &str, rows: &[EvalRow]) -> String {
     );
     let _ = writeln!(
         s,
-        "\n| task | scenes | K | success | mean steps to success | median best (m) | motion ADE (px) | Action-Proj. ADE (px) |"
+        "\n| task | scenes | K | success (95 % CI) | paired vs K = {} | mean steps to success | median best (m) | motion ADE (px) | Action-Proj. ADE (px) |",
+        req.candidates.first().copied().unwrap_or(1)
     );
-    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|");
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|");
     for r in rows {
+        let [lo, hi] = r.success_ci95;
+        let paired = r.paired.as_ref().map_or("-".to_string(), |p| {
+            format!("+{} −{}, p = {:.3}", p.only_this, p.only_other, p.p_value)
+        });
         let _ = writeln!(
             s,
-            "| {} | {} | {} | {}/{} ({:.0} %) | {} | {:.3} | {:.2} | {:.2} |",
+            "| {} | {} | {} | {}/{} ({:.0} %, {:.0}–{:.0} %) | {} | {} | {:.3} | {:.2} | {:.2} |",
             r.task,
             r.set.to_uppercase(),
             r.candidates,
             r.successes,
             r.episodes,
             100.0 * r.success_rate,
+            100.0 * lo,
+            100.0 * hi,
+            paired,
             r.mean_success_tick
                 .map_or("-".to_string(), |t| format!("{t:.0}")),
             r.median_best_progress_m,

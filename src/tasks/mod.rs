@@ -13,6 +13,7 @@
 
 pub mod accuracy;
 mod expert;
+pub mod stats;
 mod watch;
 
 pub use expert::Expert;
