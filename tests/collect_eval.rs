@@ -198,6 +198,57 @@ fn eval_runs_the_papers_setting_with_intervals_and_paired_tests() {
 }
 
 #[test]
+fn eval_controls_run_beside_the_verifier_with_its_diagnostics() {
+    let tmp = tempfile::tempdir().unwrap();
+    let doc = eval_json(
+        &[
+            "--task",
+            "reach-red-cube",
+            "--episodes",
+            "2",
+            "--candidates",
+            "1,2",
+            "--select",
+            "verifier,first,random,oracle",
+        ],
+        &tmp.path().join("controls.json"),
+    );
+    let rows = doc["rows"].as_array().unwrap();
+    let keys: Vec<(u64, &str)> = rows
+        .iter()
+        .map(|r| {
+            (
+                r["candidates"].as_u64().unwrap(),
+                r["select"].as_str().unwrap(),
+            )
+        })
+        .collect();
+    // K = 1 runs once: every rule picks the only candidate.
+    assert_eq!(
+        keys,
+        [
+            (1, "any"),
+            (2, "verifier"),
+            (2, "first"),
+            (2, "random"),
+            (2, "oracle")
+        ]
+    );
+    for r in &rows[1..] {
+        // Reach outcomes are distances, never all equal: every chunk is scored.
+        assert!(r["scored_chunks"].as_u64().unwrap() > 0, "{r}");
+        let rho = r["verifier_spearman"].as_f64().unwrap();
+        let auc = r["verifier_pair_auc"].as_f64().unwrap();
+        assert!(
+            (-1.0..=1.0).contains(&rho) && (0.0..=1.0).contains(&auc),
+            "{r}"
+        );
+        assert_eq!(r["paired"]["against_candidates"], 1, "{r}");
+    }
+    assert!(rows[0]["verifier_spearman"].is_null());
+}
+
+#[test]
 fn mini_reaches_the_red_cube_in_most_episodes() {
     // The committed policy's skill through the runtime (encoder, sampler, executor, safety,
     // simulator): a regression here means preprocessing, sampling or execution no longer

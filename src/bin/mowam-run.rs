@@ -196,6 +196,10 @@ struct EvalArgs {
     /// How consecutive chunks join: `switch` (the paper's), `blend` or `inpaint`.
     #[arg(long, default_value = "inpaint")]
     transition: mowam::pipeline::Transition,
+    /// Which candidate runs, comma-separated for several row sets: `verifier`, `first`,
+    /// `random`, `oracle` (the best on a copy of the simulator: an upper bound).
+    #[arg(long, value_delimiter = ',', default_value = "verifier")]
+    select: Vec<mowam::commands::eval_select::Select>,
     /// Also write the results as JSON.
     #[arg(long, value_name = "FILE")]
     json: Option<PathBuf>,
@@ -642,6 +646,7 @@ fn run(cli: Cli, profiler: &Profiler) -> anyhow::Result<String> {
                 seed: a.seed,
                 delay_steps: a.delay_steps,
                 transition: a.transition,
+                select: a.select,
                 json: a.json,
                 policy: a.policy.unwrap_or_default(),
             };

@@ -5,6 +5,7 @@
 
 use std::{fmt::Write, path::PathBuf};
 
+use super::eval_select::{selection, Diagnostics, Oracle, Select, SnapshotArm};
 use crate::{
     bundle::{Bundle, Language},
     engine::{Engine, EngineConfig},
@@ -48,6 +49,8 @@ pub struct EvalRequest {
     pub delay_steps: u32,
     /// How consecutive chunks join (the paper's setting is `switch` with 0 delay).
     pub transition: crate::pipeline::Transition,
+    /// How the candidate that runs is chosen, one row set per entry (K = 1 rows run once).
+    pub select: Vec<Select>,
     /// Write the results as JSON here.
     pub json: Option<PathBuf>,
     /// Where chunks come from (the same scenes and noise either way).
@@ -63,6 +66,16 @@ pub struct EvalRow {
     pub set: &'static str,
     /// Candidates per chunk.
     pub candidates: usize,
+    /// How the candidate that ran was chosen (`verifier`, `first`, `random`, `oracle`; all
+    /// the same for K = 1).
+    pub select: &'static str,
+    /// Mean over chunks of Spearman's correlation between the verifier's scores and the
+    /// candidates' outcomes on a copy of the simulator (K > 1 with a verifier).
+    pub verifier_spearman: Option<f64>,
+    /// Share of candidate pairs with different outcomes the verifier ordered right.
+    pub verifier_pair_auc: Option<f64>,
+    /// Chunks behind `verifier_spearman`.
+    pub scored_chunks: u32,
     /// Episodes run.
     pub episodes: u32,
     /// Episodes whose success test held at some tick.
@@ -89,6 +102,9 @@ pub struct EvalRow {
     pub probes: u32,
 }
 
+/// The selection label of a K = 1 row (every rule picks the only candidate).
+const ANY: &str = "any";
+
 /// A paired comparison of two rows on the same scenes.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct Paired {
@@ -104,13 +120,17 @@ pub struct Paired {
 
 /// Fills each row's paired test against the row of its task and scene set with `k_ref`.
 fn pair_rows(rows: &mut [EvalRow], k_ref: usize) {
-    let refs: Vec<(String, &'static str, Vec<bool>)> = rows
+    let refs: Vec<(String, &'static str, &'static str, Vec<bool>)> = rows
         .iter()
         .filter(|r| r.candidates == k_ref)
-        .map(|r| (r.task.clone(), r.set, r.outcomes.clone()))
+        .map(|r| (r.task.clone(), r.set, r.select, r.outcomes.clone()))
         .collect();
     for r in rows.iter_mut().filter(|r| r.candidates != k_ref) {
-        if let Some((_, _, other)) = refs.iter().find(|(t, s, _)| *t == r.task && *s == r.set) {
+        // Against the same selection at k_ref, or the single K = 1 row.
+        if let Some((_, _, _, other)) = refs
+            .iter()
+            .find(|(t, s, sel, _)| *t == r.task && *s == r.set && (*sel == r.select || *sel == ANY))
+        {
             let (only_this, only_other, p_value) =
                 crate::tasks::stats::mcnemar_exact(&r.outcomes, other);
             r.paired = Some(Paired {
@@ -194,9 +214,13 @@ fn probe(
 /// Runs the evaluation; returns the table (and writes the JSON when asked).
 pub fn run(req: &EvalRequest, engine_config: EngineConfig) -> Result<String, crate::Error> {
     let bad = |m: String| crate::Error::from(TaskError::Request(m));
-    if req.tasks.is_empty() || req.episodes == 0 || req.candidates.is_empty() {
+    if req.tasks.is_empty()
+        || req.episodes == 0
+        || req.candidates.is_empty()
+        || req.select.is_empty()
+    {
         return Err(bad(
-            "eval needs at least one --task, --episodes of at least 1 and at least one K in --candidates".into(),
+            "eval needs at least one --task, --episodes of at least 1, at least one K in --candidates and one --select".into(),
         ));
     }
     // Before any episode runs: the results must have somewhere to go.
@@ -325,21 +349,29 @@ pub fn run(req: &EvalRequest, engine_config: EngineConfig) -> Result<String, cra
                 ..scene.clone()
             };
             for &k in &req.candidates {
-                if crate::record::interrupted() {
-                    break;
+                // With one candidate every rule picks it: one row.
+                let selects: &[Select] = if k == 1 {
+                    &req.select[..1]
+                } else {
+                    &req.select
+                };
+                for &select in selects {
+                    if crate::record::interrupted() {
+                        break;
+                    }
+                    rows.push(evaluate(
+                        req,
+                        &source,
+                        &mut *probe_policy,
+                        *task,
+                        lang,
+                        set,
+                        &config,
+                        (k, select),
+                        &spec,
+                        motion_view,
+                    )?);
                 }
-                rows.push(evaluate(
-                    req,
-                    &source,
-                    &mut *probe_policy,
-                    *task,
-                    lang,
-                    set,
-                    &config,
-                    k,
-                    &spec,
-                    motion_view,
-                )?);
             }
         }
     }
@@ -371,6 +403,7 @@ pub fn run(req: &EvalRequest, engine_config: EngineConfig) -> Result<String, cra
             "seed": req.seed,
             "delay_steps": req.delay_steps,
             "transition": spec.config.transition.to_string(),
+            "select": req.select,
             "ood_perturbation": {
                 "camera_position_m": OOD.camera_position_m,
                 "light_angle_rad": OOD.light_angle_rad,
@@ -396,10 +429,11 @@ fn evaluate(
     lang: &Language,
     set: &'static str,
     config: &SimConfig,
-    k: usize,
+    (k, select): (usize, Select),
     spec: &PipelineSpec,
     motion_view: usize,
 ) -> Result<EvalRow, crate::Error> {
+    let diag = std::sync::Arc::new(std::sync::Mutex::new(Diagnostics::default()));
     let mut successes = 0u32;
     let mut outcomes = Vec::new();
     let mut ticks = Vec::new();
@@ -439,7 +473,22 @@ fn evaluate(
             probe_sim.apply_action(&action).map_err(TaskError::from)?;
         }
 
-        let (mut arm, done) = WatchedArm::new(io, task)?;
+        let (scratch, monitor) = (
+            io.sim().clone(),
+            crate::tasks::TaskMonitor::new(task, io.sim())?,
+        );
+        let (watched, done) = WatchedArm::new(io, task)?;
+        let (mut arm, latest) = SnapshotArm::new(watched);
+        if k > 1 {
+            let oracle = Oracle {
+                scratch,
+                monitor,
+                latest,
+                delay: req.delay_steps as usize,
+                execute: spec.timing.execute,
+            };
+            producer = producer.with_selection(selection(select, task, oracle, seed, diag.clone()));
+        }
         // The episode ends at success: the rest would not change the result.
         let result = pipeline::run_fast(
             &mut producer,
@@ -469,10 +518,15 @@ fn evaluate(
         best.push(done.best_progress());
     }
     let n = f64::from(probes.max(1));
+    let d = diag.lock().map(|d| *d).unwrap_or_default();
     Ok(EvalRow {
         task: task.text().to_string(),
         set,
         candidates: k,
+        select: if k == 1 { ANY } else { select.as_str() },
+        verifier_spearman: (d.chunks > 0).then(|| d.spearman_sum / f64::from(d.chunks)),
+        verifier_pair_auc: (d.pairs > 0).then(|| d.pairs_right / d.pairs as f64),
+        scored_chunks: d.chunks,
         episodes: ran,
         successes,
         success_rate: f64::from(successes) / f64::from(ran.max(1)),
@@ -504,27 +558,33 @@ fn render(req: &EvalRequest, name: &str, rows: &[EvalRow]) -> String {
     );
     let _ = writeln!(
         s,
-        "\n| task | scenes | K | success (95 % CI) | paired vs K = {} | mean steps to success | median best (m) | motion ADE (px) | Action-Proj. ADE (px) |",
+        "\n| task | scenes | K | select | success (95 % CI) | paired vs K = {} | verifier ρ / AUC | mean steps to success | median best (m) | motion ADE (px) | Action-Proj. ADE (px) |",
         req.candidates.first().copied().unwrap_or(1)
     );
-    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|");
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|---|");
     for r in rows {
         let [lo, hi] = r.success_ci95;
         let paired = r.paired.as_ref().map_or("-".to_string(), |p| {
             format!("+{} −{}, p = {:.3}", p.only_this, p.only_other, p.p_value)
         });
+        let diag = match (r.verifier_spearman, r.verifier_pair_auc) {
+            (Some(rho), Some(auc)) => format!("{rho:.2} / {auc:.2}"),
+            _ => "-".to_string(),
+        };
         let _ = writeln!(
             s,
-            "| {} | {} | {} | {}/{} ({:.0} %, {:.0}–{:.0} %) | {} | {} | {:.3} | {:.2} | {:.2} |",
+            "| {} | {} | {} | {} | {}/{} ({:.0} %, {:.0}–{:.0} %) | {} | {} | {} | {:.3} | {:.2} | {:.2} |",
             r.task,
             r.set.to_uppercase(),
             r.candidates,
+            r.select,
             r.successes,
             r.episodes,
             100.0 * r.success_rate,
             100.0 * lo,
             100.0 * hi,
             paired,
+            diag,
             r.mean_success_tick
                 .map_or("-".to_string(), |t| format!("{t:.0}")),
             r.median_best_progress_m,

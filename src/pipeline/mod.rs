@@ -26,7 +26,7 @@ use std::time::Duration;
 use serde::Deserialize;
 
 pub use executor::{ChunkBuf, Executor, ExecutorCounters, HoldReason, Play, Transition};
-pub use producer::{Produced, Producer};
+pub use producer::{Produced, Producer, Selection};
 pub use realtime::{ControlLoop, MakeProducer, Pipeline, Progress};
 pub use safety::{SafetyConfig, SafetyCounts, SafetyEvent, TrackingFault};
 

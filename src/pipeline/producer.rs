@@ -22,6 +22,16 @@ pub struct Produced {
     pub latency: Duration,
 }
 
+/// Which candidate of a chunk runs.
+pub enum Selection {
+    /// The verifier's choice (the policy's `chosen`).
+    Verifier,
+    /// Another rule (evaluation controls: first, random, oracle): given the chunk with every
+    /// candidate's actions and the verifier's scores, the index to run. The policy returns the
+    /// motion of its own choice only, so a chunk whose pick differs carries no motion.
+    Pick(Box<dyn FnMut(&Chunk) -> usize + Send>),
+}
+
 /// Owns the policy (local or remote) on the inference side.
 pub struct Producer {
     policy: Box<dyn ChunkPolicy>,
@@ -32,6 +42,7 @@ pub struct Producer {
     next_id: u64,
     /// The last chunk handed out (obs step, raw actions), for inpainting the next one.
     last: Option<(u64, Array2<f32>)>,
+    selection: Selection,
 }
 
 impl Producer {
@@ -52,7 +63,14 @@ impl Producer {
             seed,
             next_id: 1,
             last: None,
+            selection: Selection::Verifier,
         })
+    }
+
+    /// The same producer choosing candidates by `selection`.
+    pub fn with_selection(mut self, selection: Selection) -> Self {
+        self.selection = selection;
+        self
     }
 
     /// Warms ONNX Runtime up on `obs` and returns the inference delay in control steps of
@@ -101,7 +119,7 @@ impl Producer {
         };
         let id = self.next_id;
         let started = std::time::Instant::now();
-        let chunk = self.policy.chunk(&ChunkRequest {
+        let mut chunk = self.policy.chunk(&ChunkRequest {
             obs,
             lang: &self.language,
             candidates: self.candidates,
@@ -109,6 +127,18 @@ impl Producer {
             guidance: guidance.as_ref(),
             step: obs_step,
         })?;
+        if let Selection::Pick(pick) = &mut self.selection {
+            let k = chunk.candidates_action.shape()[0];
+            let j = pick(&chunk).min(k.saturating_sub(1));
+            if j != chunk.chosen {
+                chunk.action = chunk
+                    .candidates_action
+                    .index_axis(ndarray::Axis(0), j)
+                    .to_owned();
+                chunk.motion = ndarray::Array3::zeros((chunk.action.nrows(), 0, 10));
+                chunk.chosen = j;
+            }
+        }
         let latency = started.elapsed();
         self.next_id += 1;
         let (h, a) = chunk.action.dim();

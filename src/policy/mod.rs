@@ -132,7 +132,8 @@ pub struct Chunk {
     pub motion: Array3<f32>,
     /// Verifier scores `[K]`; `None` when no verifier ran (K = 1).
     pub scores: Option<Array1<f32>>,
-    /// Index of the executed candidate (first maximum of `scores`).
+    /// Index of the executed candidate: the verifier's (first maximum of `scores`) unless the
+    /// producer's selection picked another (evaluation controls).
     pub chosen: usize,
     /// float32 `[K, H, A]`, raw units, every candidate.
     pub candidates_action: Array3<f32>,

@@ -42,6 +42,11 @@ impl Watch {
 }
 
 impl WatchedArm {
+    /// The simulator as it is now.
+    pub fn sim(&self) -> &crate::sim::SimArm {
+        self.io.sim()
+    }
+
     /// Watches `io` (just reset) for `task`.
     pub fn new(io: SimArmIo, task: Task) -> Result<(Self, Watch), TaskError> {
         let monitor = TaskMonitor::new(task, io.sim())?;
