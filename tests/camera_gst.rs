@@ -66,17 +66,9 @@ fn assert_near(got: [u8; 3], want: [u8; 3], tol: u8, what: &str) {
     assert!(ok, "{what}: got {got:?}, want {want:?} ± {tol}");
 }
 
-/// The top two thirds of `pattern=smpte`: seven bars of equal width, at full intensity
-/// (GStreamer 1.22's videotestsrc).
-const SMPTE_TOP: [[u8; 3]; 7] = [
-    [255, 255, 255],
-    [255, 255, 0],
-    [0, 255, 255],
-    [0, 255, 0],
-    [255, 0, 255],
-    [255, 0, 0],
-    [0, 0, 255],
-];
+#[path = "support/smpte.rs"]
+mod smpte;
+use smpte::SMPTE_TOP;
 
 /// Checks the centre of each top bar (stretched to 64x64: bars ~9 px wide, the top part 42
 /// rows; the resampling filter at the centre never reaches the next bar).

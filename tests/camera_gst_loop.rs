@@ -10,16 +10,9 @@ use base64::Engine as _;
 use common::*;
 use mowam::record::{read_back, topics};
 
-/// Top two thirds of `pattern=smpte` (GStreamer 1.22): seven bars of equal width.
-const SMPTE_TOP: [[u8; 3]; 7] = [
-    [255, 255, 255],
-    [255, 255, 0],
-    [0, 255, 255],
-    [0, 255, 0],
-    [255, 0, 255],
-    [255, 0, 0],
-    [0, 0, 255],
-];
+#[path = "support/smpte.rs"]
+mod smpte;
+use smpte::SMPTE_TOP;
 
 #[test]
 fn two_gstreamer_cameras_drive_the_closed_loop() {
