@@ -12,7 +12,6 @@ use mowam::{
         RigSettings, ViewSource,
     },
     pipeline::{observation_buffer, observe},
-    record::{Images, Record, RecordOptions, Recorder},
     robot::ArmState,
     rt::{Clock, CorePlan, ManualClock, RealClock},
 };
@@ -20,35 +19,22 @@ use mowam::{
 #[path = "support/counting_alloc.rs"]
 mod counting_alloc;
 use counting_alloc::{allocations, frees};
+#[path = "support/frames_mcap.rs"]
+mod frames_mcap;
+use frames_mcap::frames_mcap;
 
 const PERIOD_NS: u64 = 50_000_000;
 
 /// A recording of `n` observations of two 64×64 views, every 50 ms, each frame different.
 fn recording(dir: &std::path::Path, n: u64) -> std::path::PathBuf {
-    let path = dir.join("frames.mcap");
-    let recorder = Recorder::create(&path, RecordOptions::default()).unwrap();
-    let sender = recorder.sender();
-    for i in 0..n {
-        let t = 1_000_000_000 + i * PERIOD_NS;
-        sender
-            .try_record(Record::Observation {
-                step: i,
-                time_ns: t,
-                state: vec![0.0; 8],
-                frames: vec![(t, i), (t, i)],
-                images: Some(Images {
-                    views: vec!["agentview".into(), "wrist".into()],
-                    height: 64,
-                    width: 64,
-                    data: (0..2 * 64 * 64 * 3)
-                        .map(|p| (p as u64 * 7 + i * 13) as u8)
-                        .collect(),
-                }),
-            })
-            .unwrap();
-    }
-    recorder.finish().unwrap();
-    path
+    frames_mcap(
+        dir,
+        "frames.mcap",
+        &["agentview", "wrist"],
+        64,
+        (1_000_000_000, PERIOD_NS, n),
+        |i, p| (p as u64 * 7 + i * 13) as u8,
+    )
 }
 
 fn tiny() -> Bundle {

@@ -5,42 +5,28 @@
 
 use std::{path::Path, sync::Arc, time::Duration};
 
+#[path = "support/frames_mcap.rs"]
+mod frames_mcap;
+use frames_mcap::frames_mcap;
 use mowam::{
     camera::{
         convert::ResizeMode, replay::ReplaySource, CameraRig, Cameras, FrameStamp, RigInput,
         RigSettings, ViewSource,
     },
-    record::{Images, Record, RecordOptions, Recorder},
     rt::{Clock, CorePlan, RealClock},
 };
 
-/// A recording of one view: `n` frames every `period`, the first at `first` (ns), each frame's
-/// first byte its index.
+/// A recording of one view: `n` 16×16 frames every `period`, the first at `first` (ns), each
+/// frame's first byte its index.
 fn one_view(dir: &Path, view: &str, first: u64, period: u64, n: u64) -> std::path::PathBuf {
-    let path = dir.join(format!("{view}.mcap"));
-    let recorder = Recorder::create(&path, RecordOptions::default()).unwrap();
-    let sender = recorder.sender();
-    for i in 0..n {
-        let t = first + i * period;
-        let mut data = vec![0u8; 16 * 16 * 3];
-        data[0] = i as u8;
-        sender
-            .try_record(Record::Observation {
-                step: i,
-                time_ns: t,
-                state: vec![],
-                frames: vec![(t, i)],
-                images: Some(Images {
-                    views: vec![view.into()],
-                    height: 16,
-                    width: 16,
-                    data,
-                }),
-            })
-            .unwrap();
-    }
-    recorder.finish().unwrap();
-    path
+    frames_mcap(
+        dir,
+        &format!("{view}.mcap"),
+        &[view],
+        16,
+        (first, period, n),
+        |i, p| if p == 0 { i as u8 } else { 0 },
+    )
 }
 
 fn rig(sources: &[(&str, &Path)]) -> CameraRig {

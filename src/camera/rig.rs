@@ -135,7 +135,6 @@ impl GrabLink {
 /// The grabber thread's loop: pull frames into pooled buffers until stopped.
 fn grab(mut source: Box<dyn ViewSource>, mut reopen: Option<Reopen>, link: Arc<GrabLink>) {
     let mut clock: Option<Arc<dyn Clock>> = None;
-    let mut epoch = 0;
     let mut healthy = true;
     while !link.stop.load(Ordering::Relaxed) {
         if let Some((e, c)) = link.attach.lock().ok().and_then(|mut a| a.take()) {
@@ -144,8 +143,7 @@ fn grab(mut source: Box<dyn ViewSource>, mut reopen: Option<Reopen>, link: Arc<G
                 healthy = false;
             }
             clock = Some(c);
-            epoch = e;
-            link.attached_epoch.store(epoch, Ordering::SeqCst);
+            link.attached_epoch.store(e, Ordering::SeqCst);
         }
         let Some(clock_now) = clock.clone() else {
             std::thread::park_timeout(GRAB_POLL);
@@ -213,7 +211,6 @@ fn grab(mut source: Box<dyn ViewSource>, mut reopen: Option<Reopen>, link: Arc<G
         }
         link.set_counts(source.counters());
     }
-    let _ = epoch;
 }
 
 fn mark_down(link: &GrabLink, e: CameraError) {

@@ -190,11 +190,12 @@ impl Oracle {
                 }
                 let mut done = false;
                 for r in rows.clone() {
-                    let a: Vec<f32> = chunk
-                        .candidates_action
-                        .slice(ndarray::s![j, r, ..])
-                        .to_vec();
-                    if self.scratch.apply_action(&a).is_err() {
+                    let row = chunk.candidates_action.slice(ndarray::s![j, r, ..]);
+                    let applied = match row.as_slice() {
+                        Some(a) => self.scratch.apply_action(a),
+                        None => self.scratch.apply_action(&row.to_vec()),
+                    };
+                    if applied.is_err() {
                         return f64::NEG_INFINITY;
                     }
                     done |= self.monitor.is_done_now(&self.scratch);
