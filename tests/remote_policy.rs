@@ -278,6 +278,15 @@ fn spawn_run(bundle: &Path, policy: &str, args: &[&str]) -> Proc {
     Proc::spawn(cmd, "mowam-run run")
 }
 
+/// A config for real-time runs of the tiny bundle that are about the link to the server, not
+/// the arm: its untrained policy can ask for more than the arm follows, which would end the
+/// run as a tracking fault on a loaded machine.
+fn untracked_config(dir: &Path) -> String {
+    let path = dir.join("untracked.toml");
+    std::fs::write(&path, "[safety]\nmax_tracking_error = 1000.0\n").unwrap();
+    path.display().to_string()
+}
+
 /// `mowam-run run …` to the end: (code, stdout, stderr).
 fn run_remote(bundle: &Path, policy: &str, args: &[&str]) -> (i32, String, String) {
     spawn_run(bundle, policy, args).finish()
@@ -773,10 +782,12 @@ fn openpi_actions_only_server_drives_the_arm() {
 fn server_killed_mid_run_and_restarted_is_reconnected() {
     let server = Server::mowam(&tiny(), &[]);
     let port = server.port();
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = untracked_config(tmp.path());
     let mut run = spawn_run(
         &tiny(),
         &format!("remote:{}?reconnect_ms=20000", server.url()),
-        &["--duration", "12"],
+        &["--duration", "12", "--config", &cfg],
     );
     // Chunks flow: the progress line (every 2 s) reports steps and chunks started.
     let seen = run.wait_stderr("chunks started", |e| {
@@ -813,10 +824,12 @@ fn server_killed_mid_run_and_restarted_is_reconnected() {
 fn server_killed_for_good_stops_the_run() {
     let server = Server::mowam(&tiny(), &[]);
     let url = server.url();
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = untracked_config(tmp.path());
     let mut run = spawn_run(
         &tiny(),
         &format!("remote:{url}?reconnect_ms=1500"),
-        &["--duration", "60"],
+        &["--duration", "60", "--config", &cfg],
     );
     run.wait_stderr("chunks started", |e| {
         last_progress(e).is_some_and(|(step, chunks, _)| step >= 20 && chunks >= 1)
