@@ -279,3 +279,62 @@ fn several_problems_are_reported_together() {
     let err = inspect_fails(&b, &["2 problems", "x_action", "stray.txt"]);
     assert!(!err.contains("panicked"));
 }
+
+/// An action-only bundle (no [motion], no verifier) is valid and says so.
+#[test]
+fn an_action_only_bundle_is_valid_and_serves_one_candidate() {
+    let (_t, b) = mutated("action-only");
+    let (code, out, err) = run(mowam_run().arg("inspect").arg("--model").arg(&b));
+    assert_eq!(code, 0, "{err}");
+    assert!(out.contains("action-only bundle"), "{out}");
+    assert!(out.contains("K = 1 only"), "{out}");
+    assert!(!out.contains("x_motion"), "{out}");
+}
+
+/// The manifest and the graphs must agree on whether there is motion, in both directions.
+#[test]
+fn motion_in_the_graphs_but_not_the_manifest_and_back() {
+    // The motion denoiser under a manifest without [motion] (and without the verifier).
+    let (_t, b) = copy_tiny();
+    edit_manifest(&b, |t| {
+        let start = t.find("[motion]").unwrap();
+        let end = t.find("[sampler]").unwrap();
+        format!("{}{}", &t[..start], &t[end..])
+            .replace("verifier = \"verifier.onnx\"\n", "")
+            .lines()
+            .filter(|l| !l.starts_with("\"verifier.onnx\""))
+            .collect::<Vec<_>>()
+            .join("\n")
+    });
+    std::fs::remove_file(b.join("verifier.onnx")).unwrap();
+    inspect_fails(
+        &b,
+        &[
+            "denoiser.onnx: input x_motion",
+            "denoiser.onnx: output v_motion",
+            "no [motion]",
+        ],
+    );
+
+    // A verifier in a bundle without [motion].
+    let (_t2, b) = mutated("action-only");
+    std::fs::copy(tiny().join("verifier.onnx"), b.join("verifier.onnx")).unwrap();
+    edit_manifest(&b, |t| {
+        t.replace(
+            "denoiser = \"denoiser.onnx\"",
+            "denoiser = \"denoiser.onnx\"\nverifier = \"verifier.onnx\"",
+        )
+    });
+    let digest = mowam::bundle::sha256_file(&b.join("verifier.onnx")).unwrap();
+    edit_manifest(&b, |t| format!("{t}\"verifier.onnx\" = \"{digest}\"\n"));
+    inspect_fails(&b, &["graphs.verifier", "no [motion]"]);
+
+    // The action-only denoiser under a manifest that still has [motion].
+    let (_t3, b) = mutated("action-only");
+    let motion = std::fs::read_to_string(tiny().join("mowam.toml")).unwrap();
+    let table = &motion[motion.find("[motion]").unwrap()..motion.find("[sampler]").unwrap()];
+    edit_manifest(&b, |t| {
+        t.replacen("[sampler]", &format!("{table}[sampler]"), 1)
+    });
+    inspect_fails(&b, &["input x_motion", "is missing", "output v_motion"]);
+}

@@ -13,7 +13,13 @@ use mowam::record::{read_back, read_recording, topics};
 /// Writes a config that records every observation's images, with `extra` appended.
 fn config(dir: &Path, extra: &str) -> std::path::PathBuf {
     let path = dir.join("mowam.toml");
-    std::fs::write(&path, format!("[record]\nimage_every = 1\n{extra}")).unwrap();
+    // Tracking out of the way: the tiny bundle's untrained policy can outrun the arm in real
+    // time (a tracking fault is exit 6 too), and these tests are about the cameras.
+    std::fs::write(
+        &path,
+        format!("[record]\nimage_every = 1\n[safety]\nmax_tracking_error = 1000.0\n{extra}"),
+    )
+    .unwrap();
     path
 }
 

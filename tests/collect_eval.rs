@@ -3,7 +3,7 @@
 
 mod common;
 
-use common::{mowam_run, repo, run, tiny};
+use common::{copy_tiny, edit_manifest, mowam_run, repo, run, tiny};
 use ndarray::{Array2, Array3, Array5};
 use ndarray_npy::NpzReader;
 
@@ -275,6 +275,69 @@ fn mini_reaches_the_red_cube_in_most_episodes() {
 }
 
 #[test]
+fn eval_gives_the_same_rows_for_any_number_of_jobs() {
+    // Each episode has its own policy, scene and noise, and rows are reduced in seed order:
+    // how episodes are spread over workers must not change a number (ticks, best progress,
+    // ADE sums, the verifier's ρ / AUC, paired tests). K = 2 has diagnostics to compare.
+    let tmp = tempfile::tempdir().unwrap();
+    let args = |jobs: &'static str| {
+        [
+            "--task",
+            "reach-red-cube",
+            "--episodes",
+            "3",
+            "--candidates",
+            "1,2",
+            "--seed",
+            "40",
+            "--jobs",
+            jobs,
+        ]
+    };
+    let one = eval_json(&args("1"), &tmp.path().join("one.json"));
+    let two = eval_json(&args("2"), &tmp.path().join("two.json"));
+    assert_eq!(
+        (one["jobs"].as_u64(), two["jobs"].as_u64()),
+        (Some(1), Some(2))
+    );
+    let rows = one["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 2);
+    assert!(rows.iter().all(|r| r["episodes"] == 3), "{rows:?}");
+    assert!(
+        rows[1]["scored_chunks"].as_u64().unwrap() > 0,
+        "{}",
+        rows[1]
+    );
+    // The rows hold no wall time: they compare whole.
+    assert_eq!(one["rows"], two["rows"]);
+}
+
+#[test]
+fn eval_task_all_runs_the_tasks_the_bundle_has_instructions_for() {
+    // The simulator has more tasks than mowam-mini was trained on (it has no instruction for
+    // picking up the cube): `all` means the bundle's.
+    let tmp = tempfile::tempdir().unwrap();
+    let doc = eval_json(
+        &["--task", "all", "--episodes", "1", "--candidates", "1"],
+        &tmp.path().join("all.json"),
+    );
+    let tasks: Vec<&str> = doc["rows"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["task"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        tasks,
+        [
+            "reach the red cube",
+            "push the blue block to the left",
+            "reach the green ball"
+        ]
+    );
+}
+
+#[test]
 fn eval_refuses_a_task_the_bundle_was_not_trained_for() {
     let (code, _, stderr) = run(mowam_run()
         .args([
@@ -321,11 +384,20 @@ fn run_on_a_sim_task_prints_its_success_test() {
         "{out}"
     );
     // An instruction that is not a sim task runs without a success test.
+    let (_t, other) = copy_tiny();
+    edit_manifest(&other, |t| {
+        t.replacen(
+            "text = \"pick up the red cube\"",
+            "text = \"wave hello\"",
+            1,
+        )
+    });
     let (code, out, err) = run(mowam_run()
         .arg("--config")
         .arg(&cfg)
         .args(["run", "--fast", "--quiet", "--duration", "1", "--model"])
-        .arg(tiny()));
+        .arg(&other));
     assert_eq!(code, 0, "{err}");
+    assert!(out.contains("\"wave hello\""), "{out}");
     assert!(!out.contains("success    "), "{out}");
 }

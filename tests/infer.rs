@@ -102,6 +102,37 @@ fn k1_has_no_scores_and_seed_controls_noise() {
     );
     assert_eq!(xa, xb, "same seed, same chunk");
     assert_ne!(xa, xc, "different seed, different chunk");
+
+    // Paired noise: with the same seed, the K = 1 chunk is candidate 0 of K = 4.
+    let d = tmp.path().join("d.npz");
+    let (code, _, err) = run(&mut infer(
+        &tiny(),
+        &[
+            "--instruction",
+            "reach the green ball",
+            "--seed",
+            "1",
+            "--candidates",
+            "4",
+        ],
+        &d,
+    ));
+    assert_eq!(code, 0, "{err}");
+    let cands = f32s(&mut load(&d), "candidates_action");
+    assert_eq!(cands.shape()[0], 4);
+    let first = cands.index_axis(ndarray::Axis(0), 0);
+    // Same noise and graphs; only the batch differs, which may round differently.
+    let worst = first
+        .iter()
+        .zip(xa.iter())
+        .map(|(p, q)| (p - q).abs() / (1.0 + q.abs()))
+        .fold(0f32, f32::max);
+    assert!(
+        worst < 1e-4,
+        "candidate 0 of K = 4 differs from K = 1 by {worst}"
+    );
+    let second = cands.index_axis(ndarray::Axis(0), 1);
+    assert_ne!(first, second, "candidates start from different noise");
 }
 
 #[test]
@@ -313,4 +344,38 @@ fn config_file_supplies_model_and_runtime() {
     let (code, _, err) = run(&mut c);
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("gpu") && err.contains("robot.toml"), "{err}");
+}
+
+/// An action-only bundle: one candidate with no motion, K > 1 refused before anything runs,
+/// and the closed loop on the simulated arm runs it.
+#[test]
+fn an_action_only_bundle_serves_one_candidate_without_motion() {
+    let (_t, b) = mutated("action-only");
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("o.npz");
+    let (code, stdout, err) = run(&mut infer(
+        &b,
+        &["--instruction", "pick up the red cube", "--seed", "3"],
+        &out,
+    ));
+    assert_eq!(code, 0, "{err}");
+    assert!(stdout.contains("motion     none"), "{stdout}");
+    let motion = f32s(&mut load(&out), "motion");
+    assert_eq!(motion.shape(), &[32, 0, 10]);
+    assert_eq!(f32s(&mut load(&out), "action").shape(), &[32, 7]);
+
+    let (code, _, err) = run(&mut infer(
+        &b,
+        &["--instruction", "pick up the red cube", "-k", "4"],
+        &tmp.path().join("o4.npz"),
+    ));
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("action-only (no [motion])"), "{err}");
+    assert!(!tmp.path().join("o4.npz").exists());
+
+    let (code, stdout, err) = run(mowam_run()
+        .args(["run", "--duration", "2", "--model"])
+        .arg(&b));
+    assert_eq!(code, 0, "{err}");
+    assert!(stdout.contains("chunk"), "{stdout}");
 }

@@ -8,28 +8,32 @@ use common::*;
 use ndarray::ArrayD;
 
 fn parity(k: usize, instruction: &str) {
+    let noise = sample(&format!("mowam-tiny-noise-k{k}.npz"));
+    parity_of(&tiny(), &noise, k, instruction);
+}
+
+fn parity_of(bundle: &std::path::Path, noise: &std::path::Path, k: usize, instruction: &str) {
     let tmp = tempfile::tempdir().unwrap();
     let ours = tmp.path().join("ours.npz");
     let theirs = tmp.path().join("ref.npz");
-    let noise = sample(&format!("mowam-tiny-noise-k{k}.npz"));
     let (code, _, err) = run(mowam_run()
         .args(["infer", "--model"])
-        .arg(tiny())
+        .arg(bundle)
         .arg("--obs")
         .arg(sample("mowam-tiny-obs.npz"))
         .args(["--instruction", instruction, "--noise"])
-        .arg(&noise)
+        .arg(noise)
         .arg("--out")
         .arg(&ours));
     assert_eq!(code, 0, "{err}");
     let status = std::process::Command::new(python())
         .current_dir(repo().join("models"))
         .args(["-m", "mowam_ref.reference_sampler", "--model"])
-        .arg(tiny())
+        .arg(bundle)
         .arg("--obs")
         .arg(sample("mowam-tiny-obs.npz"))
         .args(["--instruction", instruction, "--noise"])
-        .arg(&noise)
+        .arg(noise)
         .arg("--out")
         .arg(&theirs)
         .output()
@@ -70,4 +74,46 @@ fn parity_k1() {
 #[test]
 fn parity_k4() {
     parity(4, "push the blue block to the left");
+}
+
+/// An action-only bundle (no [motion], no verifier), made from the tiny bundle's graphs:
+/// both implementations run its denoiser without motion and agree.
+#[test]
+fn parity_action_only() {
+    let (_dir, bundle) = mutated("action-only");
+    let tmp = tempfile::tempdir().unwrap();
+    let noise = tmp.path().join("noise.npz");
+    let mut given = ndarray_npy::NpzReader::new(
+        std::fs::File::open(sample("mowam-tiny-noise-k1.npz")).unwrap(),
+    )
+    .unwrap();
+    let action: ndarray::Array3<f32> = given.by_name("action").unwrap();
+    let mut w = ndarray_npy::NpzWriter::new(std::fs::File::create(&noise).unwrap());
+    w.add_array("action", &action).unwrap();
+    w.add_array("motion", &ndarray::Array4::<f32>::zeros((1, 32, 0, 10)))
+        .unwrap();
+    w.finish().unwrap();
+    parity_of(&bundle, &noise, 1, "pick up the red cube");
+}
+
+/// Two motion views with per-view motion scales (20 numbers each): both implementations
+/// decode each view with its own ten, and agree.
+#[test]
+fn parity_two_motion_views_with_per_view_scales() {
+    let (_dir, bundle) = mutated("two-motion-views");
+    let tmp = tempfile::tempdir().unwrap();
+    let noise = tmp.path().join("noise.npz");
+    let mut given = ndarray_npy::NpzReader::new(
+        std::fs::File::open(sample("mowam-tiny-noise-k4.npz")).unwrap(),
+    )
+    .unwrap();
+    let action: ndarray::Array3<f32> = given.by_name("action").unwrap();
+    let motion: ndarray::Array4<f32> = given.by_name("motion").unwrap();
+    let second = motion.mapv(|v| -0.7 * v);
+    let both = ndarray::concatenate(ndarray::Axis(2), &[motion.view(), second.view()]).unwrap();
+    let mut w = ndarray_npy::NpzWriter::new(std::fs::File::create(&noise).unwrap());
+    w.add_array("action", &action).unwrap();
+    w.add_array("motion", &both).unwrap();
+    w.finish().unwrap();
+    parity_of(&bundle, &noise, 4, "push the blue block to the left");
 }

@@ -337,3 +337,74 @@ fn run_picks_k_from_a_latency_budget() {
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("no candidate count fits"), "{err}");
 }
+
+/// The cost curve: several bundles in one run, side by side, one line each; an action-only
+/// bundle's K > 1 is timed only when asked, as sampling K candidates.
+#[test]
+fn profile_compares_bundles_in_one_run() {
+    let (_t, action_only) = mutated("action-only");
+    let tmp = tempfile::tempdir().unwrap();
+    let (json, plot) = (tmp.path().join("c.json"), tmp.path().join("c.svg"));
+    let base = |c: &mut std::process::Command| {
+        c.args([
+            "profile", "-k", "1,2", "--iters", "2", "--warmup", "1", "--quiet",
+        ])
+        .arg("--model")
+        .arg(tiny())
+        .arg("--compare")
+        .arg(&action_only);
+    };
+    let mut refused = mowam_run();
+    base(&mut refused);
+    let (code, _, err) = run(&mut refused);
+    assert_eq!(code, 2, "{err}");
+    assert!(
+        err.contains("action-only") && err.contains("--unverified"),
+        "{err}"
+    );
+
+    let mut cmd = mowam_run();
+    base(&mut cmd);
+    let (code, out, err) = run(cmd
+        .arg("--unverified")
+        .arg("--json")
+        .arg(&json)
+        .arg("--plot")
+        .arg(&plot));
+    assert_eq!(code, 0, "{out}\n{err}");
+    assert!(out.contains("compared in one run"), "{out}");
+    assert!(
+        out.contains("K > 1 is timed as sampling K candidates"),
+        "{out}"
+    );
+    let doc = read_json(&json);
+    let bundles = doc["bundles"].as_array().unwrap();
+    assert_eq!(bundles.len(), 2);
+    assert_eq!(bundles[0]["unverified"], false);
+    assert_eq!(bundles[1]["unverified"], true);
+    for b in bundles {
+        let results = b["results"].as_array().unwrap();
+        assert_eq!(results.len(), 2);
+        // The action-only bundle runs no verifier even at K = 2.
+        let verifier = stage(&results[1], "verifier").is_some();
+        assert_eq!(verifier, b["unverified"] == false, "{b}");
+    }
+    let svg = std::fs::read_to_string(&plot).unwrap();
+    assert_eq!(
+        svg.matches("class=\"series\"").count(),
+        4,
+        "latency and memory, one line per bundle"
+    );
+    // The same name twice: the directory tells them apart.
+    assert!(
+        svg.contains(&format!("({})", action_only.display())),
+        "{svg}"
+    );
+
+    // --compare is for local bundles measured one after another.
+    let mut remote = mowam_run();
+    base(&mut remote);
+    let (code, _, err) = run(remote.args(["--policy", "remote:ws://127.0.0.1:9"]));
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("--compare"), "{err}");
+}

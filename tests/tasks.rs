@@ -1,10 +1,10 @@
 //! The tasks' success tests, the scripted expert, and the demonstrations `collect` records.
 
 use mowam::{
-    commands::collect::{record_episode, sim_config},
+    commands::collect::{random_start, record_episode, sim_config},
     robot_model::kinematics::{self, IkOptions},
     sim::{motion, SimArm},
-    tasks::{reach_point, Task, TaskMonitor, PUSH_DISTANCE, REACH_TOLERANCE},
+    tasks::{reach_point, Expert, Task, TaskMonitor, LIFT_HEIGHT, PUSH_DISTANCE, REACH_TOLERANCE},
 };
 use nalgebra::{Isometry3, Translation3};
 
@@ -135,7 +135,123 @@ fn the_push_moves_the_block_and_the_reaches_leave_objects_alone() {
         let dy = e.objects[[last, i, 1]] - e.objects[[0, i, 1]];
         match task {
             Task::PushBlueBlockLeft => assert!(f64::from(dy) >= PUSH_DISTANCE, "moved {dy}"),
+            Task::PickUpRedCube => {
+                let dz = e.objects[[last, i, 2]] - e.objects[[0, i, 2]];
+                assert!(f64::from(dz) >= LIFT_HEIGHT, "lifted {dz}");
+            }
             _ => assert!(dy.abs() < 1e-6, "{task} moved its object by {dy}"),
         }
     }
+}
+
+/// Runs the expert on `task` for its episode length without rendering, starting as
+/// `collect` does (away from home in half the seeds), with `tweak` applied to every action.
+/// Returns the monitor and the sim at the end.
+fn run_expert(task: Task, seed: u64, tweak: impl Fn(&mut [f32; 7])) -> (TaskMonitor, SimArm) {
+    let mut s = sim(seed);
+    random_start(&mut s, seed, 0.5).unwrap();
+    let mut expert = Expert::new(task, &s, seed).unwrap();
+    let mut m = TaskMonitor::new(task, &s).unwrap();
+    for _ in 0..task.episode_steps() {
+        let mut a = expert.act(&s);
+        tweak(&mut a);
+        s.apply_action(&a).unwrap();
+        m.update(&s);
+    }
+    (m, s)
+}
+
+#[test]
+fn the_pick_expert_lifts_the_cube_in_every_seed() {
+    let task = Task::PickUpRedCube;
+    let seeds = 100..120u64;
+    let mut ticks = Vec::new();
+    for seed in seeds.clone() {
+        let (m, s) = run_expert(task, seed, |_| {});
+        let i = task.object_index(&s).unwrap();
+        let done = m.done_at().unwrap_or_else(|| {
+            panic!(
+                "seed {seed}: not lifted (best {:.3} m, held {:?})",
+                m.best_progress(),
+                s.held()
+            )
+        });
+        // Still held and up at the end: the expert holds, it does not drop the cube.
+        assert_eq!(s.held(), Some(i), "seed {seed}");
+        assert!(m.is_done_now(&s), "seed {seed}");
+        ticks.push(done);
+    }
+    let mean = ticks.iter().sum::<u64>() as f64 / ticks.len() as f64;
+    let worst = *ticks.iter().max().unwrap();
+    eprintln!(
+        "pick: {}/{} seeds, mean {mean:.1} ticks to success, worst {worst}",
+        ticks.len(),
+        seeds.count()
+    );
+    // Slack left for a learned policy, which is slower than the expert.
+    assert!(worst + 30 <= task.episode_steps(), "worst {worst} ticks");
+}
+
+#[test]
+fn the_cube_is_not_picked_without_closing_on_it() {
+    let task = Task::PickUpRedCube;
+    for seed in 100..106u64 {
+        for (what, command) in [("open", -1.0f32), ("closed", 1.0)] {
+            let (m, s) = run_expert(task, seed, |a| a[6] = command);
+            let i = task.object_index(&s).unwrap();
+            assert!(
+                m.done_at().is_none(),
+                "seed {seed}: gripper kept {what} counted"
+            );
+            assert_eq!(
+                s.held(),
+                None,
+                "seed {seed}: gripper kept {what} held something"
+            );
+            let z = s.objects()[i].pose.translation.z;
+            assert!(
+                (z - s.objects()[i].shape.rest_height()).abs() < 1e-9,
+                "seed {seed}: the cube left the table ({z}) with the gripper {what}"
+            );
+        }
+        // An arm that stays home does nothing.
+        let mut s = sim(seed);
+        let mut m = TaskMonitor::new(task, &s).unwrap();
+        for _ in 0..task.episode_steps() {
+            s.hold();
+            assert!(!m.update(&s));
+        }
+    }
+}
+
+#[test]
+fn the_pick_counts_only_a_held_cube_lifted_5_cm() {
+    let task = Task::PickUpRedCube;
+    let mut s = sim(9);
+    let i = task.object_index(&s).unwrap();
+    // The cube square to the fingers (home: they close along base y), below the TCP.
+    let tcp = s.tcp_pose().translation.vector;
+    s.place_object(i, tcp.x, tcp.y, 0.0).unwrap();
+    let mut m = TaskMonitor::new(task, &s).unwrap();
+    put_tcp(&mut s, [tcp.x, tcp.y, 0.015]);
+    assert!(!m.update(&s), "open fingers round the cube counted");
+    for _ in 0..20 {
+        s.apply_action(&[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])
+            .unwrap();
+    }
+    assert_eq!(s.held(), Some(i), "closing did not grasp the cube");
+    assert!(s.objects()[i].grasped);
+    put_tcp(&mut s, [tcp.x, tcp.y, 0.015 + 0.02]);
+    assert!(!m.update(&s), "a 2 cm lift counted");
+    assert!((m.progress(&s) - 0.02).abs() < 1e-3, "{}", m.progress(&s));
+    put_tcp(&mut s, [tcp.x, tcp.y, 0.015 + LIFT_HEIGHT - 0.002]);
+    assert!(!m.update(&s), "just under the height counted");
+    put_tcp(&mut s, [tcp.x, tcp.y, 0.015 + LIFT_HEIGHT + 0.002]);
+    assert!(m.update(&s), "a held cube lifted far enough did not count");
+    assert!(m.best_progress() > LIFT_HEIGHT);
+    // Opening drops it: no longer done now (success stays latched for the episode).
+    s.apply_action(&[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0])
+        .unwrap();
+    assert_eq!(s.held(), None);
+    assert!(!m.is_done_now(&s) && m.update(&s));
 }

@@ -4,6 +4,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
+# The bundle's observation views, in image order (a bundle-level constant, like those at the
+# end; here because ModelConfig checks motion view names against it).
+OBSERVATION_VIEWS = ["agentview", "wrist"]
+
 
 @dataclass(frozen=True)
 class ModelConfig:
@@ -18,7 +22,15 @@ class ModelConfig:
     lang_dim: int = 64
     action_dim: int = 7
     horizon: int = 32
+    # Views with motion tokens. 0 = action-only (the paper's Fast-WAM-like baseline): the
+    # action branch alone, no motion tokens or head, no verifier (the verifier_* sizes are
+    # then unused); it exports an action-only bundle (no [motion], no verifier graph).
     motion_views: int = 1
+    # Which views have motion, by name, in the bundle's `[motion] views` order (a training
+    # config's `motion_views = ["agentview", "wrist"]`). Empty: the first `motion_views`
+    # observation views, so the integer form and checkpoints older than this key (mowam-mini:
+    # motion_views = 1) mean agentview alone. `resolved_motion_views` gives the names.
+    motion_view_names: tuple[str, ...] = ()
     motion_dim: int = 10
     # Internals.
     patch: int = 8
@@ -43,6 +55,33 @@ class ModelConfig:
     verifier_heads: int = 4
     future_frames: int = 1  # training-only future-frame path
     time_freq_dim: int = 256
+
+    def __post_init__(self):
+        # Checked here, so a config or checkpoint naming a bad view fails before anything is
+        # built; a negative count is refused by the model (model.MoWAM).
+        names = self.motion_view_names
+        if isinstance(names, str) or not all(isinstance(n, str) for n in names):
+            raise ValueError(f"motion_view_names = {names!r}: expected a list of view names")
+        names = tuple(names)
+        object.__setattr__(self, "motion_view_names", names)  # a list would make the config unhashable
+        if names:
+            unknown = [n for n in names if n not in OBSERVATION_VIEWS]
+            if unknown:
+                raise ValueError(f"motion view {unknown[0]!r} is not an observation view; the views are {OBSERVATION_VIEWS}")
+            if len(set(names)) != len(names):
+                dup = next(n for n in names if names.count(n) > 1)
+                raise ValueError(f"motion view {dup!r} is named twice in {list(names)}")
+            if len(names) != self.motion_views:
+                raise ValueError(f"{len(names)} motion view names {list(names)} for motion_views = {self.motion_views}")
+        elif self.motion_views > len(OBSERVATION_VIEWS):
+            raise ValueError(f"motion_views = {self.motion_views}, but there are only {len(OBSERVATION_VIEWS)} observation views {OBSERVATION_VIEWS}")
+
+    @property
+    def resolved_motion_views(self) -> list[str]:
+        """The motion views by name ([] for an action-only model)."""
+        if self.motion_views <= 0:
+            return []
+        return list(self.motion_view_names) if self.motion_view_names else OBSERVATION_VIEWS[: self.motion_views]
 
     @property
     def inner(self) -> int:
@@ -78,10 +117,33 @@ PRESETS: dict[str, ModelConfig] = {
     ),
 }
 
+
+def model_config_from_table(table: dict) -> ModelConfig:
+    """A training config's `[model]` table: `preset` plus ModelConfig overrides.
+
+    `motion_views` is a count (0 = action-only; N = the first N observation views) or a list
+    of view names, e.g. ["agentview", "wrist"], which fixes the views and their order.
+    """
+    if "preset" not in table or table["preset"] not in PRESETS:
+        raise ValueError(f"[model] preset = {table.get('preset')!r}: expected one of {sorted(PRESETS)}")
+    overrides = {k: v for k, v in table.items() if k != "preset"}
+    if "motion_view_names" in overrides:
+        raise ValueError('[model] motion_view_names: name the views with motion_views = ["agentview", ...]')
+    views = overrides.get("motion_views")
+    if isinstance(views, list):
+        if not views:
+            # As in the bundle contract: an empty list is not how to say "no motion".
+            raise ValueError("[model] motion_views = []: use motion_views = 0 for an action-only model")
+        overrides["motion_views"] = len(views)
+        overrides["motion_view_names"] = tuple(views)
+    elif views is not None and (isinstance(views, bool) or not isinstance(views, int)):
+        raise ValueError(f"[model] motion_views = {views!r}: expected a count (0 = action-only) or a list of view names")
+    return replace(PRESETS[table["preset"]], **overrides)
+
+
 # Bundle-level constants. Normalisers are plausible LIBERO-like values, not fitted to data:
 # the weights are random until a training run replaces them.
-OBSERVATION_VIEWS = ["agentview", "wrist"]
-MOTION_VIEWS = ["agentview"]
+MOTION_VIEWS = ["agentview"]  # the presets' (motion_views = 1): PRESETS[...].resolved_motion_views
 
 # state: eef position xyz (m), eef axis-angle (rad), two gripper finger positions (m).
 STATE_OFFSET = [-0.05, 0.02, 1.05, 3.05, -0.05, 0.0, 0.025, -0.025]

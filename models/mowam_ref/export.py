@@ -1,11 +1,16 @@
 """Export the reference MoWAM to a format-1 bundle (see models/README.md).
 
     python -m mowam_ref.export --preset tiny|medium --out DIR [--seed N] [--name NAME]
-                               [--resize stretch|crop|pad]
+                               [--resize stretch|crop|pad] [--no-motion | --motion-views V,...]
 
 Writes encoder.onnx, denoiser.onnx, verifier.onnx (dynamo exporter, opset 18, IR <= 10,
 batch dim of the candidate tensors symbolic `K`), the stand-in instruction embeddings, and
 mowam.toml with checksums; then checks every graph against torch with onnxruntime.
+`--no-motion` exports the preset's action-only variant (motion_views = 0, the Fast-WAM-like
+baseline): a denoiser without x_motion/v_motion, no verifier.onnx and no [motion] table.
+`--motion-views agentview,wrist` gives the model motion for those views (the presets have
+agentview alone); `[motion] views` and the graphs' Vm axis follow, and the hand-set motion
+offset/scale (10 numbers) is written once, shared by every view.
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ import shutil
 import sys
 import time
 import warnings
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -51,6 +57,10 @@ class EncoderGraph(nn.Module):
         return (*[x for pair in kv for x in pair], pooled)
 
 
+def _pairs(obs: list) -> list[tuple]:
+    return [(obs[2 * i], obs[2 * i + 1]) for i in range(len(obs) // 2)]
+
+
 class DenoiserGraph(nn.Module):
     """One flow step of the action-motion branch. `obs` is [k_0, v_0, k_1, v_1, ...] (a list,
     not *args, so torch.export can match it against `dynamic_shapes`)."""
@@ -60,8 +70,19 @@ class DenoiserGraph(nn.Module):
         self.model = model
 
     def forward(self, x_action, x_motion, t, state, lang, lang_mask, obs):
-        kv = [(obs[2 * i], obs[2 * i + 1]) for i in range(len(obs) // 2)]
-        return self.model.denoise(x_action, x_motion, t, state, lang, lang_mask, kv)
+        return self.model.denoise(x_action, x_motion, t, state, lang, lang_mask, _pairs(obs))
+
+
+class ActionDenoiserGraph(nn.Module):
+    """One flow step of an action-only model: no x_motion in, v_motion out (its own class:
+    the graph's input names come from forward()'s parameters)."""
+
+    def __init__(self, model: MoWAM):
+        super().__init__()
+        self.model = model
+
+    def forward(self, x_action, t, state, lang, lang_mask, obs):
+        return self.model.denoise(x_action, t, state, lang, lang_mask, _pairs(obs))
 
 
 class VerifierGraph(nn.Module):
@@ -77,9 +98,21 @@ def kv_names(cfg: ModelConfig) -> list[str]:
     return [f"obs_{kind}_{i}" for i in range(cfg.layers) for kind in ("k", "v")]
 
 
+def graph_wrappers(cfg: ModelConfig) -> dict[str, type[nn.Module]]:
+    """The graphs a bundle of `cfg` has, in export order: an action-only model has no verifier."""
+    if cfg.motion_views == 0:
+        return {"encoder": EncoderGraph, "denoiser": ActionDenoiserGraph}
+    return {"encoder": EncoderGraph, "denoiser": DenoiserGraph, "verifier": VerifierGraph}
+
+
 def graph_io(cfg: ModelConfig) -> dict[str, tuple[list[str], list[str]]]:
     """(input names, output names) per graph, in positional order."""
     obs = kv_names(cfg)
+    if cfg.motion_views == 0:
+        return {
+            "encoder": (["images", "lang", "lang_mask", "state"], obs + ["obs_pooled"]),
+            "denoiser": (["x_action", "t", "state", "lang", "lang_mask"] + obs, ["v_action"]),
+        }
     return {
         "encoder": (["images", "lang", "lang_mask", "state"], obs + ["obs_pooled"]),
         "denoiser": (["x_action", "x_motion", "t", "state", "lang", "lang_mask"] + obs, ["v_action", "v_motion"]),
@@ -113,6 +146,8 @@ def graph_args(graph: str, model: MoWAM, x: dict[str, torch.Tensor]) -> tuple:
         kv, pooled = model.observe(x["images"], x["lang"], x["lang_mask"], x["state"])
     if graph == "denoiser":
         obs = [t for pair in kv for t in pair]
+        if not model.has_motion:
+            return (x["x_action"], x["t"], x["state"], x["lang"], x["lang_mask"], obs)
         return (x["x_action"], x["x_motion"], x["t"], x["state"], x["lang"], x["lang_mask"], obs)
     return (x["motion"], x["lang"], x["lang_mask"], pooled)
 
@@ -198,7 +233,7 @@ def check_graph(path: Path, graph: str, model: MoWAM, cfg: ModelConfig, seed: in
     opts.intra_op_num_threads = 1
     sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
     inputs, outputs = graph_io(cfg)[graph]
-    module = {"encoder": EncoderGraph, "denoiser": DenoiserGraph, "verifier": VerifierGraph}[graph](model)
+    module = graph_wrappers(cfg)[graph](model)
     gen = torch.Generator().manual_seed(seed + 1000)
     worst = 0.0
     for k in (1, 2, 5):
@@ -233,16 +268,35 @@ def write_instructions(out: Path, cfg: ModelConfig) -> list[dict]:
     return entries
 
 
+def parameter_comment(model: MoWAM) -> str:
+    """The header line counting parameters per part (shared by both exporters)."""
+    if model.verifier is None:
+        return f"# {param_count(model.video)} + {param_count(model.action_motion)} parameters (video, action); no verifier."
+    return f"# {param_count(model.video)} + {param_count(model.action_motion)} + {param_count(model.verifier)} parameters (video, action-motion, verifier)."
+
+
+ACTION_ONLY_COMMENT = [
+    "# ACTION-ONLY (motion_views = 0; the paper's Fast-WAM-like baseline): no motion tokens, no",
+    "# [motion] table, no verifier; the denoiser takes no x_motion and gives no v_motion, and the",
+    "# runtime runs it with K = 1 only.",
+]
+
+
 def manifest_text(name: str, preset: str, seed: int, cfg: ModelConfig, instructions: list[dict], model: MoWAM, resize: str = DEFAULT_RESIZE) -> str:
     v = toml_value
+    flags = "" if model.has_motion else " --no-motion"
+    if model.has_motion and cfg.resolved_motion_views != PRESETS[preset].resolved_motion_views:
+        flags = f" --motion-views {','.join(cfg.resolved_motion_views)}"
+    branch = "action-motion" if model.has_motion else "action"
     lines = [
-        f"# MoWAM model bundle, format 1. Written by `python -m mowam_ref.export --preset {preset} --seed {seed}`",
+        f"# MoWAM model bundle, format 1. Written by `python -m mowam_ref.export --preset {preset} --seed {seed}{flags}`",
         "# (models/ in the mowam repository).",
         "#",
         f"# Weights: the small reference MoWAM (models/mowam_ref/model.py), preset {preset!r}: hidden",
-        f"# {cfg.hidden_video}/{cfg.hidden_am} (video/action-motion), {cfg.layers} layers per branch, {cfg.heads} heads x {cfg.head_dim};",
-        f"# {param_count(model.video)} + {param_count(model.action_motion)} + {param_count(model.verifier)} parameters (video, action-motion, verifier).",
+        f"# {cfg.hidden_video}/{cfg.hidden_am} (video/{branch}), {cfg.layers} layers per branch, {cfg.heads} heads x {cfg.head_dim};",
+        parameter_comment(model),
         f"# RANDOMLY INITIALISED (seed {seed}), not trained: outputs are well-formed but carry no skill.",
+        *([] if model.has_motion else ["#", *ACTION_ONLY_COMMENT]),
         "#",
         "# Language: there is no text encoder here. instructions/ holds stand-in embeddings from a",
         "# word-level hashing tokenizer (FNV-1a) and a fixed seeded random table plus a position code",
@@ -263,7 +317,7 @@ def manifest_text(name: str, preset: str, seed: int, cfg: ModelConfig, instructi
         "motion_offset": C.MOTION_OFFSET,
         "motion_scale": C.MOTION_SCALE,
     }
-    lines += bundle_sections(cfg, C.OBSERVATION_VIEWS, C.MOTION_VIEWS, normalisers, C.SAMPLER, C.CONTROL, instructions, resize)
+    lines += bundle_sections(cfg, C.OBSERVATION_VIEWS, cfg.resolved_motion_views, normalisers, C.SAMPLER, C.CONTROL, instructions, resize)
     return "\n".join(lines)
 
 
@@ -283,13 +337,13 @@ def prepare_out(out: Path) -> None:
 
 
 def export_graphs(model: MoWAM, cfg: ModelConfig, out: Path, seed: int, doc: str, log=print) -> dict:
-    """Exports, checks and writes the three graphs of `model` into `out`; `doc` is each
-    graph's doc string, with {graph} filled in. Returns per-graph timings, diffs and sizes."""
+    """Exports, checks and writes the graphs of `model` (three, or two when action-only)
+    into `out`; `doc` is each graph's doc string, with {graph} filled in. Returns per-graph
+    timings, diffs and sizes."""
     report = {}
     gen = torch.Generator().manual_seed(seed)
     example = random_inputs(cfg, 2, gen)  # K = 2 so the exporter cannot specialise K to 1
-    wrappers = {"encoder": EncoderGraph, "denoiser": DenoiserGraph, "verifier": VerifierGraph}
-    for graph, wrapper in wrappers.items():
+    for graph, wrapper in graph_wrappers(cfg).items():
         start = time.perf_counter()
         proto = export_graph(graph, wrapper(model).eval(), graph_args(graph, model, example), cfg)
         if proto.ByteSize() >= TWO_GB:
@@ -305,10 +359,25 @@ def export_graphs(model: MoWAM, cfg: ModelConfig, out: Path, seed: int, doc: str
     return report
 
 
-def export_bundle(preset: str, out: Path, seed: int = 0, name: str | None = None, log=print, resize: str = DEFAULT_RESIZE) -> dict:
-    """Build, export, check and write a bundle. Returns per-graph timings, diffs and sizes."""
-    cfg = PRESETS[preset]
-    name = name or f"mowam-{preset}"
+def export_bundle(
+    preset: str,
+    out: Path,
+    seed: int = 0,
+    name: str | None = None,
+    log=print,
+    resize: str = DEFAULT_RESIZE,
+    motion: bool = True,
+    motion_views: list[str] | None = None,
+) -> dict:
+    """Build, export, check and write a bundle (`motion=False`: the preset's action-only
+    variant; `motion_views`: these views have motion instead of the preset's). Returns
+    per-graph timings, diffs and sizes."""
+    cfg = PRESETS[preset] if motion else replace(PRESETS[preset], motion_views=0)
+    if motion_views is not None:
+        if not motion or not motion_views:
+            raise ValueError("motion_views needs a motion model and at least one view (action-only: motion=False)")
+        cfg = replace(cfg, motion_views=len(motion_views), motion_view_names=tuple(motion_views))
+    name = name or f"mowam-{preset}" + ("" if motion else "-nomotion")
     torch.manual_seed(seed)
     model = MoWAM(cfg).eval()
     prepare_out(out)
@@ -326,13 +395,33 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--preset", choices=sorted(PRESETS), required=True)
     parser.add_argument("--out", type=Path, required=True, help="bundle directory to (re)create")
     parser.add_argument("--seed", type=int, default=0, help="weight init and example-input seed")
-    parser.add_argument("--name", help="manifest name (default mowam-PRESET)")
+    parser.add_argument("--name", help="manifest name (default mowam-PRESET, or mowam-PRESET-nomotion)")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
     parser.add_argument("--resize", choices=RESIZE_MODES, default=DEFAULT_RESIZE, help="observation.resize: how camera frames are fitted to the image size (default stretch)")
+    parser.add_argument(
+        "--no-motion",
+        action="store_true",
+        help="action-only bundle (motion_views = 0, Fast-WAM-like baseline): no motion tokens, no verifier, no [motion]",
+    )
+    parser.add_argument(
+        "--motion-views",
+        help=f"comma-separated views with motion, e.g. agentview,wrist (of {','.join(C.OBSERVATION_VIEWS)}; default: the preset's, agentview)",
+    )
     args = parser.parse_args(argv)
+    views = None
+    if args.motion_views is not None:
+        if args.no_motion:
+            parser.error("--motion-views and --no-motion exclude each other")
+        views = [v.strip() for v in args.motion_views.split(",") if v.strip()]
+        if not views:
+            parser.error("--motion-views: name at least one view (or use --no-motion)")
+        try:  # a bad or repeated view name is refused before anything is built
+            replace(PRESETS[args.preset], motion_views=len(views), motion_view_names=tuple(views))
+        except ValueError as e:
+            parser.error(f"--motion-views: {e}")
     torch.set_num_threads(args.threads)
     start = time.perf_counter()
-    export_bundle(args.preset, args.out, args.seed, args.name, resize=args.resize)
+    export_bundle(args.preset, args.out, args.seed, args.name, resize=args.resize, motion=not args.no_motion, motion_views=views)
     print(f"wrote {args.out} in {time.perf_counter() - start:.1f} s")
     return 0
 

@@ -6,7 +6,12 @@
 Same graphs and checks as mowam_ref.export (dynamo exporter, opset 18, torch vs onnxruntime),
 but with the trained weights, the normalisers fitted to the training data and one
 instruction file per task the model was trained on. Top-level *.md files in DIR (the model
-card) are kept; every other bundle file is rewritten.
+card) are kept; every other bundle file is rewritten. The bundle follows the checkpoint's
+model config: an action-only checkpoint (motion_views = 0, e.g. configs/mini-nomotion.toml)
+gives an action-only bundle (no verifier.onnx, no [motion]); `[motion] views` are the
+checkpoint's motion views (one older than that key: the first motion_views views, i.e. agentview).
+`[motion] offset`/`scale` are the checkpoint's: 10 numbers for one motion view (or when every
+view's are equal, e.g. a checkpoint from before per-view normalisers), else 10 per view.
 """
 
 from __future__ import annotations
@@ -21,15 +26,16 @@ import torch
 
 from . import config as C
 from .config import ModelConfig
-from .export import export_graphs
+from .export import ACTION_ONLY_COMMENT, export_graphs, parameter_comment
 from .language import HashingEmbedder, slug
 from .manifest import DEFAULT_RESIZE, MANIFEST, RESIZE_MODES, bundle_sections, toml_value, write_manifest
-from .model import MoWAM, param_count
+from .model import MoWAM
 from .npz import write_npz
 
 
 def load(checkpoint: Path) -> tuple[MoWAM, ModelConfig, dict]:
     ckpt = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    # A checkpoint without motion_view_names gets the default: the first motion_views views.
     cfg = ModelConfig(**ckpt["model_config"])
     model = MoWAM(cfg)
     model.load_state_dict(ckpt["model"])
@@ -57,16 +63,20 @@ def manifest_text(name: str, checkpoint: Path, cfg: ModelConfig, model: MoWAM, c
     d = ckpt["data"]
     sampler = ckpt["config"]["sampler"]
     r = lambda xs: [float(f"{x:.6g}") for x in xs]  # noqa: E731
+    # The motion model's lines are unchanged, so re-exporting mowam-mini gives the same manifest.
+    config = "configs/mini.toml" if model.has_motion else "configs/mini-nomotion.toml"
+    verifier = f", verifier hidden {cfg.verifier_hidden}" if model.has_motion else ", action-only"
     lines = [
         f"# MoWAM model bundle, format 1. Written by `python -m mowam_ref.export_trained` from {checkpoint.name}",
-        "# (models/ in the mowam repository); training: `python -m mowam_ref.train --config configs/mini.toml`.",
+        f"# (models/ in the mowam repository); training: `python -m mowam_ref.train --config {config}`.",
         "#",
         f"# Weights: the reference MoWAM (models/mowam_ref/model.py), hidden {cfg.hidden_video}/{cfg.hidden_am},",
         f"# {cfg.layers} layers per branch, {cfg.heads} heads x {cfg.head_dim}, patch {cfg.patch} ({cfg.stem} stem"
-        + (", summary token" if cfg.summary_token else "") + f"), verifier hidden {cfg.verifier_hidden};",
-        f"# {param_count(model.video)} + {param_count(model.action_motion)} + {param_count(model.verifier)} parameters (video, action-motion, verifier).",
+        + (", summary token" if cfg.summary_token else "") + f"){verifier};",
+        parameter_comment(model),
         f"# TRAINED for {ckpt['steps']} steps on {d['episodes']} scripted-expert demonstrations ({d['frames']} frames) of the",
         "# built-in simulated arm (mowam-run collect); see README.md in this directory.",
+        *([] if model.has_motion else ["#", *ACTION_ONLY_COMMENT]),
         "#",
         "# Language: stand-in embeddings (models/mowam_ref/language.py, hashing tokenizer), .npz with a mask.",
         "# Normalisers: mean and standard deviation (floored) of the training data.",
@@ -76,12 +86,13 @@ def manifest_text(name: str, checkpoint: Path, cfg: ModelConfig, model: MoWAM, c
         "",
     ]
     normalisers = {k: r(xs) for k, xs in n.items()}
-    lines += bundle_sections(cfg, C.OBSERVATION_VIEWS, C.MOTION_VIEWS, normalisers, sampler, C.CONTROL, instructions, resize)
+    lines += bundle_sections(cfg, C.OBSERVATION_VIEWS, cfg.resolved_motion_views, normalisers, sampler, C.CONTROL, instructions, resize)
     return "\n".join(lines)
 
 
-def export_checkpoint(checkpoint: Path, out: Path, name: str, log=print, resize: str = DEFAULT_RESIZE) -> None:
+def export_checkpoint(checkpoint: Path, out: Path, name: str | None = None, log=print, resize: str = DEFAULT_RESIZE) -> None:
     model, cfg, ckpt = load(checkpoint)
+    name = name or ("mowam-mini" if model.has_motion else "mowam-mini-nomotion")
     clear_bundle(out)
     export_graphs(model, cfg, out, 0, f"MoWAM {{graph}} ({name}, trained {ckpt['steps']} steps)", log)
     embedder = HashingEmbedder(cfg.lang_tokens, cfg.lang_dim)
@@ -101,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m mowam_ref.export_trained", description=__doc__.splitlines()[0])
     parser.add_argument("--checkpoint", type=Path, required=True)
     parser.add_argument("--out", type=Path, required=True)
-    parser.add_argument("--name", default="mowam-mini")
+    parser.add_argument("--name", help="manifest name (default mowam-mini, or mowam-mini-nomotion for an action-only checkpoint)")
     # The built-in simulator renders at the bundle's size, so its training data needs no fitting.
     parser.add_argument("--resize", choices=RESIZE_MODES, default=DEFAULT_RESIZE, help="observation.resize: how the training images were fitted to the image size (default stretch)")
     args = parser.parse_args(argv)

@@ -10,6 +10,10 @@
   the demonstrated motion that keep the initial end-effector state: reduced motion, a
   smooth spatial shift, and early truncation.
 
+An action-only model (motion_views = 0, the Fast-WAM-like baseline) gets the action and
+future-frame terms only, computed exactly as for the motion model; there is no motion term
+and no verifier loss.
+
 Motion here is in pixel units unless a name says otherwise; `MotionNormalizer` maps to the
 model space the graphs use.
 """
@@ -40,12 +44,28 @@ def _noised(x0: torch.Tensor, sigma: torch.Tensor, generator: torch.Generator | 
     return (1.0 - s) * x0 + s * eps, eps - x0
 
 
-class MotionNormalizer:
-    """pixels <-> model space with the manifest's per-component offset/scale."""
+def _motion_affine(values, views: int | None) -> torch.Tensor:
+    """[10] (shared by every view) or [Vm, 10] (one row per view) from 10 numbers, Vm x 10
+    flat (view by view, as checkpoints and the manifest store them) or [Vm, 10]."""
+    t = torch.as_tensor(values, dtype=torch.float32)
+    if t.shape == (10,):
+        return t  # broadcasts over the views, as before per-view normalisers
+    if t.dim() == 1 and t.numel() % 10 == 0 and t.numel():
+        t = t.reshape(-1, 10)
+    if t.dim() != 2 or t.shape[1] != 10 or (views is not None and t.shape[0] != views):
+        want = "10 or [Vm, 10]" if views is None else f"10 or {views} x 10"
+        raise ValueError(f"motion normaliser of shape {list(t.shape)}; want {want} numbers")
+    return t
 
-    def __init__(self, offset, scale):
-        self.offset = torch.as_tensor(offset, dtype=torch.float32)
-        self.scale = torch.as_tensor(scale, dtype=torch.float32)
+
+class MotionNormalizer:
+    """pixels <-> model space with per-component offset/scale [Vm, 10], one row per motion
+    view (or [10] shared by every view), broadcast over [..., Vm, 10]. `views`, when given,
+    is checked against the rows."""
+
+    def __init__(self, offset, scale, views: int | None = None):
+        self.offset = _motion_affine(offset, views)
+        self.scale = _motion_affine(scale, views)
 
     def normalize(self, pixels: torch.Tensor) -> torch.Tensor:
         return (pixels - self.offset) / self.scale
@@ -117,11 +137,12 @@ def flow_matching_losses(
     time_scale: float = 1000.0,
     generator: torch.Generator | None = None,
 ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
-    """Action, m_dyn, m_str and future-frame flow-matching losses, plus obs_pooled.
+    """Action, m_dyn, m_str and future-frame flow-matching losses, plus obs_pooled; for an
+    action-only model, action and future-frame only.
 
     batch: images uint8 [B, V, h, w, 3], future_images uint8 [B, F, V, h, w, 3], state
     [B, state_dim] (normalized), lang [B, L, D], lang_mask bool [B, L], action [B, H, A]
-    and motion [B, H, Vm, 10] (both normalized).
+    and motion [B, H, Vm, 10] (both normalized; motion is not read by an action-only model).
     """
     images, lang, mask, state = batch["images"], batch["lang"], batch["lang_mask"], batch["state"]
     b = images.shape[0]
@@ -130,20 +151,22 @@ def flow_matching_losses(
 
     sigma = sample_sigma(b, shift, generator)
     x_action, target_action = _noised(batch["action"], sigma, generator)
-    x_motion, target_motion = _noised(batch["motion"], sigma, generator)
-    v_action, v_motion = model.denoise(x_action, x_motion, sigma * time_scale, state, lang, mask, obs_kv)
+    if model.has_motion:
+        x_motion, target_motion = _noised(batch["motion"], sigma, generator)
+        v_action, v_motion = model.denoise(x_action, x_motion, sigma * time_scale, state, lang, mask, obs_kv)
+    else:
+        v_action = model.denoise(x_action, sigma * time_scale, state, lang, mask, obs_kv)
 
     latents = image_latents(batch["future_images"], model.cfg.patch)
     sigma_v = sample_sigma(b, shift, generator)  # the two branches are noised independently
     x_future, target_future = _noised(latents, sigma_v, generator)
     v_future = model.video.predict_future(obs_kv, x_future, sigma_v * time_scale, lang, mask)
 
-    losses = {
-        "action": F.mse_loss(v_action, target_action),
-        "motion_dyn": F.mse_loss(v_motion[..., :6], target_motion[..., :6]),
-        "motion_str": F.mse_loss(v_motion[..., 6:], target_motion[..., 6:]),
-        "future": F.mse_loss(v_future, target_future),
-    }
+    losses = {"action": F.mse_loss(v_action, target_action)}
+    if model.has_motion:
+        losses["motion_dyn"] = F.mse_loss(v_motion[..., :6], target_motion[..., :6])
+        losses["motion_str"] = F.mse_loss(v_motion[..., 6:], target_motion[..., 6:])
+    losses["future"] = F.mse_loss(v_future, target_future)
     return losses, pooled
 
 
@@ -178,9 +201,10 @@ def training_losses(
     margin: float = 0.5,
     generator: torch.Generator | None = None,
 ) -> dict[str, torch.Tensor]:
-    """Every loss term and their weighted `total`."""
+    """Every loss term and their weighted `total` (no `rank` without a verifier)."""
     losses, pooled = flow_matching_losses(model, batch, shift, time_scale, generator)
-    motion_pixels = normalizer.denormalize(batch["motion"])
-    losses["rank"] = verifier_loss(model, pooled, batch["lang"], batch["lang_mask"], motion_pixels, normalizer, margin, generator)
+    if model.verifier is not None:
+        motion_pixels = normalizer.denormalize(batch["motion"])
+        losses["rank"] = verifier_loss(model, pooled, batch["lang"], batch["lang_mask"], motion_pixels, normalizer, margin, generator)
     losses["total"] = sum(getattr(weights, name) * value for name, value in losses.items())
     return losses

@@ -109,15 +109,60 @@ def rewrite_checksums(bundle: Path, extra: list[str] = ()) -> None:
     path.write_text(replace_checksums(path.read_text(), checksums_table(bundle, files)))
 
 
+def _flat_numbers(values) -> list:
+    """A flat list of numbers, or a list of rows (e.g. [Vm][10]) flattened row by row."""
+    out = []
+    for x in values:
+        out.extend(_flat_numbers(x) if isinstance(x, (list, tuple)) else [x])
+    return out
+
+
+def motion_normalisers(offset, scale, views: int) -> tuple[list, list, bool]:
+    """`[motion] offset` and `scale` as the manifest writes them, and whether they are per view.
+
+    Each is 10 numbers shared by every motion view or Vm x 10, view by view (numbers
+    10v..10v+9 are view v's; nested [Vm][10] is accepted too). Both keys get one form
+    (docs/bundle-format.md): 10 numbers when every view's offsets and scales are the same
+    (always for Vm = 1, so a one-view bundle reads as before per-view scales), else Vm x 10,
+    a shared key repeated per view. Any other length is a ValueError naming the key."""
+    rows = {}
+    for key, values in (("offset", offset), ("scale", scale)):
+        flat = _flat_numbers(values)
+        if len(flat) == 10:
+            rows[key] = [flat] * views
+        elif len(flat) == 10 * views:
+            rows[key] = [flat[10 * i : 10 * i + 10] for i in range(views)]
+        else:
+            per_view = f" or {10 * views} (10 per view, {views} views)" if views > 1 else " (one motion view)"
+            raise ValueError(f"motion.{key} has {len(flat)} numbers; want 10{' (shared by every view)' if views > 1 else ''}{per_view}")
+    if all(row == rows[key][0] for key in rows for row in rows[key]):
+        return rows["offset"][0], rows["scale"][0], False
+    return _flat_numbers(rows["offset"]), _flat_numbers(rows["scale"]), True
+
+
 def bundle_sections(cfg, views: list[str], motion_views: list[str], normalisers: dict, sampler: dict, control: dict, instructions: list[dict], resize: str = DEFAULT_RESIZE) -> list[str]:
     """Manifest lines from `format` down to `[graphs]`, shared by both exporters.
 
-    cfg: a ModelConfig; normalisers: state/action/motion offset and scale lists; sampler:
+    cfg: a ModelConfig; motion_views: the `[motion] views` names, in the graphs' Vm order
+    (cfg.resolved_motion_views); normalisers: state/action/motion offset and scale lists; sampler:
     steps, shift, time_scale; control: rate_hz, execute; instructions: {text, file} entries;
     resize: how camera frames were fitted to height x width in training (RESIZE_MODES).
+    The motion offset/scale are 10 numbers or Vm x 10 (view by view); see motion_normalisers.
+    An action-only cfg (motion_views = 0) gets no [motion] table and no graphs.verifier, as
+    the bundle contract requires; `motion_views` and the motion normalisers are then unused.
     """
     v = toml_value
     n = normalisers
+    has_motion = cfg.motion_views > 0
+    if has_motion and len(motion_views) != cfg.motion_views:
+        raise ValueError(f"{len(motion_views)} motion view names for a model with motion_views = {cfg.motion_views}")
+    if has_motion:
+        # What the runtime refuses at load (docs/bundle-format.md, motion.views).
+        for name in motion_views:
+            if name not in views:
+                raise ValueError(f"motion view {name!r} is not in observation.views {list(views)}")
+        if len(set(motion_views)) != len(motion_views):
+            raise ValueError(f"motion.views {list(motion_views)} names a view twice")
     lines = [
         "[observation]",
         f"views = {v(views)}",
@@ -145,12 +190,21 @@ def bundle_sections(cfg, views: list[str], motion_views: list[str], normalisers:
         f"offset = {v(n['action_offset'])}",
         f"scale = {v(n['action_scale'])}",
         "",
-        "[motion]",
-        f"views = {v(motion_views)}",
-        f"# pixels of the {cfg.width}x{cfg.height} view: [dc, ds, dr (per-step deltas), s, r]; pixels = model * scale + offset",
-        f"offset = {v(n['motion_offset'])}",
-        f"scale = {v(n['motion_scale'])}",
-        "",
+    ]
+    if has_motion:
+        offset, scale, per_view = motion_normalisers(n["motion_offset"], n["motion_scale"], cfg.motion_views)
+        lines += [
+            "[motion]",
+            f"views = {v(motion_views)}",
+            f"# pixels of the {cfg.width}x{cfg.height} view: [dc, ds, dr (per-step deltas), s, r]; pixels = model * scale + offset",
+        ]
+        # One view keeps the old lines byte for byte; with more, say which form follows.
+        if per_view:
+            lines.append(f"# per view: {cfg.motion_views} x 10 numbers, view by view in views order (10v..10v+9 are view v's)")
+        elif cfg.motion_views > 1:
+            lines.append(f"# shared: 10 numbers for all {cfg.motion_views} views")
+        lines += [f"offset = {v(offset)}", f"scale = {v(scale)}", ""]
+    lines += [
         "[sampler]",
         f"steps = {int(sampler['steps'])}",
         f"shift = {v(float(sampler['shift']))}",
@@ -163,10 +217,10 @@ def bundle_sections(cfg, views: list[str], motion_views: list[str], normalisers:
         "[graphs]",
         'encoder = "encoder.onnx"',
         'denoiser = "denoiser.onnx"',
-        'verifier = "verifier.onnx"',
-        "",
-        "",
     ]
+    if has_motion:
+        lines.append('verifier = "verifier.onnx"')
+    lines += ["", ""]
     return lines
 
 

@@ -14,6 +14,9 @@ Two branches with the same number of layers form a Mixture-of-Transformers:
 - Verifier s(I, l, m): a small transformer over motion tokens with an image token (pooled
   final video features) and language cross-attention, giving one score per candidate.
 
+With `motion_views = 0` the model is action-only (the paper's Fast-WAM-like baseline): the
+action-motion branch has state and action tokens only and there is no verifier.
+
 Observation-level tensors (observation K/V, language, state) may have batch 1 while the
 candidates have batch K: every consumer expands them, so the exported graphs broadcast.
 """
@@ -289,51 +292,76 @@ class VideoBranch(nn.Module):
 
 
 class ActionMotionBranch(nn.Module):
-    """The Action-Motion Transformer G_phi: one flow step for actions and motion jointly."""
+    """The Action-Motion Transformer G_phi: one flow step for actions and motion jointly.
+
+    With cfg.motion_views == 0 it is the action branch alone (the Fast-WAM-like baseline):
+    state and action tokens only, and no motion parameters at all.
+    """
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.cfg = cfg
+        self.has_motion = cfg.motion_views > 0
         hidden = cfg.hidden_am
+        # Creation order is the motion model's, unchanged, so a seeded motion model keeps
+        # the weights of earlier exports (mowam-tiny is `--seed 0`); the action-only model
+        # skips the motion parameters in place.
         self.action_embed = nn.Linear(cfg.action_dim, hidden)
-        self.motion_embed = nn.Linear(cfg.motion_dim, hidden)
+        self.motion_embed = nn.Linear(cfg.motion_dim, hidden) if self.has_motion else None
         self.state_embed = nn.Linear(cfg.state_dim, hidden)
         self.step_embed = nn.Parameter(torch.randn(1, cfg.horizon, hidden) * 0.02)  # future step, shared by both
-        self.motion_view_embed = nn.Parameter(torch.randn(1, 1, cfg.motion_views, hidden) * 0.02)
-        self.type_embed = nn.Parameter(torch.randn(3, hidden) * 0.02)  # state, action, motion
+        if self.has_motion:
+            self.motion_view_embed = nn.Parameter(torch.randn(1, 1, cfg.motion_views, hidden) * 0.02)
+        else:
+            self.motion_view_embed = None
+        # state, action (, motion)
+        self.type_embed = nn.Parameter(torch.randn(3 if self.has_motion else 2, hidden) * 0.02)
         self.lang = LanguageContext(cfg.lang_dim, hidden)
         self.time = TimeConditioner(hidden, cfg.time_freq_dim)
         self.layers = nn.ModuleList(MoTLayer(hidden, cfg.inner, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.layers))
         self.norm_out = nn.LayerNorm(hidden, elementwise_affine=False, eps=1e-6)
         self.head_modulation = nn.Parameter(torch.randn(1, 2, hidden) / hidden**0.5)
         self.action_out = nn.Linear(hidden, cfg.action_dim)
-        self.motion_out = nn.Linear(hidden, cfg.motion_dim)
+        self.motion_out = nn.Linear(hidden, cfg.motion_dim) if self.has_motion else None
 
-    def forward(
-        self,
-        x_action: torch.Tensor,
-        x_motion: torch.Tensor,
-        t: torch.Tensor,
-        state: torch.Tensor,
-        lang: torch.Tensor,
-        lang_mask: torch.Tensor,
-        obs_kv: list[tuple[torch.Tensor, torch.Tensor]],
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """x_action [B, H, A], x_motion [B, H, Vm, 10], t [B] -> (v_action, v_motion)."""
+    def forward(self, x_action: torch.Tensor, *inputs):
+        """Motion model: (x_action [B, H, A], x_motion [B, H, Vm, 10], t [B], state, lang,
+        lang_mask, obs_kv) -> (v_action, v_motion).
+        Action-only (motion_views = 0): (x_action, t, state, lang, lang_mask, obs_kv) -> v_action.
+        """
+        expected = 6 if self.has_motion else 5
+        if len(inputs) != expected:
+            kind = "motion model" if self.has_motion else "action-only model (motion_views = 0)"
+            raise TypeError(f"the {kind}'s denoiser takes {expected + 1} inputs, got {len(inputs) + 1}")
+        if not self.has_motion:
+            return self._action_only(x_action, *inputs)
+        x_motion, t, state, lang, lang_mask, obs_kv = inputs
         b, horizon, _ = x_action.shape
         a = self.action_embed(x_action) + self.step_embed + self.type_embed[1]
         m = self.motion_embed(x_motion) + self.step_embed[:, :, None] + self.motion_view_embed + self.type_embed[2]
         s = (self.state_embed(state) + self.type_embed[0])[:, None].expand(b, -1, -1)
         h = torch.cat([s, a, m.reshape(b, -1, m.shape[-1])], dim=1)
+        out = self._trunk(h, t, lang, lang_mask, obs_kv)
+        v_action = self.action_out(out[:, 1 : 1 + horizon])
+        v_motion = self.motion_out(out[:, 1 + horizon :]).reshape(x_motion.shape)
+        return v_action, v_motion
+
+    def _action_only(self, x_action, t, state, lang, lang_mask, obs_kv) -> torch.Tensor:
+        """The same token layout without the motion tokens: [state ; H actions]."""
+        b = x_action.shape[0]
+        a = self.action_embed(x_action) + self.step_embed + self.type_embed[1]
+        s = (self.state_embed(state) + self.type_embed[0])[:, None].expand(b, -1, -1)
+        out = self._trunk(torch.cat([s, a], dim=1), t, lang, lang_mask, obs_kv)
+        return self.action_out(out[:, 1:])
+
+    def _trunk(self, h, t, lang, lang_mask, obs_kv) -> torch.Tensor:
+        """Layers over [observation K/V ; own tokens], then the modulated output norm."""
         ctx, ctx_mask = self.lang(lang, lang_mask)
         temb, mod = self.time(t)
         for layer, kv in zip(self.layers, obs_kv):
             h, _, _ = layer(h, mod, ctx, ctx_mask, prefix=kv)
         shift, scale = (self.head_modulation + temb[:, None]).unsqueeze(2).unbind(1)
-        out = modulate(self.norm_out(h), shift, scale)
-        v_action = self.action_out(out[:, 1 : 1 + horizon])
-        v_motion = self.motion_out(out[:, 1 + horizon :]).reshape(x_motion.shape)
-        return v_action, v_motion
+        return modulate(self.norm_out(h), shift, scale)
 
 
 class Verifier(nn.Module):
@@ -367,24 +395,33 @@ class Verifier(nn.Module):
 
 
 class MoWAM(nn.Module):
-    """Both branches and the verifier."""
+    """Both branches and the verifier; with cfg.motion_views == 0 (action-only) the
+    action branch has no motion and there is no verifier (`verifier` is None)."""
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         if cfg.height % cfg.patch or cfg.width % cfg.patch:
             raise ValueError("image size must be a multiple of the patch size")
+        if cfg.motion_views < 0:
+            raise ValueError(f"motion_views = {cfg.motion_views}: expected 0 (action-only) or more")
         self.cfg = cfg
+        self.has_motion = cfg.motion_views > 0
         self.video = VideoBranch(cfg)
         self.action_motion = ActionMotionBranch(cfg)
-        self.verifier = Verifier(cfg)
+        # A verifier scores motion, so an action-only model has none.
+        self.verifier = Verifier(cfg) if self.has_motion else None
 
     def observe(self, images, lang, lang_mask, state):
         return self.video.observe(images, lang, lang_mask, state)
 
-    def denoise(self, x_action, x_motion, t, state, lang, lang_mask, obs_kv):
-        return self.action_motion(x_action, x_motion, t, state, lang, lang_mask, obs_kv)
+    def denoise(self, x_action, *inputs):
+        """(x_action, x_motion, t, state, lang, lang_mask, obs_kv) -> (v_action, v_motion), or
+        action-only: (x_action, t, state, lang, lang_mask, obs_kv) -> v_action."""
+        return self.action_motion(x_action, *inputs)
 
     def score(self, motion, lang, lang_mask, obs_pooled):
+        if self.verifier is None:
+            raise RuntimeError("this model is action-only (motion_views = 0): it has no verifier, so it cannot score motion")
         return self.verifier(motion, lang, lang_mask, obs_pooled)
 
 

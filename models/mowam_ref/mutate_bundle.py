@@ -22,6 +22,13 @@ Cases (graphs are found through the manifest's [graphs]):
                     the runtime must accept and run it
   bad-checksum      one hex digit of denoiser.onnx's checksum changed
   encoder-batch     encoder output obs_pooled declares batch 2
+  action-only       VALID: an action-only bundle (no [motion], no verifier): the denoiser's
+                    x_motion input becomes zeros [K, H, Vm, 10] made inside the graph and
+                    its v_motion output goes; the manifest loses [motion] and
+                    graphs.verifier. Runtimes must run it at K = 1 and refuse K > 1
+  two-motion-views  VALID: motion for two views (agentview, wrist) with per-view motion
+                    offsets and scales (20 numbers each): the graphs take [K, H, 2, 10] and
+                    read view 0; the denoiser's second view's velocity is half the first's
 """
 
 from __future__ import annotations
@@ -227,6 +234,89 @@ def nan_denoiser_late(m: Mutation) -> None:
     m.save("denoiser", model)
 
 
+def action_only(m: Mutation) -> None:
+    model = m.load("denoiser")
+    motion = _input(model, "x_motion")
+    dims = [d.dim_value for d in motion.type.tensor_type.shape.dim[1:]]  # H, Vm, 10
+    model.graph.input.remove(motion)
+    model.graph.initializer.extend(
+        [
+            numpy_helper.from_array(np.array([0], dtype=np.int64), "action_only__k_index"),
+            numpy_helper.from_array(np.array(dims, dtype=np.int64), "action_only__rest"),
+        ]
+    )
+    nodes = [
+        helper.make_node("Shape", ["x_action"], ["action_only__shape"], name="action_only_shape"),
+        helper.make_node("Gather", ["action_only__shape", "action_only__k_index"], ["action_only__k"], axis=0, name="action_only_k"),
+        helper.make_node("Concat", ["action_only__k", "action_only__rest"], ["action_only__dims"], axis=0, name="action_only_dims"),
+        helper.make_node(
+            "ConstantOfShape",
+            ["action_only__dims"],
+            ["action_only__zeros"],
+            value=helper.make_tensor("zero", TensorProto.FLOAT, [1], [0.0]),
+            name="action_only_zeros",
+        ),
+    ]
+    for node in model.graph.node:
+        node.input[:] = ["action_only__zeros" if x == "x_motion" else x for x in node.input]
+    for node in reversed(nodes):
+        model.graph.node.insert(0, node)
+    for value in list(model.graph.output):
+        if value.name == "v_motion":
+            model.graph.output.remove(value)
+    m.save("denoiser", model)
+    verifier = m.path("verifier")
+    text = (m.dst / MANIFEST).read_text()
+    text = re.sub(r"^\[motion\]\n(?:(?!\[).*\n)*", "", text, flags=re.MULTILINE)
+    rel = re.escape(m.manifest["graphs"]["verifier"])
+    text = re.sub(rf'^verifier = "{rel}"\n', "", text, flags=re.MULTILINE)
+    text = re.sub(rf'^"{rel}" = ".*"\n', "", text, flags=re.MULTILINE)
+    (m.dst / MANIFEST).write_text(text)
+    verifier.unlink()
+
+
+def _take_view_zero(model: onnx.ModelProto, name: str) -> None:
+    """Declare input `name` with 2 motion views and feed its consumers view 0 only."""
+    _input(model, name).type.tensor_type.shape.dim[2].dim_value = 2
+    consts = {f"{name}__starts": [0], f"{name}__ends": [1], f"{name}__axes": [2]}
+    for const, vals in consts.items():
+        model.graph.initializer.append(numpy_helper.from_array(np.array(vals, dtype=np.int64), const))
+    node = helper.make_node("Slice", [name, *consts], [f"{name}__view0"], name=f"two_views_{name}")
+    _reroute_input(model, name, node)
+
+
+def two_motion_views(m: Mutation) -> None:
+    den = m.load("denoiser")
+    _take_view_zero(den, "x_motion")
+    for node in den.graph.node:
+        node.output[:] = ["v_motion__view0" if x == "v_motion" else x for x in node.output]
+    den.graph.initializer.append(numpy_helper.from_array(np.array(0.5, dtype=np.float32), "two_views_half"))
+    den.graph.node.extend(
+        [
+            helper.make_node("Mul", ["v_motion__view0", "two_views_half"], ["v_motion__view1"], name="two_views_second"),
+            helper.make_node("Concat", ["v_motion__view0", "v_motion__view1"], ["v_motion"], axis=2, name="two_views_concat"),
+        ]
+    )
+    for value in den.graph.output:
+        if value.name == "v_motion":
+            value.type.tensor_type.shape.dim[2].dim_value = 2
+    m.save("denoiser", den)
+    ver = m.load("verifier")
+    _take_view_zero(ver, "motion")
+    m.save("verifier", ver)
+    text = (m.dst / MANIFEST).read_text()
+    mot = m.manifest["motion"]
+    wrist_offset = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 22.5, 0.0, 0.0, 29.8]
+    wrist_scale = [0.05, 0.05, 0.5, 0.05, 0.05, 0.05, 17.7, 0.05, 0.05, 0.05]
+    fmt = lambda v: "[" + ", ".join(repr(float(x)) for x in v) + "]"
+    text = re.sub(r'^views = \["agentview"\]\n(?=(?:(?!\[).*\n)*?offset)', 'views = ["agentview", "wrist"]\n', text, count=1, flags=re.MULTILINE)
+    block = text[text.index("[motion]") :]
+    block_new = re.sub(r"^offset = .*$", "offset = " + fmt(list(mot["offset"]) + wrist_offset), block, count=1, flags=re.MULTILINE)
+    block_new = re.sub(r"^scale = .*$", "scale = " + fmt(list(mot["scale"]) + wrist_scale), block_new, count=1, flags=re.MULTILINE)
+    text = text[: text.index("[motion]")] + block_new
+    (m.dst / MANIFEST).write_text(text)
+
+
 def bad_checksum(m: Mutation) -> None:
     """Applied after the checksums are rewritten: change one hex digit of the denoiser's."""
     manifest_path = m.dst / MANIFEST
@@ -253,6 +343,8 @@ CASES = {
     "encoder-batch": encoder_batch,
     "nan-denoiser": nan_denoiser,
     "nan-denoiser-late": nan_denoiser_late,
+    "action-only": action_only,
+    "two-motion-views": two_motion_views,
 }
 
 

@@ -43,6 +43,8 @@ def parse_override(text: str, cfg: ModelConfig) -> tuple[str, object]:
         if value.lower() not in ("true", "false"):
             raise SystemExit(f"--set {text!r}: {key} takes true or false")
         return key, value.lower() == "true"
+    if kind is tuple:  # motion_view_names=agentview,wrist
+        return key, tuple(v for v in value.split(",") if v)
     try:
         return key, kind(value)
     except ValueError:
@@ -99,8 +101,9 @@ def main(argv: list[str] | None = None) -> int:
     cfg = replace(cfg, **dict(parse_override(s, cfg) for s in args.set))
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
-    data = Demonstrations(args.data, cfg.horizon, 0, 1)
-    held = Demonstrations(args.held, cfg.horizon, 0, 1)
+    # The probe trains no motion: no motion views are loaded.
+    data = Demonstrations(args.data, cfg.horizon, [], 1)
+    held = Demonstrations(args.held, cfg.horizon, [], 1)
     norm = data.fit_normalisers()
     so, ss = np.array(norm["state_offset"], np.float32), np.array(norm["state_scale"], np.float32)
     embedder = HashingEmbedder(cfg.lang_tokens, cfg.lang_dim)

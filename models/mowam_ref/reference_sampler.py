@@ -65,8 +65,20 @@ class Bundle:
         return self.manifest[name]
 
 
+def _motion_affine(values, vm: int) -> np.ndarray:
+    """[motion] offset or scale as [Vm, 10]: 10 numbers shared by every view, or 10 per view."""
+    v = _f32(values)
+    if v.shape == (10,):
+        return np.broadcast_to(v, (vm, 10))
+    if v.shape == (vm * 10,):
+        return v.reshape(vm, 10)
+    raise SamplerError(f"mowam.toml [motion] has {v.size} offsets/scales; want 10 (shared) or {vm * 10} (10 per view)")
+
+
 def _dims(m: dict) -> dict[str, int]:
-    obs, lang, act, mot = m["observation"], m["language"], m["action"], m["motion"]
+    obs, lang, act = m["observation"], m["language"], m["action"]
+    # An action-only bundle has no [motion]: Vm = 0, no x_motion/v_motion, no verifier.
+    mot = m.get("motion", {"views": []})
     return {
         "V": len(obs["views"]),
         "height": obs["height"],
@@ -134,6 +146,23 @@ def load_bundle(path: Path, threads: int | None = None) -> Bundle:
     verify_checksums(path, manifest)
     dims = _dims(manifest)
     expected = _expected_io(dims)
+    has_motion = dims["Vm"] > 0
+    if "motion" in manifest and not has_motion:
+        raise SamplerError("mowam.toml [motion] views is empty; leave [motion] out for an action-only bundle")
+    if not has_motion and "verifier" in manifest.get("graphs", {}):
+        raise SamplerError("mowam.toml names a verifier but has no [motion]; a verifier scores motion")
+    if has_motion:
+        mot = manifest["motion"]
+        shapes = {len(mot.get("offset", [])), len(mot.get("scale", []))}
+        if shapes not in ({10}, {10 * dims["Vm"]}):
+            raise SamplerError(
+                f"mowam.toml [motion] offset/scale have {sorted(shapes)} numbers; want 10 each (shared) or {10 * dims['Vm']} each (10 per view)"
+            )
+    required_inputs = dict(REQUIRED_INPUTS)
+    required_outputs = dict(REQUIRED_OUTPUTS)
+    if not has_motion:
+        required_inputs["denoiser"] = ("x_action", "t")
+        required_outputs["denoiser"] = ("v_action",)
 
     opts = ort.SessionOptions()
     if threads is not None:
@@ -160,11 +189,13 @@ def load_bundle(path: Path, threads: int | None = None) -> Bundle:
     for role, sess in sessions.items():
         where = f"{graphs[role]} input"
         names = inputs[role]
-        for name in REQUIRED_INPUTS[role]:
+        for name in required_inputs[role]:
             if name not in names:
                 raise SamplerError(f"{graphs[role]} lacks required input `{name}`")
         passthrough[role] = []
         for arg in sess.get_inputs():
+            if not has_motion and role == "denoiser" and arg.name == "x_motion":
+                raise SamplerError(f"{where} `x_motion`: the manifest has no [motion], so the denoiser must not take motion")
             if arg.name in ROLE_INPUTS[role]:
                 _check_arg(where, arg, *expected[arg.name])
             elif role != "encoder" and arg.name in enc_outputs:
@@ -180,7 +211,9 @@ def load_bundle(path: Path, threads: int | None = None) -> Bundle:
                     f"{where} `{arg.name}` is neither a runtime input of the {role} nor an encoder output"
                 )
         outs = {o.name: o for o in sess.get_outputs()}
-        for name in REQUIRED_OUTPUTS.get(role, ()):
+        if not has_motion and role == "denoiser" and "v_motion" in outs:
+            raise SamplerError(f"{graphs[role]} output `v_motion`: the manifest has no [motion]")
+        for name in required_outputs.get(role, ()):
             if name not in outs:
                 raise SamplerError(f"{graphs[role]} lacks required output `{name}` (has {sorted(outs)})")
             _check_arg(f"{graphs[role]} output", outs[name], *expected[name])
@@ -238,12 +271,16 @@ def load_instruction(bundle: Bundle, text: str) -> tuple[np.ndarray, np.ndarray]
 
 
 def default_noise(bundle: Bundle, k: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """Seeded N(0, I), action first then motion. Only a --noise file gives parity with
+    """Seeded N(0, I), one generator per candidate (action rows, then motion rows), so
+    candidate k is the same at every K, as in mowam. Only a --noise file gives parity with
     other implementations; this generator is numpy's own."""
     d = bundle.dims
-    rng = np.random.default_rng(seed)
-    action = rng.standard_normal((k, d["H"], d["A"]), dtype=np.float32)
-    motion = rng.standard_normal((k, d["H"], d["Vm"], 10), dtype=np.float32)
+    action = np.empty((k, d["H"], d["A"]), dtype=np.float32)
+    motion = np.empty((k, d["H"], d["Vm"], 10), dtype=np.float32)
+    for c in range(k):
+        rng = np.random.default_rng([seed, c])
+        action[c] = rng.standard_normal(action.shape[1:], dtype=np.float32)
+        motion[c] = rng.standard_normal(motion.shape[1:], dtype=np.float32)
     return action, motion
 
 
@@ -303,6 +340,8 @@ def infer(
     """Encoder once, N denoiser steps, verifier when K > 1, decode (spec "Sampling")."""
     k = noise_action.shape[0]
     if k > 1 and not bundle.has_verifier:
+        if bundle.dims["Vm"] == 0:
+            raise SamplerError(f"{k} candidates need a verifier, and an action-only bundle (no [motion]) has none; use K = 1")
         raise SamplerError(f"{k} candidates need a verifier graph, and this bundle has none")
     runtime = {"images": images[None], "lang": lang, "lang_mask": lang_mask, "state": normalise_state(bundle, raw_state)}
 
@@ -322,14 +361,20 @@ def infer(
     time_scale = float(sampler["time_scale"])
     x_action = noise_action.astype(np.float32, copy=True)
     x_motion = noise_motion.astype(np.float32, copy=True)
+    has_motion = bundle.dims["Vm"] > 0
     for i in range(len(sig) - 1):
-        den_feeds["x_action"], den_feeds["x_motion"] = x_action, x_motion
+        den_feeds["x_action"] = x_action
+        if has_motion:
+            den_feeds["x_motion"] = x_motion
         den_feeds["t"] = np.full(k, np.float32(sig[i] * time_scale), dtype=np.float32)
-        v_action, v_motion = bundle.sessions["denoiser"].run(["v_action", "v_motion"], den_feeds)
         dt = np.float32(sig[i + 1] - sig[i])
         # np.float32 scalar * f32 array stays f32 under NEP 50; asserted below.
+        if has_motion:
+            v_action, v_motion = bundle.sessions["denoiser"].run(["v_action", "v_motion"], den_feeds)
+            x_motion = x_motion + dt * v_motion
+        else:
+            (v_action,) = bundle.sessions["denoiser"].run(["v_action"], den_feeds)
         x_action = x_action + dt * v_action
-        x_motion = x_motion + dt * v_motion
     assert x_action.dtype == np.float32 and x_motion.dtype == np.float32
 
     scores, chosen = None, 0
@@ -340,9 +385,12 @@ def infer(
         scores = scores.astype(np.float32)
         chosen = int(np.argmax(scores))  # first index of the maximum
 
-    act, mot = bundle.section("action"), bundle.section("motion")
+    act = bundle.section("action")
     candidates = x_action * _f32(act["scale"]) + _f32(act["offset"])
-    motion_px = x_motion[chosen] * _f32(mot["scale"]) + _f32(mot["offset"])
+    motion_px = x_motion[chosen]  # [H, 0, 10] for an action-only bundle
+    if has_motion:
+        mot = bundle.section("motion")
+        motion_px = motion_px * _motion_affine(mot["scale"], bundle.dims["Vm"]) + _motion_affine(mot["offset"], bundle.dims["Vm"])
     return Chunk(candidates[chosen], motion_px, scores, chosen, candidates, x_action, x_motion)
 
 

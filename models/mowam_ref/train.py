@@ -5,8 +5,15 @@
 The losses are the paper's (Sec. III, models/mowam_ref/losses.py): future-frame flow
 matching in the video branch, flow matching of action + motion in the action-motion branch
 with separate m_dyn and m_str terms, and the verifier's pairwise ranking loss against the
-three perturbed negatives. Normalisers (state, action, motion) are fitted to the data and
-saved with the checkpoint; the exporter writes them into the bundle manifest.
+three perturbed negatives. An action-only config (`[model] motion_views = 0`, e.g.
+configs/mini-nomotion.toml, the Fast-WAM-like baseline) trains on the same data with the
+same schedule, keeping only the action and future-frame terms: no motion loss, no verifier.
+`[model] motion_views` names the views with motion (e.g. ["agentview", "wrist"]); an integer
+N means the first N observation views (1 = agentview, as mowam-mini was trained).
+Normalisers (state, action, motion) are fitted to the data and saved with the checkpoint;
+the exporter writes them into the bundle manifest. Motion has one normaliser per motion view
+(Vm x 10 numbers, view by view); a checkpoint from before that has 10 shared by every view,
+which still loads and resumes (broadcast over the views).
 """
 
 from __future__ import annotations
@@ -23,8 +30,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .config import PRESETS
-from .dataset import Demonstrations
+from .config import ModelConfig, model_config_from_table
+from .dataset import Demonstrations, motion_normaliser
 from .language import HashingEmbedder
 from .losses import LossWeights, MotionNormalizer, flow_matching_losses, verifier_loss
 from .model import MoWAM, param_count
@@ -34,17 +41,28 @@ def load_config(path: Path) -> dict:
         return tomllib.load(f)
 
 
-def model_config(cfg: dict):
-    base = PRESETS[cfg["model"]["preset"]]
-    overrides = {k: v for k, v in cfg["model"].items() if k != "preset"}
-    return replace(base, **overrides)
+def model_config(cfg: dict) -> ModelConfig:
+    try:
+        return model_config_from_table(cfg["model"])
+    except ValueError as e:
+        raise SystemExit(f"[model]: {e}") from None
+
+
+def same_model_config(saved: dict, mcfg: ModelConfig) -> bool:
+    """A checkpoint's model config against this config's, with the motion views resolved to
+    names (a checkpoint older than motion_view_names means the first motion_views views)."""
+    def named(c: ModelConfig) -> ModelConfig:
+        return replace(c, motion_view_names=tuple(c.resolved_motion_views))
+    return named(ModelConfig(**saved)) == named(mcfg)
 
 
 def make_batch(data: Demonstrations, frames: np.ndarray, norm: dict, lang: dict, cfg) -> dict[str, torch.Tensor]:
     action, motion, future = data.chunks(frames)
     so, ss = np.array(norm["state_offset"]), np.array(norm["state_scale"])
     ao, as_ = np.array(norm["action_offset"]), np.array(norm["action_scale"])
-    mo, ms = np.array(norm["motion_offset"]), np.array(norm["motion_scale"])
+    vm = motion.shape[2]
+    # [Vm, 10]: each view its own normaliser (10 shared numbers of an older checkpoint broadcast).
+    mo, ms = motion_normaliser(norm["motion_offset"], vm), motion_normaliser(norm["motion_scale"], vm)
     texts = [data.texts[e] for e in data.frame_episode[frames]]
     return {
         "images": torch.from_numpy(data.images[frames]),
@@ -53,7 +71,7 @@ def make_batch(data: Demonstrations, frames: np.ndarray, norm: dict, lang: dict,
         "lang": torch.from_numpy(np.stack([lang[t][0] for t in texts])),
         "lang_mask": torch.from_numpy(np.stack([lang[t][1] for t in texts])),
         "action": torch.from_numpy(((action - ao) / as_).astype(np.float32)),
-        "motion": torch.from_numpy(((motion - mo) / ms).astype(np.float32))[:, :, None],
+        "motion": torch.from_numpy(((motion - mo) / ms).astype(np.float32)),  # [B, H, Vm, 10]
     }
 
 
@@ -98,8 +116,9 @@ def goal_targets(data: Demonstrations, frames: np.ndarray, kind: str) -> np.ndar
 def losses_with_goal(model, head, batch, goal, normalizer, weights, goal_weight, shift, margin, gen):
     """The paper's losses (losses.training_losses) plus the goal-localisation term."""
     losses, pooled = flow_matching_losses(model, batch, shift, 1000.0, gen)
-    motion_pixels = normalizer.denormalize(batch["motion"])
-    losses["rank"] = verifier_loss(model, pooled, batch["lang"], batch["lang_mask"], motion_pixels, normalizer, margin, gen)
+    if model.verifier is not None:
+        motion_pixels = normalizer.denormalize(batch["motion"])
+        losses["rank"] = verifier_loss(model, pooled, batch["lang"], batch["lang_mask"], motion_pixels, normalizer, margin, gen)
     total = sum(getattr(weights, name) * value for name, value in losses.items())
     if goal_weight > 0:
         valid = torch.isfinite(goal).all(dim=1)
@@ -124,12 +143,12 @@ def train(cfg: dict, data_dir: Path, out: Path, max_minutes: float | None, log=p
     torch.manual_seed(int(t_cfg["seed"]))
     rng = np.random.default_rng(int(t_cfg["seed"]))
     mcfg = model_config(cfg)
-    data = Demonstrations(data_dir, mcfg.horizon, motion_view=0, future_offset=int(t_cfg["future_offset"]))
+    data = Demonstrations(data_dir, mcfg.horizon, mcfg.resolved_motion_views, future_offset=int(t_cfg["future_offset"]))
     log(f"data: {len(data.starts)} episodes, {len(data)} frames ({data.skipped} skipped), tasks {data.instructions}")
     resumed = None
     if t_cfg.get("resume"):
         resumed = torch.load(t_cfg["resume"], map_location="cpu", weights_only=False)
-        if resumed["model_config"] != mcfg.__dict__:
+        if not same_model_config(resumed["model_config"], mcfg):
             raise SystemExit(f"{t_cfg['resume']}: its model config differs from this config's")
         # Keep the normalisers the weights were trained with.
         norm = resumed["normalisers"]
@@ -141,7 +160,18 @@ def train(cfg: dict, data_dir: Path, out: Path, max_minutes: float | None, log=p
     model = MoWAM(mcfg)
     if resumed is not None:
         model.load_state_dict(resumed["model"])
-    log(f"model: {param_count(model.video)} + {param_count(model.action_motion)} + {param_count(model.verifier)} parameters")
+    if model.has_motion:
+        log(
+            f"model: {param_count(model.video)} + {param_count(model.action_motion)} + {param_count(model.verifier)} parameters;"
+            f" motion views {mcfg.resolved_motion_views}"
+        )
+    else:
+        # Same data and schedule; the motion and ranking weights have nothing to weigh.
+        unused = sorted(set(cfg.get("loss_weights", {})) & {"motion_dyn", "motion_str", "rank"})
+        log(
+            f"model: action-only (motion_views = 0, no verifier): {param_count(model.video)} + {param_count(model.action_motion)} parameters"
+            + (f"; loss weights {', '.join(unused)} unused" if unused else "")
+        )
     head = GoalHead(mcfg.hidden_video)
     goal_weight = float(t_cfg.get("goal_weight", 0.0))
     goal_target = str(t_cfg.get("goal_target", "absolute"))
@@ -149,7 +179,10 @@ def train(cfg: dict, data_dir: Path, out: Path, max_minutes: float | None, log=p
     params = list(model.parameters()) + (list(head.parameters()) if goal_weight > 0 else [])
     opt = torch.optim.AdamW(params, lr=float(t_cfg["lr"]), weight_decay=float(t_cfg["weight_decay"]))
     weights = LossWeights(**cfg.get("loss_weights", {}))
-    normalizer = MotionNormalizer(norm["motion_offset"], norm["motion_scale"])
+    try:  # a normaliser for another number of views (a mismatched --resume) is refused here
+        normalizer = MotionNormalizer(norm["motion_offset"], norm["motion_scale"], views=mcfg.motion_views)
+    except ValueError as e:
+        raise SystemExit(f"motion normaliser: {e}") from None
     steps, batch, warmup = int(t_cfg["steps"]), int(t_cfg["batch"]), int(t_cfg["warmup"])
     gen = torch.Generator().manual_seed(int(t_cfg["seed"]))
     out.mkdir(parents=True, exist_ok=True)

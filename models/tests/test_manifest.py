@@ -3,7 +3,11 @@ import tomllib
 import unittest
 from pathlib import Path
 
-from mowam_ref.manifest import checksums_table, named_files, read_manifest, replace_checksums, sha256_file, toml_value
+from dataclasses import replace
+
+from mowam_ref import config as C
+from mowam_ref.config import PRESETS
+from mowam_ref.manifest import bundle_sections, checksums_table, motion_normalisers, named_files, read_manifest, replace_checksums, sha256_file, toml_value
 
 from _common import TINY
 
@@ -29,6 +33,66 @@ class ManifestTest(unittest.TestCase):
             table = tomllib.loads(checksums_table(Path(d), ["x.bin"]))
         self.assertEqual(table["checksums"]["x.bin"], "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad")
 
+    def test_bundle_sections_action_only(self):
+        """motion_views = 0 writes the contract's action-only manifest: no [motion], no verifier."""
+        norm = {
+            "state_offset": C.STATE_OFFSET, "state_scale": C.STATE_SCALE, "action_offset": C.ACTION_OFFSET,
+            "action_scale": C.ACTION_SCALE, "motion_offset": C.MOTION_OFFSET, "motion_scale": C.MOTION_SCALE,
+        }
+
+        def sections(cfg, motion_views):
+            lines = bundle_sections(cfg, C.OBSERVATION_VIEWS, motion_views, norm, C.SAMPLER, C.CONTROL, [])
+            return tomllib.loads("\n".join(lines))
+
+        full = sections(PRESETS["tiny"], C.MOTION_VIEWS)
+        self.assertEqual(full["motion"]["views"], ["agentview"])
+        self.assertEqual(sorted(full["graphs"]), ["denoiser", "encoder", "verifier"])
+        action_only = sections(replace(PRESETS["tiny"], motion_views=0), C.MOTION_VIEWS)
+        self.assertNotIn("motion", action_only)
+        self.assertEqual(action_only["graphs"], {"encoder": "encoder.onnx", "denoiser": "denoiser.onnx"})
+        self.assertEqual({k: v for k, v in full.items() if k not in ("motion", "graphs")}, {k: v for k, v in action_only.items() if k != "graphs"})
+        with self.assertRaisesRegex(ValueError, "motion view names"):
+            sections(replace(PRESETS["tiny"], motion_views=2), C.MOTION_VIEWS)
+
+
+    def test_motion_normalisers_per_view_or_shared(self):
+        norm = {
+            "state_offset": C.STATE_OFFSET, "state_scale": C.STATE_SCALE, "action_offset": C.ACTION_OFFSET,
+            "action_scale": C.ACTION_SCALE, "motion_offset": C.MOTION_OFFSET, "motion_scale": C.MOTION_SCALE,
+        }
+        two = replace(PRESETS["tiny"], motion_views=2, motion_view_names=("agentview", "wrist"))
+        views = ["agentview", "wrist"]
+
+        def motion(cfg, motion_views, **n):
+            lines = bundle_sections(cfg, C.OBSERVATION_VIEWS, motion_views, norm | n, C.SAMPLER, C.CONTROL, [])
+            return tomllib.loads("\n".join(lines))["motion"], [l for l in lines if l.startswith("# per view") or l.startswith("# shared")]
+
+        # One view: the 10 numbers and lines of before, no form comment.
+        one, comments = motion(PRESETS["tiny"], ["agentview"])
+        self.assertEqual((one["offset"], one["scale"], comments), (C.MOTION_OFFSET, C.MOTION_SCALE, []))
+        text = "\n".join(bundle_sections(PRESETS["tiny"], C.OBSERVATION_VIEWS, ["agentview"], norm, C.SAMPLER, C.CONTROL, []))
+        self.assertIn(f"\noffset = {toml_value(C.MOTION_OFFSET)}\nscale = {toml_value(C.MOTION_SCALE)}\n", text)
+        # Two views with different numbers: 20 per key, view by view, and said so.
+        wrist_scale = [s * 10 for s in C.MOTION_SCALE]
+        got, comments = motion(two, views, motion_offset=C.MOTION_OFFSET * 2, motion_scale=C.MOTION_SCALE + wrist_scale)
+        self.assertEqual((got["offset"], got["scale"]), (C.MOTION_OFFSET * 2, C.MOTION_SCALE + wrist_scale))
+        self.assertEqual(len(comments), 1)
+        self.assertIn("per view: 2 x 10", comments[0])
+        # Nested [Vm][10] rows are written flat; a shared key next to a per-view one is repeated.
+        got, _ = motion(two, views, motion_offset=C.MOTION_OFFSET, motion_scale=[C.MOTION_SCALE, wrist_scale])
+        self.assertEqual((got["offset"], got["scale"]), (C.MOTION_OFFSET * 2, C.MOTION_SCALE + wrist_scale))
+        # Every view the same (hand-set, or a checkpoint from before per-view normalisers): 10.
+        for offset, scale in ((C.MOTION_OFFSET, C.MOTION_SCALE), (C.MOTION_OFFSET * 2, C.MOTION_SCALE * 2)):
+            got, comments = motion(two, views, motion_offset=offset, motion_scale=scale)
+            self.assertEqual((got["offset"], got["scale"]), (C.MOTION_OFFSET, C.MOTION_SCALE))
+            self.assertEqual(comments, ["# shared: 10 numbers for all 2 views"])
+        # Any other length is refused, naming the key.
+        for n, key in (({"motion_offset": C.MOTION_OFFSET * 3}, "offset"), ({"motion_scale": C.MOTION_SCALE[:9]}, "scale")):
+            with self.assertRaisesRegex(ValueError, f"motion.{key} has {len(next(iter(n.values())))} numbers; want 10 .* or 20"):
+                motion(two, views, **n)
+        with self.assertRaisesRegex(ValueError, "motion.offset has 20 numbers; want 10"):
+            motion(PRESETS["tiny"], ["agentview"], motion_offset=C.MOTION_OFFSET * 2)
+        self.assertEqual(motion_normalisers([1] * 10, [2] * 10, 1), ([1] * 10, [2] * 10, False))
 
 class TinyBundleTest(unittest.TestCase):
     """The committed tiny bundle follows the spec's manifest."""

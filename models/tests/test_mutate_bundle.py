@@ -112,6 +112,27 @@ class MutateBundleTest(unittest.TestCase):
         np.testing.assert_array_equal(a.scores, b.scores)
         np.testing.assert_array_equal(a.candidates_action, b.candidates_action)
 
+    def test_action_only_runs_one_candidate_without_motion(self):
+        path = self.bundles["action-only"]
+        m = read_manifest(path)
+        self.assertNotIn("motion", m)
+        self.assertNotIn("verifier", m["graphs"])
+        self.assertFalse((path / "verifier.onnx").exists())
+        den = self.graph("action-only", "denoiser")
+        self.assertIsNone(declared(den, "x_motion"))
+        self.assertEqual([o.name for o in den.graph.output], ["v_action"])
+        b = rs.load_bundle(path, threads=1)
+        images, state = rs.load_observation(b, OBS)
+        lang, mask = rs.load_instruction(b, "pick up the red cube")
+        action, motion = rs.default_noise(b, 1, 0)
+        self.assertEqual(motion.shape, (1, 32, 0, 10))
+        chunk = rs.infer(b, images, state, lang, mask, action, motion)
+        self.assertEqual(chunk.outputs()["motion"].shape, (32, 0, 10))
+        self.assertTrue(np.all(np.isfinite(chunk.action)))
+        with self.assertRaises(rs.SamplerError) as caught:
+            rs.infer(b, images, state, lang, mask, *rs.default_noise(b, 4, 0))
+        self.assertIn("action-only", str(caught.exception))
+
     def test_cli(self):
         with tempfile.TemporaryDirectory() as d:
             r = run_module("mowam_ref.mutate_bundle", "--bundle", TINY, "--out", Path(d) / "b", "--case", "opset")

@@ -75,6 +75,18 @@ class ReferenceSamplerTest(unittest.TestCase):
         np.testing.assert_array_equal(c.candidates_action, d.candidates_action)
         self.assertFalse(np.array_equal(c.candidates_action, e.candidates_action))
 
+    def test_seeded_noise_is_paired_across_k(self):
+        # Candidate k has its own generator: K = 1 is candidate 0 of K = 4, so a K sweep
+        # compares the same first candidate.
+        a1, m1 = rs.default_noise(self.bundle, 1, 3)
+        a4, m4 = rs.default_noise(self.bundle, 4, 3)
+        np.testing.assert_array_equal(a4[:1], a1)
+        np.testing.assert_array_equal(m4[:1], m1)
+        self.assertFalse(np.array_equal(a4[0], a4[1]))
+        k1, k4 = self.infer(k=1, seed=3), self.infer(k=4, seed=3)
+        # Same noise, same graphs; only the batch size differs (GEMM blocking may round differently).
+        np.testing.assert_allclose(k4.outputs()["candidates_action"][0], k1.outputs()["action"], rtol=1e-5, atol=1e-5)
+
     def test_denoising_moves_the_sample(self):
         noise = rs.load_noise(self.bundle, NOISE_K1)
         chunk = self.infer(NOISE_K1)

@@ -281,9 +281,10 @@ class ManifestKeyTest(unittest.TestCase):
     def test_exporters_write_the_key(self):
         from types import SimpleNamespace
 
-        cfg = SimpleNamespace(height=64, width=64, state_dim=1, lang_tokens=2, lang_dim=3, action_dim=1, horizon=2)
-        norm = {k: [0.0] for k in ("state_offset", "action_offset", "motion_offset")}
-        norm |= {k: [1.0] for k in ("state_scale", "action_scale", "motion_scale")}
+        cfg = SimpleNamespace(height=64, width=64, state_dim=1, lang_tokens=2, lang_dim=3, action_dim=1, horizon=2, motion_views=1)
+        norm = {k: [0.0] for k in ("state_offset", "action_offset")}
+        norm |= {k: [1.0] for k in ("state_scale", "action_scale")}
+        norm |= {"motion_offset": [0.0] * 10, "motion_scale": [1.0] * 10}  # lengths are checked
         sampler, control = {"steps": 1, "shift": 1.0, "time_scale": 1.0}, {"rate_hz": 10.0, "execute": 1}
         for mode in (None, *RESIZE_MODES):
             extra = () if mode is None else (mode,)

@@ -174,12 +174,18 @@ struct EvalArgs {
     /// Bundle directory (default: [model] dir, else the committed mini bundle).
     #[arg(long, value_name = "DIR")]
     model: Option<PathBuf>,
-    /// Task (instruction text or short name); repeat for several, or `all`.
+    /// Task (instruction text or short name); repeat for several, or `all`: every simulator
+    /// task the bundle has an instruction for.
     #[arg(long, required = true)]
     task: Vec<String>,
-    /// Episodes per task, K and scene set.
-    #[arg(long, default_value_t = 50)]
+    /// Episodes per task, K and scene set (episode i is scene seed --seed + i).
+    #[arg(long, default_value_t = mowam::commands::eval::DEFAULT_EPISODES)]
     episodes: u32,
+    /// Episodes run at once, each with its own policy (default: one per CPU core for the
+    /// local policy on the CPU, 1 on a GPU or with --policy remote:; at most the episode
+    /// count). The results are the same for any N.
+    #[arg(long, value_name = "N")]
+    jobs: Option<usize>,
     /// Candidate counts to compare, comma-separated.
     #[arg(long, value_delimiter = ',', default_value = "1,4,8")]
     candidates: Vec<usize>,
@@ -431,6 +437,14 @@ struct ProfileArgs {
     /// instead of the local graphs.
     #[arg(long, value_parser = parse_policy)]
     policy: Option<mowam::plan::PolicySpec>,
+    /// Another bundle to measure in the same run, after --model (repeat for more): a table
+    /// of the bundles side by side and, with --plot, one line per bundle (the cost curve).
+    #[arg(long, value_name = "DIR")]
+    compare: Vec<PathBuf>,
+    /// Time K > 1 of a bundle without a verifier as sampling K candidates and keeping the
+    /// first (a run refuses K > 1 there: nothing can choose among them).
+    #[arg(long)]
+    unverified: bool,
 }
 
 #[derive(Args)]
@@ -612,6 +626,8 @@ fn run(cli: Cli, profiler: &Profiler) -> anyhow::Result<String> {
                 latency_budget: a.latency_budget,
                 progress: !a.quiet,
                 policy: a.policy.unwrap_or_default(),
+                compare: a.compare,
+                unverified: a.unverified,
             };
             Ok(mowam::commands::profile::run(&req, engine, profiler)?)
         }
@@ -639,8 +655,10 @@ fn run(cli: Cli, profiler: &Profiler) -> anyhow::Result<String> {
                     .model
                     .or_else(|| config.model.dir.clone())
                     .unwrap_or_else(default_bundle),
-                tasks: parse_tasks(&a.task)?,
+                tasks: mowam::commands::eval::EvalTasks::from_names(&a.task)
+                    .map_err(mowam::Error::from)?,
                 episodes: a.episodes,
+                jobs: a.jobs,
                 candidates: a.candidates,
                 ood: a.ood,
                 seed: a.seed,

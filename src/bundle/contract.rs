@@ -72,8 +72,16 @@ pub struct Dims {
     pub action_dim: usize,
     /// H: chunk length.
     pub horizon: usize,
-    /// Vm: views with predicted motion.
+    /// Vm: views with predicted motion; 0 for an action-only bundle (no `[motion]`).
     pub motion_views: usize,
+}
+
+impl Dims {
+    /// Whether the bundle predicts motion (has `[motion]`); without it the denoiser takes
+    /// no `x_motion` and gives no `v_motion`.
+    pub fn has_motion(&self) -> bool {
+        self.motion_views > 0
+    }
 }
 
 impl Dims {
@@ -87,7 +95,7 @@ impl Dims {
             lang_dim: m.language.dim,
             action_dim: m.action.dim,
             horizon: m.action.horizon,
-            motion_views: m.motion.views.len(),
+            motion_views: m.motion_views().len(),
         }
     }
 }
@@ -168,9 +176,11 @@ fn role_inputs(role: Role, d: &Dims) -> Vec<RoleTensor> {
                     ],
                     true,
                 ),
-                t("x_motion", ElemType::F32, motion_dims(d), true),
                 t("t", ElemType::F32, vec![K], true),
             ];
+            if d.has_motion() {
+                v.insert(1, t("x_motion", ElemType::F32, motion_dims(d), true));
+            }
             v.extend(
                 observation_inputs(d, false, false)
                     .into_iter()
@@ -190,19 +200,22 @@ fn role_outputs(role: Role, d: &Dims) -> Vec<RoleTensor> {
     use Want::*;
     match role {
         Role::Encoder => vec![],
-        Role::Denoiser => vec![
-            t(
-                "v_action",
-                ElemType::F32,
-                vec![
-                    K,
-                    Size(d.horizon, "action.horizon"),
-                    Size(d.action_dim, "action.dim"),
-                ],
-                true,
-            ),
-            t("v_motion", ElemType::F32, motion_dims(d), true),
-        ],
+        Role::Denoiser => vec![t(
+            "v_action",
+            ElemType::F32,
+            vec![
+                K,
+                Size(d.horizon, "action.horizon"),
+                Size(d.action_dim, "action.dim"),
+            ],
+            true,
+        )]
+        .into_iter()
+        .chain(
+            d.has_motion()
+                .then(|| t("v_motion", ElemType::F32, motion_dims(d), true)),
+        )
+        .collect(),
         Role::Verifier => vec![t("score", ElemType::F32, vec![K], true)],
     }
 }
@@ -327,6 +340,12 @@ pub(crate) fn check(
                 Some(got) => check_tensor(role, &at, got, &want, &mut routing, &mut problems),
             }
         }
+        if role == Role::Denoiser && !dims.has_motion() && sig.output("v_motion").is_some() {
+            problems.push(Problem::new(
+                format!("{file}: output v_motion"),
+                "is a motion velocity, but the manifest has no [motion]; add [motion] for a motion model, or export the action-only denoiser without it".to_string(),
+            ));
+        }
         consumed.extend(routing.pass_through.get(&role).cloned().unwrap_or_default());
     }
     routing.unused_encoder_outputs = encoder
@@ -375,6 +394,11 @@ fn check_declared(
                 .entry(role)
                 .or_default()
                 .push(input.name.clone());
+        } else if role == Role::Denoiser && input.name == "x_motion" {
+            problems.push(Problem::new(
+                at,
+                "is the motion input, but the manifest has no [motion]; add [motion] (views, offset, scale) for a motion model, or export the action-only denoiser without it".to_string(),
+            ));
         } else {
             let roles: Vec<&str> = expected.iter().map(|w| w.name).collect();
             problems.push(Problem::new(
@@ -567,6 +591,56 @@ mod tests {
         let mut g = valid();
         edit(&mut g);
         check(&D, &g).1.iter().map(|p| p.to_string()).collect()
+    }
+
+    #[test]
+    fn an_action_only_denoiser_takes_and_gives_no_motion() {
+        let dims = Dims {
+            motion_views: 0,
+            ..D
+        };
+        let action_only = |g: &mut BTreeMap<Role, (String, GraphSignature)>| {
+            g.remove(&Role::Verifier);
+            let den = &mut g.get_mut(&Role::Denoiser).unwrap().1;
+            den.inputs.retain(|i| i.name != "x_motion");
+            den.outputs.retain(|o| o.name != "v_motion");
+        };
+        let mut g = valid();
+        action_only(&mut g);
+        let (routing, problems) = check(&dims, &g);
+        assert!(problems.is_empty(), "{problems:?}");
+        assert_eq!(
+            routing.runtime_inputs[&Role::Denoiser],
+            vec!["x_action", "t", "state"]
+        );
+        // The motion denoiser under a manifest without [motion]: both ends named.
+        let found: Vec<String> = check(&dims, &valid())
+            .1
+            .iter()
+            .map(|p| p.to_string())
+            .collect();
+        for what in ["input x_motion", "output v_motion"] {
+            assert!(
+                found
+                    .iter()
+                    .any(|p| p.contains(what) && p.contains("no [motion]")),
+                "{what}: {found:?}"
+            );
+        }
+        // And the action-only denoiser under a manifest with [motion].
+        let found = problems_after(action_only);
+        assert!(
+            found
+                .iter()
+                .any(|p| p.contains("x_motion") && p.contains("missing")),
+            "{found:?}"
+        );
+        assert!(
+            found
+                .iter()
+                .any(|p| p.contains("v_motion") && p.contains("missing")),
+            "{found:?}"
+        );
     }
 
     #[test]

@@ -60,8 +60,10 @@ pub struct Manifest {
     pub language: LanguageSpec,
     /// Action chunk size and de-normalisation.
     pub action: ActionSpec,
-    /// Predicted motion views and de-normalisation.
-    pub motion: MotionSpec,
+    /// Predicted motion views and de-normalisation; `None` for an action-only bundle (no
+    /// `[motion]`: the denoiser takes no `x_motion`, and there is no verifier).
+    #[serde(default)]
+    pub motion: Option<MotionSpec>,
     /// Flow-matching schedule.
     pub sampler: SamplerSpec,
     /// Control rate and execution horizon.
@@ -70,6 +72,13 @@ pub struct Manifest {
     pub graphs: GraphFiles,
     /// sha256 (hex) of every file the manifest names, keyed by path inside the bundle.
     pub checksums: BTreeMap<String, String>,
+}
+
+impl Manifest {
+    /// The views with predicted motion, in order; empty for an action-only bundle.
+    pub fn motion_views(&self) -> &[String] {
+        self.motion.as_ref().map_or(&[], |m| m.views.as_slice())
+    }
 }
 
 /// `[observation]`.
@@ -150,10 +159,31 @@ pub struct ActionSpec {
 pub struct MotionSpec {
     /// Vm views with predicted motion; a subset of the observation views.
     pub views: Vec<String>,
-    /// pixels = model * scale + offset, per component (10 numbers).
+    /// pixels = model * scale + offset, per component: 10 numbers shared by every view, or
+    /// 10 per view (Vm × 10, view by view), for views whose motion differs in scale.
     pub offset: Vec<f32>,
     /// See `offset`.
     pub scale: Vec<f32>,
+}
+
+impl MotionSpec {
+    /// The 10 offsets and 10 scales of motion view `view` (shared or per view). The lengths
+    /// were checked when the manifest was validated.
+    pub fn affine(&self, view: usize) -> (&[f32], &[f32]) {
+        (
+            per_view_slice(&self.offset, view),
+            per_view_slice(&self.scale, view),
+        )
+    }
+}
+
+/// View `view`'s 10 numbers of a shared (10) or per-view (Vm × 10) list.
+fn per_view_slice(values: &[f32], view: usize) -> &[f32] {
+    if values.len() == MOTION_COMPONENTS {
+        return values;
+    }
+    let at = view * MOTION_COMPONENTS;
+    values.get(at..at + MOTION_COMPONENTS).unwrap_or(&[])
 }
 
 /// `[sampler]`.
@@ -332,36 +362,65 @@ impl Manifest {
             act.dim,
             "action.dim",
         );
-        let mot = &self.motion;
-        if mot.views.is_empty() {
-            bad(
-                "motion.views",
-                "is empty; list at least one view with predicted motion".into(),
-            );
-        }
-        for v in &mot.views {
-            if !obs.views.contains(v) {
-                bad(
-                    "motion.views",
-                    format!(
-                        "names {v:?}, which is not in observation.views {:?}",
-                        obs.views
-                    ),
+        match &self.motion {
+            Some(mot) => {
+                if mot.views.is_empty() {
+                    bad(
+                        "motion.views",
+                        "is empty; list at least one view with predicted motion, or leave [motion] out for an action-only bundle".into(),
+                    );
+                }
+                for v in &mot.views {
+                    if !obs.views.contains(v) {
+                        bad(
+                            "motion.views",
+                            format!(
+                                "names {v:?}, which is not in observation.views {:?}",
+                                obs.views
+                            ),
+                        );
+                    }
+                }
+                if let Some(dup) = first_duplicate(&mot.views) {
+                    bad("motion.views", format!("names view {dup:?} twice"));
+                }
+                // 10 numbers shared by every view, or 10 per view (both keys the same form).
+                let per_view = mot.views.len() * MOTION_COMPONENTS;
+                let (expected, layout) =
+                    if mot.offset.len() == per_view && per_view != MOTION_COMPONENTS {
+                        (
+                            per_view,
+                            format!(
+                                "motion.offset's per-view layout (10 per view, {} views)",
+                                mot.views.len()
+                            ),
+                        )
+                    } else {
+                        (
+                            MOTION_COMPONENTS,
+                            format!(
+                                "the motion layout (10 components shared by every view, or 10 per view: {per_view} for {} views)",
+                                mot.views.len()
+                            ),
+                        )
+                    };
+                check_affine(
+                    &mut bad,
+                    "motion.offset",
+                    &mot.offset,
+                    "motion.scale",
+                    &mot.scale,
+                    expected,
+                    &layout,
                 );
             }
+            // The verifier scores motion: without motion there is nothing for it to see.
+            None if self.graphs.verifier.is_some() => bad(
+                "graphs.verifier",
+                "is set, but the bundle has no [motion]; a verifier scores predicted motion, so an action-only bundle has none (remove graphs.verifier, or add [motion] and export the motion branch)".into(),
+            ),
+            None => {}
         }
-        if let Some(dup) = first_duplicate(&mot.views) {
-            bad("motion.views", format!("names view {dup:?} twice"));
-        }
-        check_affine(
-            &mut bad,
-            "motion.offset",
-            &mot.offset,
-            "motion.scale",
-            &mot.scale,
-            MOTION_COMPONENTS,
-            "the motion layout (10 components)",
-        );
         let s = &self.sampler;
         if s.steps == 0 || s.steps > MAX_SAMPLER_STEPS {
             bad(
@@ -571,6 +630,88 @@ denoiser = "denoiser.onnx"
                 "{from} -> {to}: expected a problem at {key}, got {p:?}"
             );
         }
+    }
+
+    #[test]
+    fn motion_scales_are_shared_or_per_view() {
+        let two = VALID.replacen(
+            "views = [\"agentview\"]",
+            "views = [\"agentview\", \"wrist\"]",
+            1,
+        );
+        // Shared: 10 numbers for both views.
+        assert_eq!(problems(|_| two.clone()), vec![]);
+        // Per view: 20 numbers in both keys; view 1 reads the second ten.
+        let per_view = two
+            .replacen(
+                "offset = [0, 0, 0, 0, 0, 0, 0, 0, 0, 0]",
+                "offset = [0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1]",
+                1,
+            )
+            .replacen(
+                "scale = [1, 1, 1, 1, 1, 1, 1, 1, 1, 1]",
+                "scale = [1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 2, 2, 2, 2, 2, 2, 2, 2, 2, 3]",
+                1,
+            );
+        assert_eq!(problems(|_| per_view.clone()), vec![]);
+        let m: Manifest = toml::from_str(&per_view).unwrap();
+        let mo = m.motion.as_ref().unwrap();
+        assert_eq!(mo.affine(0), (&[0.0f32; 10][..], &[1.0f32; 10][..]));
+        assert_eq!(mo.affine(1).0, &[1.0f32; 10][..]);
+        assert_eq!(mo.affine(1).1[9], 3.0);
+        // Mixed forms, or a count that is neither: named.
+        let mixed = per_view.replacen(
+            "scale = [1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 2, 2, 2, 2, 2, 2, 2, 2, 2, 3]",
+            "scale = [1, 1, 1, 1, 1, 1, 1, 1, 1, 1]",
+            1,
+        );
+        let p = problems(|_| mixed.clone());
+        assert!(
+            p.iter()
+                .any(|p| p.key == "motion.scale" && p.problem.contains("per-view")),
+            "{p:?}"
+        );
+        let odd = two.replacen(
+            "offset = [0, 0, 0, 0, 0, 0, 0, 0, 0, 0]",
+            "offset = [0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0]",
+            1,
+        );
+        let p = problems(|_| odd.clone());
+        assert!(
+            p.iter()
+                .any(|p| p.key == "motion.offset" && p.problem.contains("20 for 2 views")),
+            "{p:?}"
+        );
+    }
+
+    #[test]
+    fn motion_is_optional_and_then_there_is_no_verifier() {
+        let start = VALID.find("[motion]").unwrap();
+        let end = VALID.find("[sampler]").unwrap();
+        let action_only = format!("{}{}", &VALID[..start], &VALID[end..]);
+        let m: Manifest = toml::from_str(&action_only).unwrap();
+        assert!(m.motion.is_none() && m.motion_views().is_empty());
+        assert_eq!(m.check_fields(), vec![]);
+        let with_verifier = action_only.replacen(
+            "denoiser = \"denoiser.onnx\"",
+            "denoiser = \"denoiser.onnx\"\nverifier = \"verifier.onnx\"",
+            1,
+        );
+        let m: Manifest = toml::from_str(&with_verifier).unwrap();
+        let p = m.check_fields();
+        assert!(
+            p.iter()
+                .any(|p| p.key == "graphs.verifier" && p.problem.contains("no [motion]")),
+            "{p:?}"
+        );
+        // An empty [motion] is not how to say "none".
+        let empty = VALID.replacen("views = [\"agentview\"]", "views = []", 1);
+        let p = problems(|_| empty.clone());
+        assert!(
+            p.iter()
+                .any(|p| p.key == "motion.views" && p.problem.contains("leave [motion] out")),
+            "{p:?}"
+        );
     }
 
     #[test]

@@ -3,15 +3,22 @@
 //! (virtual time, a fixed inference delay, fixed seeds: the same request gives the same
 //! numbers on any machine).
 
-use std::{fmt::Write, path::PathBuf};
+use std::{
+    fmt::Write,
+    path::PathBuf,
+    sync::{
+        atomic::{AtomicUsize, Ordering},
+        Arc, Mutex,
+    },
+};
 
 use super::eval_select::{selection, Diagnostics, Oracle, Select, SnapshotArm};
 use crate::{
     bundle::{Bundle, Language},
-    engine::{Engine, EngineConfig},
+    engine::{Engine, EngineConfig, Provider},
     pipeline::{self, PipelineConfig, PipelineError, PipelineSpec, Producer, SafetyConfig},
     plan::{PolicySource, PolicySpec},
-    policy::{ChunkPolicy, ChunkRequest, Noise, Observation, Policy},
+    policy::{ChunkPolicy, ChunkRequest, Noise, Observation, Policy, PolicyError},
     robot::sim::sim_pair,
     sim::{Perturbation, SimArm, SimConfig},
     tasks::{accuracy, Expert, Task, TaskError, WatchedArm},
@@ -29,15 +36,80 @@ pub const OOD: Perturbation = Perturbation {
 /// Expert steps before the second motion probe of an episode (a state mid-way to the goal).
 const PROBE_LATE_STEP: u64 = 20;
 
+/// Episodes per row when the command line does not say: enough for a success-rate interval
+/// of about ±7 points at 50 % (the headline rows).
+pub const DEFAULT_EPISODES: u32 = 200;
+
+/// Which tasks to evaluate.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum EvalTasks {
+    /// Every simulator task the bundle has an instruction for (`--task all`), in
+    /// [`Task::ALL`]'s order.
+    Bundle,
+    /// These, in this order; each must be one of the bundle's instructions.
+    Named(Vec<Task>),
+}
+
+impl EvalTasks {
+    /// `--task` values: instruction texts or short names, or `all` alone.
+    pub fn from_names(names: &[String]) -> Result<Self, TaskError> {
+        if names.iter().any(|n| n == "all") {
+            if names.len() > 1 {
+                return Err(TaskError::Request(
+                    "--task all already means every task of the bundle; give it alone".into(),
+                ));
+            }
+            return Ok(EvalTasks::Bundle);
+        }
+        names
+            .iter()
+            .map(|n| Task::parse(n))
+            .collect::<Result<_, _>>()
+            .map(EvalTasks::Named)
+    }
+
+    /// The tasks for `bundle`: for [`EvalTasks::Bundle`], those whose text is exactly one of
+    /// its instructions (an instruction that is no simulator task is skipped); an error if
+    /// there are none.
+    pub fn resolve(&self, bundle: &Bundle) -> Result<Vec<Task>, TaskError> {
+        match self {
+            EvalTasks::Named(tasks) => Ok(tasks.clone()),
+            EvalTasks::Bundle => {
+                let tasks: Vec<Task> = Task::ALL
+                    .into_iter()
+                    .filter(|t| bundle.instruction(t.text()).is_some())
+                    .collect();
+                if tasks.is_empty() {
+                    let known: Vec<String> = Task::ALL
+                        .iter()
+                        .map(|t| format!("{:?}", t.text()))
+                        .collect();
+                    return Err(TaskError::Request(format!(
+                        "--task all: {} has no instruction that is a simulator task; it lists: {}; the simulator's tasks are: {}",
+                        bundle.manifest.name,
+                        bundle.instruction_list(),
+                        known.join(", ")
+                    )));
+                }
+                Ok(tasks)
+            }
+        }
+    }
+}
+
 /// What to evaluate.
 #[derive(Debug, Clone)]
 pub struct EvalRequest {
     /// Bundle directory.
     pub model: PathBuf,
-    /// Tasks (each must be one of the bundle's instructions).
-    pub tasks: Vec<Task>,
-    /// Episodes per task, K and scene set.
+    /// Tasks.
+    pub tasks: EvalTasks,
+    /// Episodes per task, K and scene set ([`DEFAULT_EPISODES`] on the command line).
     pub episodes: u32,
+    /// Episodes run at once, each worker with its own policies; `None`: one per CPU core for
+    /// the local policy on the CPU, else 1. At most the number of episodes. The results do
+    /// not depend on it.
+    pub jobs: Option<usize>,
     /// Candidate counts to compare.
     pub candidates: Vec<usize>,
     /// Also run the perturbed (out-of-distribution) scenes.
@@ -89,8 +161,8 @@ pub struct EvalRow {
     /// McNemar's exact test against the row of the same task and scenes with the first K
     /// asked for (`None` for that row itself).
     pub paired: Option<Paired>,
-    /// Median over episodes of the best progress: closest approach to the reach point, or
-    /// furthest push toward +y (m).
+    /// Median over episodes of the best progress: closest approach to the reach point,
+    /// furthest push toward +y, or highest lift (m).
     pub median_best_progress_m: f64,
     /// Mean tick of first success over successful episodes.
     pub mean_success_tick: Option<f64>,
@@ -211,16 +283,67 @@ fn probe(
     ))
 }
 
+/// One row's scenes and selection.
+struct RowPlan {
+    /// Index into the resolved tasks.
+    task: usize,
+    set: &'static str,
+    config: SimConfig,
+    k: usize,
+    select: Select,
+}
+
+/// What one episode gave, reduced into its row in seed order.
+struct EpisodeResult {
+    done_tick: Option<u64>,
+    best_progress: f64,
+    /// (motion ADE, Action-Proj. ADE) of each probe with both finite, in probe order.
+    probes: Vec<(f64, f64)>,
+    diag: Diagnostics,
+}
+
+/// A job's end.
+enum Slot {
+    Ran(EpisodeResult),
+    /// Cut short (Ctrl-C, or a worker's error at an earlier seed): not counted.
+    Stopped,
+    Failed(crate::Error),
+}
+
+/// What every worker reads.
+struct Shared<'a> {
+    req: &'a EvalRequest,
+    source: &'a PolicySource,
+    tasks: &'a [Task],
+    languages: &'a [Language],
+    rows: &'a [RowPlan],
+    spec: &'a PipelineSpec,
+    /// The view motion ADE is measured in; `None` (an action-only bundle): no probes.
+    motion_view: Option<usize>,
+}
+
+/// The default `--jobs`: one per core for the local CPU policy. A GPU holds one set of
+/// sessions per job and a server limits its clients, so those stay sequential unless asked.
+fn default_jobs(req: &EvalRequest, engine_config: &EngineConfig) -> usize {
+    match (&req.policy, engine_config.provider) {
+        (PolicySpec::Local, Provider::Cpu) => {
+            std::thread::available_parallelism().map_or(1, std::num::NonZeroUsize::get)
+        }
+        _ => 1,
+    }
+}
+
 /// Runs the evaluation; returns the table (and writes the JSON when asked).
-pub fn run(req: &EvalRequest, engine_config: EngineConfig) -> Result<String, crate::Error> {
+pub fn run(req: &EvalRequest, mut engine_config: EngineConfig) -> Result<String, crate::Error> {
     let bad = |m: String| crate::Error::from(TaskError::Request(m));
-    if req.tasks.is_empty()
+    if matches!(&req.tasks, EvalTasks::Named(t) if t.is_empty())
         || req.episodes == 0
         || req.candidates.is_empty()
         || req.select.is_empty()
+        || req.jobs == Some(0)
     {
         return Err(bad(
-            "eval needs at least one --task, --episodes of at least 1, at least one K in --candidates and one --select".into(),
+            "eval needs at least one --task, --episodes of at least 1, at least one K in --candidates, one --select and --jobs of at least 1".into(),
         ));
     }
     // Before any episode runs: the results must have somewhere to go.
@@ -229,22 +352,31 @@ pub fn run(req: &EvalRequest, engine_config: EngineConfig) -> Result<String, cra
     }
     let bundle = Bundle::open(&req.model)?;
     let m = bundle.manifest.clone();
-    let motion_view = m
-        .motion
-        .views
-        .first()
-        .and_then(|v| m.observation.views.iter().position(|o| o == v))
-        .ok_or_else(|| {
-            bad("the bundle's first motion view is not one of its observation views".into())
-        })?;
-    if m.motion.views.first().map(String::as_str) != Some("agentview") {
-        return Err(bad(format!(
-            "motion accuracy needs a fixed camera as the first motion view; this bundle's is {:?}",
-            m.motion.views.first()
-        )));
-    }
+    let tasks = req.tasks.resolve(&bundle)?;
+    let mut notes: Vec<String> = Vec::new();
+    let motion_view = match m.motion_views().first() {
+        None => {
+            notes
+                .push("motion     none: an action-only bundle, so no motion probes (ADE -)".into());
+            None
+        }
+        Some(v) if v != "agentview" => {
+            return Err(bad(format!(
+            "motion accuracy needs a fixed camera as the first motion view; this bundle's is {v:?}"
+        )))
+        }
+        Some(v) => Some(
+            m.observation
+                .views
+                .iter()
+                .position(|o| o == v)
+                .ok_or_else(|| {
+                    bad("the bundle's first motion view is not one of its observation views".into())
+                })?,
+        ),
+    };
     let mut languages = Vec::new();
-    for task in &req.tasks {
+    for task in &tasks {
         let ins = bundle.instruction(task.text()).ok_or_else(|| {
             bad(format!(
                 "task {:?} is not an instruction of {}; it lists: {}",
@@ -263,7 +395,6 @@ pub fn run(req: &EvalRequest, engine_config: EngineConfig) -> Result<String, cra
         }
     }
     let rate = crate::plan::control_rate(&m, None)?;
-    let mut notes: Vec<String> = Vec::new();
     let mut spec = crate::plan::pipeline_spec(
         &bundle,
         rate,
@@ -281,6 +412,48 @@ pub fn run(req: &EvalRequest, engine_config: EngineConfig) -> Result<String, cra
     )
     .map_err(|e| crate::Error::from(PipelineError::Config(e)))?;
     let scene = crate::plan::sim_config(&bundle, rate, 0, &crate::config::Config::default())?;
+    let sets: Vec<(&'static str, Perturbation)> = if req.ood {
+        vec![("id", Perturbation::default()), ("ood", OOD)]
+    } else {
+        vec![("id", Perturbation::default())]
+    };
+    let mut rows = Vec::new();
+    for task in 0..tasks.len() {
+        for &(set, perturbation) in &sets {
+            for &k in &req.candidates {
+                // With one candidate every rule picks it: one row.
+                let selects: &[Select] = if k == 1 {
+                    &req.select[..1]
+                } else {
+                    &req.select
+                };
+                for &select in selects {
+                    rows.push(RowPlan {
+                        task,
+                        set,
+                        config: SimConfig {
+                            perturbation,
+                            ..scene.clone()
+                        },
+                        k,
+                        select,
+                    });
+                }
+            }
+        }
+    }
+    let total = rows.len() * req.episodes as usize;
+    let jobs = req
+        .jobs
+        .unwrap_or_else(|| default_jobs(req, &engine_config))
+        .clamp(1, total.max(1));
+    if jobs > 1 && engine_config.intra_threads.is_none() {
+        // ONNX Runtime has one intra-op pool for the process, shared by every session, and
+        // each job's own thread works in it too: jobs + (pool − 1) threads should fit the
+        // cores one job's pool would have had.
+        let cores = crate::rt::CorePlan::of_process().others.len();
+        engine_config.intra_threads = Some((cores + 1).saturating_sub(jobs).max(1));
+    }
     let source = match &req.policy {
         PolicySpec::Local => {
             let engine = Engine::load(engine_config)?;
@@ -307,7 +480,7 @@ pub fn run(req: &EvalRequest, engine_config: EngineConfig) -> Result<String, cra
                 remote.clone(),
                 crate::remote::RemoteMonitor::new(),
             );
-            let first = req.tasks.first().map_or("", |t| t.text());
+            let first = tasks.first().map_or("", |t| t.text());
             let probe = crate::remote::RemotePolicy::connect(
                 remote,
                 &bundle,
@@ -331,51 +504,37 @@ pub fn run(req: &EvalRequest, engine_config: EngineConfig) -> Result<String, cra
             source
         }
     };
-    // Ctrl-C ends the evaluation after the episode in progress; the rows so far are reported.
+    // Ctrl-C ends the evaluation after the episodes in progress; the rows so far are reported.
     let _ = crate::record::interrupt_flag();
-    let sets: Vec<(&'static str, Perturbation)> = if req.ood {
-        vec![("id", Perturbation::default()), ("ood", OOD)]
-    } else {
-        vec![("id", Perturbation::default())]
-    };
     let started = std::time::Instant::now();
-    let mut rows = Vec::new();
-    for (task, lang) in req.tasks.iter().zip(&languages) {
-        // A server is told the instruction when it connects; one probe policy per task.
-        let mut probe_policy = source.open(task.text())?;
-        for &(set, perturbation) in &sets {
-            let config = SimConfig {
-                perturbation,
-                ..scene.clone()
-            };
-            for &k in &req.candidates {
-                // With one candidate every rule picks it: one row.
-                let selects: &[Select] = if k == 1 {
-                    &req.select[..1]
-                } else {
-                    &req.select
-                };
-                for &select in selects {
-                    if crate::record::interrupted() {
-                        break;
-                    }
-                    rows.push(evaluate(
-                        req,
-                        &source,
-                        &mut *probe_policy,
-                        *task,
-                        lang,
-                        set,
-                        &config,
-                        (k, select),
-                        &spec,
-                        motion_view,
-                    )?);
-                }
-            }
+    let shared = Shared {
+        req,
+        source: &source,
+        tasks: &tasks,
+        languages: &languages,
+        rows: &rows,
+        spec: &spec,
+        motion_view,
+    };
+    let (slots, jobs) = run_jobs(&shared, jobs);
+    // The first error in seed order, whatever finished first: the same one for any --jobs.
+    let mut per_row: Vec<Vec<EpisodeResult>> = rows.iter().map(|_| Vec::new()).collect();
+    let mut cut = vec![false; rows.len()];
+    for (j, slot) in slots.into_iter().enumerate() {
+        let r = j / req.episodes as usize;
+        match slot {
+            Some(Slot::Failed(e)) => return Err(e),
+            // Only a prefix in seed order counts, so the rows of a task stay paired.
+            Some(Slot::Ran(e)) if !cut[r] => per_row[r].push(e),
+            _ => cut[r] = true,
         }
     }
-    rows.retain(|r| r.episodes > 0);
+    let mut rows: Vec<EvalRow> = rows
+        .iter()
+        .zip(&per_row)
+        .filter(|(_, eps)| !eps.is_empty())
+        .map(|(plan, eps)| reduce(tasks[plan.task], plan, eps))
+        .collect();
     if let Some(&k_ref) = req.candidates.first() {
         pair_rows(&mut rows, k_ref);
     }
@@ -390,9 +549,10 @@ pub fn run(req: &EvalRequest, engine_config: EngineConfig) -> Result<String, cra
     }
     let _ = writeln!(
         out,
-        "\n{} episodes in {:.0} s wall (virtual time, inference delay fixed at {} steps, {} transition)",
+        "\n{} episodes in {:.0} s wall on {jobs} job{} (virtual time, inference delay fixed at {} steps, {} transition)",
         rows.iter().map(|r| r.episodes).sum::<u32>(),
         started.elapsed().as_secs_f64(),
+        if jobs == 1 { "" } else { "s" },
         req.delay_steps,
         spec.config.transition
     );
@@ -400,6 +560,7 @@ pub fn run(req: &EvalRequest, engine_config: EngineConfig) -> Result<String, cra
         let doc = serde_json::json!({
             "model": m.name,
             "episodes": req.episodes,
+            "jobs": jobs,
             "seed": req.seed,
             "delay_steps": req.delay_steps,
             "transition": spec.config.transition.to_string(),
@@ -420,113 +581,223 @@ pub fn run(req: &EvalRequest, engine_config: EngineConfig) -> Result<String, cra
     Ok(out)
 }
 
-#[allow(clippy::too_many_arguments)]
-fn evaluate(
-    req: &EvalRequest,
-    source: &PolicySource,
-    probe_policy: &mut dyn ChunkPolicy,
-    task: Task,
-    lang: &Language,
-    set: &'static str,
-    config: &SimConfig,
-    (k, select): (usize, Select),
-    spec: &PipelineSpec,
-    motion_view: usize,
-) -> Result<EvalRow, crate::Error> {
-    let diag = std::sync::Arc::new(std::sync::Mutex::new(Diagnostics::default()));
-    let mut successes = 0u32;
-    let mut outcomes = Vec::new();
-    let mut ticks = Vec::new();
-    let mut best = Vec::new();
-    let (mut motion_ade, mut proj_ade, mut probes) = (0.0, 0.0, 0u32);
-    let mut ran = 0u32;
-    for i in 0..req.episodes {
-        if crate::record::interrupted() {
+/// Runs every row's episodes (job `j` is row `j / episodes`, episode `j % episodes`) on
+/// up to `jobs` workers taking jobs in order; returns each job's end (`None`: never started)
+/// and how many workers ran.
+fn run_jobs(sh: &Shared<'_>, jobs: usize) -> (Vec<Option<Slot>>, usize) {
+    let total = sh.rows.len() * sh.req.episodes as usize;
+    let next = AtomicUsize::new(0);
+    // The lowest job that failed: later jobs stop, earlier ones finish, so the error reported
+    // is the one a sequential run would have hit first.
+    let first_failed = AtomicUsize::new(usize::MAX);
+    let worker = || work(sh, &next, &first_failed);
+    let ends: Vec<Vec<(usize, Slot)>> = if jobs == 1 {
+        // Today's sequential run, on this thread.
+        vec![worker()]
+    } else {
+        std::thread::scope(|s| {
+            // A worker the system will not start is just one fewer: the results are the same.
+            let workers: Vec<_> = (0..jobs)
+                .filter_map(|w| {
+                    std::thread::Builder::new()
+                        .name(format!("mowam-eval-{w}"))
+                        .spawn_scoped(s, worker)
+                        .ok()
+                })
+                .collect();
+            if workers.is_empty() {
+                return vec![worker()];
+            }
+            workers
+                .into_iter()
+                .map(|w| w.join().unwrap_or_else(|p| std::panic::resume_unwind(p)))
+                .collect()
+        })
+    };
+    let ran = ends.len();
+    let mut slots: Vec<Option<Slot>> = (0..total).map(|_| None).collect();
+    for (j, slot) in ends.into_iter().flatten() {
+        slots[j] = Some(slot);
+    }
+    (slots, ran)
+}
+
+/// Stops the other workers when this one panics (the panic is passed on at the join).
+struct StopOthersOnPanic<'a>(&'a AtomicUsize);
+
+impl Drop for StopOthersOnPanic<'_> {
+    fn drop(&mut self) {
+        if std::thread::panicking() {
+            self.0.store(0, Ordering::Relaxed);
+        }
+    }
+}
+
+/// One worker: takes the next job until none are left, Ctrl-C, or an earlier job failed.
+fn work(sh: &Shared<'_>, next: &AtomicUsize, first_failed: &AtomicUsize) -> Vec<(usize, Slot)> {
+    let _guard = StopOthersOnPanic(first_failed);
+    let episodes = sh.req.episodes as usize;
+    let total = sh.rows.len() * episodes;
+    // One probe policy per task and worker (a server is told the instruction when it
+    // connects); probes never run through the episode's own producer.
+    let mut probes: Vec<Option<Box<dyn ChunkPolicy>>> = sh.tasks.iter().map(|_| None).collect();
+    let mut ends = Vec::new();
+    while !crate::record::interrupted() {
+        let j = next.fetch_add(1, Ordering::Relaxed);
+        if j >= total || j > first_failed.load(Ordering::Relaxed) {
             break;
         }
-        let seed = req.seed + u64::from(i);
-        // A fresh producer per episode: no inpainting from the previous episode's chunk,
-        // and the same noise for episode i whatever ran before it.
-        let policy = source.open(task.text())?;
-        let mut producer = Producer::new(policy, lang.clone(), k, spec.config.transition, seed)?;
-        let (io, mut cameras) = sim_pair(config.clone(), seed).map_err(TaskError::from)?;
+        let row = &sh.rows[j / episodes];
+        let i = (j % episodes) as u32;
+        let stop = || crate::record::interrupted() || first_failed.load(Ordering::Relaxed) < j;
+        let probe_policy = match (&mut probes[row.task], sh.motion_view) {
+            (_, None) => Ok(None),
+            (Some(p), _) => Ok(Some(p)),
+            (empty, _) => sh
+                .source
+                .open(sh.tasks[row.task].text())
+                .map(|p| Some(empty.insert(p))),
+        };
+        let result = probe_policy.map_err(crate::Error::from).and_then(|p| {
+            // Coerced here: a `'static` object behind `&mut` would borrow `probes` for good.
+            let p = p.map(|p| -> &mut dyn ChunkPolicy { &mut **p });
+            episode(sh, p, row, i, &stop)
+        });
+        let slot = match result {
+            Ok(Some(e)) => Slot::Ran(e),
+            Ok(None) | Err(crate::Error::Policy(PolicyError::Interrupted)) => Slot::Stopped,
+            Err(e) => {
+                first_failed.fetch_min(j, Ordering::Relaxed);
+                Slot::Failed(e)
+            }
+        };
+        ends.push((j, slot));
+    }
+    ends
+}
 
-        // Motion probes: at the reset state, and after some expert steps.
+/// Episode `i` of `row`, probing motion with `probe_policy` when there is one; `None` when
+/// `stop` cut it short.
+fn episode(
+    sh: &Shared<'_>,
+    probe_policy: Option<&mut dyn ChunkPolicy>,
+    row: &RowPlan,
+    i: u32,
+    stop: &dyn Fn() -> bool,
+) -> Result<Option<EpisodeResult>, crate::Error> {
+    let (req, spec) = (sh.req, sh.spec);
+    let (task, lang, k) = (sh.tasks[row.task], &sh.languages[row.task], row.k);
+    let seed = req.seed + u64::from(i);
+    // A fresh producer per episode: no inpainting from the previous episode's chunk,
+    // and the same noise for episode i whatever ran before it.
+    let policy = sh.source.open(task.text())?;
+    let mut producer = Producer::new(policy, lang.clone(), k, spec.config.transition, seed)?;
+    let (io, mut cameras) = sim_pair(row.config.clone(), seed).map_err(TaskError::from)?;
+
+    // Motion probes: at the reset state, and after some expert steps.
+    let mut probes = Vec::with_capacity(2);
+    if let (Some(probe_policy), Some(view)) = (probe_policy, sh.motion_view) {
         let mut probe_sim = io.sim().clone();
         let mut expert = Expert::new(task, &probe_sim, seed)?;
         for step in 0..=PROBE_LATE_STEP {
             if step == 0 || step == PROBE_LATE_STEP {
-                let (a, b) =
-                    match probe(probe_policy, lang, k, seed ^ step, &probe_sim, motion_view) {
-                        Err(crate::Error::Policy(crate::policy::PolicyError::Interrupted)) => {
-                            (f64::NAN, f64::NAN)
-                        }
-                        r => r?,
-                    };
+                let (a, b) = match probe(probe_policy, lang, k, seed ^ step, &probe_sim, view) {
+                    Err(crate::Error::Policy(PolicyError::Interrupted)) => (f64::NAN, f64::NAN),
+                    r => r?,
+                };
                 if a.is_finite() && b.is_finite() {
-                    motion_ade += a;
-                    proj_ade += b;
-                    probes += 1;
+                    probes.push((a, b));
                 }
             }
             let action = expert.act(&probe_sim);
             probe_sim.apply_action(&action).map_err(TaskError::from)?;
         }
-
-        let (scratch, monitor) = (
-            io.sim().clone(),
-            crate::tasks::TaskMonitor::new(task, io.sim())?,
-        );
-        let (watched, done) = WatchedArm::new(io, task)?;
-        let (mut arm, latest) = SnapshotArm::new(watched);
-        if k > 1 {
-            let oracle = Oracle {
-                scratch,
-                monitor,
-                latest,
-                delay: req.delay_steps as usize,
-                execute: spec.timing.execute,
-            };
-            producer = producer.with_selection(selection(select, task, oracle, seed, diag.clone()));
-        }
-        // The episode ends at success: the rest would not change the result.
-        let result = pipeline::run_fast(
-            &mut producer,
-            &mut arm,
-            &mut cameras,
-            spec,
-            req.delay_steps,
-            task.episode_steps(),
-            None,
-            |_, _, _, _| {},
-            || done.done_tick().is_some() || crate::record::interrupted(),
-        );
-        if crate::record::interrupted() {
-            // An episode cut short says nothing about the policy: it is not counted.
-            break;
-        }
-        result.map_err(|e| match e {
-            PipelineError::Policy(p) => crate::Error::from(p),
-            other => crate::Error::from(other),
-        })?;
-        ran += 1;
-        outcomes.push(done.done_tick().is_some());
-        if let Some(t) = done.done_tick() {
-            successes += 1;
-            ticks.push(t as f64);
-        }
-        best.push(done.best_progress());
     }
+
+    let diag = Arc::new(Mutex::new(Diagnostics::default()));
+    let (scratch, monitor) = (
+        io.sim().clone(),
+        crate::tasks::TaskMonitor::new(task, io.sim())?,
+    );
+    let (watched, done) = WatchedArm::new(io, task)?;
+    let (mut arm, latest) = SnapshotArm::new(watched);
+    if k > 1 {
+        let oracle = Oracle {
+            scratch,
+            monitor,
+            latest,
+            delay: req.delay_steps as usize,
+            execute: spec.timing.execute,
+        };
+        producer = producer.with_selection(selection(row.select, task, oracle, seed, diag.clone()));
+    }
+    // The episode ends at success: the rest would not change the result.
+    let result = pipeline::run_fast(
+        &mut producer,
+        &mut arm,
+        &mut cameras,
+        spec,
+        req.delay_steps,
+        task.episode_steps(),
+        None,
+        |_, _, _, _| {},
+        || done.done_tick().is_some() || stop(),
+    );
+    if stop() {
+        // An episode cut short says nothing about the policy: it is not counted.
+        return Ok(None);
+    }
+    result.map_err(|e| match e {
+        PipelineError::Policy(p) => crate::Error::from(p),
+        other => crate::Error::from(other),
+    })?;
+    drop(producer);
+    let diag = std::mem::take(&mut *diag.lock().unwrap_or_else(|p| p.into_inner()));
+    Ok(Some(EpisodeResult {
+        done_tick: done.done_tick(),
+        best_progress: done.best_progress(),
+        probes,
+        diag,
+    }))
+}
+
+/// A row from its episodes, in seed order: every sum runs in that order, so the row is the
+/// same whichever worker ran which episode.
+fn reduce(task: Task, plan: &RowPlan, eps: &[EpisodeResult]) -> EvalRow {
+    let ran = eps.len() as u32;
+    let outcomes: Vec<bool> = eps.iter().map(|e| e.done_tick.is_some()).collect();
+    let successes = outcomes.iter().filter(|&&o| o).count() as u32;
+    let ticks: Vec<f64> = eps
+        .iter()
+        .filter_map(|e| e.done_tick)
+        .map(|t| t as f64)
+        .collect();
+    let mut best: Vec<f64> = eps.iter().map(|e| e.best_progress).collect();
+    let (mut motion_ade, mut proj_ade, mut probes) = (0.0, 0.0, 0u32);
+    for &(a, b) in eps.iter().flat_map(|e| &e.probes) {
+        motion_ade += a;
+        proj_ade += b;
+        probes += 1;
+    }
+    let mut d = Diagnostics::default();
+    for e in eps {
+        d.add(&e.diag);
+    }
+    let chunks = d.spearman.len() as u32;
     let n = f64::from(probes.max(1));
-    let d = diag.lock().map(|d| *d).unwrap_or_default();
-    Ok(EvalRow {
+    EvalRow {
         task: task.text().to_string(),
-        set,
-        candidates: k,
-        select: if k == 1 { ANY } else { select.as_str() },
-        verifier_spearman: (d.chunks > 0).then(|| d.spearman_sum / f64::from(d.chunks)),
+        set: plan.set,
+        candidates: plan.k,
+        select: if plan.k == 1 {
+            ANY
+        } else {
+            plan.select.as_str()
+        },
+        verifier_spearman: (chunks > 0)
+            .then(|| d.spearman.iter().fold(0.0, |s, r| s + r) / f64::from(chunks)),
         verifier_pair_auc: (d.pairs > 0).then(|| d.pairs_right / d.pairs as f64),
-        scored_chunks: d.chunks,
+        scored_chunks: chunks,
         episodes: ran,
         successes,
         success_rate: f64::from(successes) / f64::from(ran.max(1)),
@@ -539,7 +810,7 @@ fn evaluate(
         motion_ade_px: if probes > 0 { motion_ade / n } else { f64::NAN },
         action_proj_ade_px: if probes > 0 { proj_ade / n } else { f64::NAN },
         probes,
-    })
+    }
 }
 
 fn median(v: &mut [f64]) -> f64 {
@@ -593,4 +864,29 @@ fn render(req: &EvalRequest, name: &str, rows: &[EvalRow]) -> String {
         );
     }
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn task_all_is_the_bundles_and_stands_alone() {
+        let names = |v: &[&str]| v.iter().map(|s| s.to_string()).collect::<Vec<_>>();
+        assert_eq!(
+            EvalTasks::from_names(&names(&["all"])).unwrap(),
+            EvalTasks::Bundle
+        );
+        assert_eq!(
+            EvalTasks::from_names(&names(&[
+                "reach-red-cube",
+                "push the blue block to the left"
+            ]))
+            .unwrap(),
+            EvalTasks::Named(vec![Task::ReachRedCube, Task::PushBlueBlockLeft])
+        );
+        let e = EvalTasks::from_names(&names(&["all", "reach-red-cube"])).unwrap_err();
+        assert!(e.to_string().contains("alone"), "{e}");
+        assert!(EvalTasks::from_names(&names(&["stack the cups"])).is_err());
+    }
 }

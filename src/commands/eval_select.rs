@@ -69,23 +69,23 @@ impl FromStr for Select {
 }
 
 /// The verifier's ranking quality over an episode's chunks.
-#[derive(Debug, Clone, Copy, Default)]
+#[derive(Debug, Clone, Default)]
 pub struct Diagnostics {
-    /// Sum of per-chunk Spearman correlations, and how many chunks had one.
-    pub spearman_sum: f64,
-    /// Chunks with a defined correlation (candidates with different outcomes).
-    pub chunks: u32,
-    /// Candidate pairs with different outcomes that the verifier ordered right (ties ½).
+    /// Spearman's correlation of each chunk that had one (candidates with different
+    /// outcomes), in chunk order: kept apart so that a row's mean sums them in one fixed
+    /// order whichever worker ran the episode.
+    pub spearman: Vec<f64>,
+    /// Candidate pairs with different outcomes that the verifier ordered right (ties ½; a
+    /// sum of halves, exact in any order).
     pub pairs_right: f64,
     /// Candidate pairs with different outcomes.
     pub pairs: u64,
 }
 
 impl Diagnostics {
-    /// Adds another episode's.
+    /// Appends the next episode's.
     pub fn add(&mut self, o: &Diagnostics) {
-        self.spearman_sum += o.spearman_sum;
-        self.chunks += o.chunks;
+        self.spearman.extend_from_slice(&o.spearman);
         self.pairs_right += o.pairs_right;
         self.pairs += o.pairs;
     }
@@ -201,10 +201,11 @@ impl Oracle {
                     done |= self.monitor.is_done_now(&self.scratch);
                 }
                 let p = self.monitor.progress(&self.scratch);
-                // Reach progress is a distance (smaller is better), push a displacement.
+                // Reach progress is a distance (smaller is better), push and lift a
+                // displacement (larger is better).
                 let value = match task {
-                    Task::PushBlueBlockLeft => p,
-                    _ => -p,
+                    Task::PushBlueBlockLeft | Task::PickUpRedCube => p,
+                    Task::ReachRedCube | Task::ReachGreenBall => -p,
                 };
                 if done {
                     1e3 + value
@@ -235,8 +236,7 @@ pub fn selection(
         if let (Some(scores), Ok(mut d)) = (&chunk.scores, diag.lock()) {
             let s: Vec<f64> = scores.iter().map(|&x| f64::from(x)).collect();
             if let Some(rho) = spearman(&s, &outcomes) {
-                d.spearman_sum += rho;
-                d.chunks += 1;
+                d.spearman.push(rho);
             }
             for a in 0..k {
                 for b in 0..k {

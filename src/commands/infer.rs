@@ -118,13 +118,15 @@ pub fn run(req: &InferRequest, engine_config: EngineConfig) -> Result<String, cr
         "action     [{h}, {a}] raw units; first step: {}",
         fmt_row(chunk.action.row(0).iter())
     );
-    let _ = writeln!(
-        s,
-        "motion     [{}, {}, 10] pixels; first step, first view: {}",
-        chunk.motion.shape()[0],
-        chunk.motion.shape()[1],
-        fmt_row(chunk.motion.slice(ndarray::s![0, 0, ..]).iter())
-    );
+    let _ = match chunk.motion.shape()[1] {
+        0 => writeln!(s, "motion     none (an action-only bundle)"),
+        views => writeln!(
+            s,
+            "motion     [{}, {views}, 10] pixels; first step, first view: {}",
+            chunk.motion.shape()[0],
+            fmt_row(chunk.motion.slice(ndarray::s![0, 0, ..]).iter())
+        ),
+    };
     let t = &chunk.timing;
     let steps_ms: f64 = t.steps.iter().map(|d| d.as_secs_f64() * 1e3).sum();
     let _ = writeln!(

@@ -22,11 +22,17 @@ pub fn render(bundle: &Bundle) -> String {
         "action    A = {}, horizon H = {}",
         d.action_dim, d.horizon
     );
-    let _ = writeln!(
-        s,
-        "motion    views {:?} (Vm = {}), 10 components per step",
-        m.motion.views, d.motion_views
-    );
+    let _ = match &m.motion {
+        Some(mo) => writeln!(
+            s,
+            "motion    views {:?} (Vm = {}), 10 components per step",
+            mo.views, d.motion_views
+        ),
+        None => writeln!(
+            s,
+            "motion    none: an action-only bundle (no [motion]; the denoiser predicts actions alone)"
+        ),
+    };
     let _ = writeln!(
         s,
         "sampler   N = {} steps, shift {}, time_scale {}",

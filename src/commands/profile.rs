@@ -47,13 +47,18 @@ pub struct ProfileRequest {
     pub progress: bool,
     /// Where chunks come from: a remote policy is profiled by its round trips.
     pub policy: crate::plan::PolicySpec,
+    /// More bundles measured in the same run, after `model`, for one comparison (the cost
+    /// curve of several models on one machine).
+    pub compare: Vec<PathBuf>,
+    /// Time K > 1 of a bundle without a verifier as sampling K candidates (first kept).
+    pub unverified: bool,
 }
 
 /// Runs the sweep; returns the report. Stage times come from `profiler`, whose layer the
 /// caller installed in the `tracing` subscriber.
 pub fn run(
     req: &ProfileRequest,
-    mut engine_config: EngineConfig,
+    engine_config: EngineConfig,
     profiler: &Profiler,
 ) -> Result<String, crate::Error> {
     // Every request problem is reported before anything is measured or even loaded.
@@ -76,9 +81,117 @@ pub fn run(
     if req.iters == 0 {
         return Err(ProfilingError::Request("--iters must be at least 1".into()).into());
     }
-    let bundle = Bundle::open(&req.model)?;
+    if !req.compare.is_empty() {
+        let refuse = |what: &str| -> Result<(), crate::Error> {
+            Err(ProfilingError::Request(format!(
+                "--compare measures several local bundles in one run; {what} applies to one bundle: run it without --compare"
+            ))
+            .into())
+        };
+        if !matches!(req.policy, PolicySpec::Local) {
+            refuse("--policy remote:")?;
+        }
+        if req.trace.is_some() {
+            refuse("--trace")?;
+        }
+        if req.ort_profile.is_some() {
+            refuse("--ort-profile")?;
+        }
+        if req.instruction.is_some() {
+            refuse("--instruction (bundles may list different instructions)")?;
+        }
+    }
+    // Every bundle opens before any is measured: a bad one is reported at once.
+    let mut bundles = vec![(req.model.clone(), Bundle::open(&req.model)?)];
+    for path in &req.compare {
+        bundles.push((path.clone(), Bundle::open(path)?));
+    }
     // Ctrl-C ends the sweep early; what was measured is still reported.
     let _ = crate::record::interrupt_flag();
+
+    let mut out = String::new();
+    let mut reports = Vec::new();
+    for (i, (path, bundle)) in bundles.into_iter().enumerate() {
+        if i > 0 && crate::record::interrupted() {
+            break;
+        }
+        let measured = measure(req, &path, bundle, engine_config.clone(), profiler)?;
+        if i > 0 {
+            out.push('\n');
+        }
+        out.push_str(&measured.text);
+        if i == 0 {
+            if let Some(path) = &req.trace {
+                write_chrome_trace(
+                    path,
+                    &measured.samples,
+                    &profiler.thread_names(),
+                    profiler.dropped(),
+                )?;
+            }
+        }
+        reports.push(measured.report);
+    }
+    // Bundles are told apart by name, and by directory where two share a name.
+    let labels: Vec<String> = reports
+        .iter()
+        .zip(std::iter::once(&req.model).chain(&req.compare))
+        .map(|(r, path)| {
+            if reports.iter().filter(|o| o.name == r.name).count() > 1 {
+                format!("{} ({})", r.name, path.display())
+            } else {
+                r.name.clone()
+            }
+        })
+        .collect();
+    if reports.len() > 1 {
+        out.push_str(&compare_table(&reports, &labels));
+    }
+    if let Some(path) = &req.json {
+        let text = match reports.as_slice() {
+            [one] => serde_json::to_string_pretty(one),
+            many => serde_json::to_string_pretty(&serde_json::json!({ "bundles": many })),
+        }
+        .map_err(|e| ProfilingError::Request(format!("cannot encode the report: {e}")))?;
+        crate::output::write_atomic("--json", path, text.as_bytes())?;
+        let _ = writeln!(out, "json       {}", path.display());
+    }
+    if let Some(path) = &req.plot {
+        let machine = sweep::machine_description();
+        match reports.as_slice() {
+            [one] => plot::write_plot(path, &format!("{} — {machine}", one.name), &one.results)?,
+            many => {
+                let series: Vec<(&str, &[sweep::KResult])> = many
+                    .iter()
+                    .zip(&labels)
+                    .map(|(r, label)| (label.as_str(), r.results.as_slice()))
+                    .collect();
+                plot::write_comparison(path, &format!("cost per chunk — {machine}"), &series)?;
+            }
+        }
+        let _ = writeln!(out, "plot       {}", path.display());
+    }
+    if let Some(path) = &req.trace {
+        let _ = writeln!(out, "trace      {}", path.display());
+    }
+    Ok(out)
+}
+
+/// One bundle's sweep: its report and its printed lines.
+struct Measured {
+    report: SweepReport,
+    text: String,
+    samples: Vec<crate::profiling::Sample>,
+}
+
+/// Loads `bundle` (from `path`), sweeps the request's K values and renders the report.
+fn measure(
+    req: &ProfileRequest,
+    path: &std::path::Path,
+    bundle: Bundle,
+    mut engine_config: EngineConfig,
+    profiler: &Profiler,
+) -> Result<Measured, crate::Error> {
     let (language, text) = super::instruction_language(&bundle, req.instruction.as_deref())?;
     let m = bundle.manifest.clone();
     let rate = crate::plan::control_rate(&m, None)?;
@@ -92,14 +205,25 @@ pub fn run(
     let mut local: Option<(Engine, Policy)> = None;
     let mut placement_lines = String::new();
     let mut remote: Option<Box<dyn ChunkPolicy>> = None;
+    let mut unverified_note = false;
     match &req.policy {
         PolicySpec::Local => {
             let engine = Engine::load(engine_config)?;
             let k_max = req.candidates.iter().copied().max().unwrap_or(1);
             placement_lines = super::placement::gpu_check(&bundle, &engine, k_max)?;
             let mut policy = Policy::load(bundle.clone(), &engine)?;
+            if req.unverified && bundle.graph(crate::bundle::Role::Verifier).is_none() {
+                policy = policy.time_unverified_candidates();
+                unverified_note = k_max > 1;
+            }
             for &k in &req.candidates {
-                policy.check_candidates(k)?;
+                policy.check_candidates(k).map_err(|e| match e {
+                    PolicyError::Request(why) if k > 1 && !req.unverified => PolicyError::Request(format!(
+                        "{}: {why}; to time the cost of sampling K candidates anyway (the first is kept), add --unverified",
+                        path.display()
+                    )),
+                    e => e,
+                })?;
             }
             if let Some(&k_max) = req.candidates.iter().max() {
                 let obs = observe_once(&mut cameras, &arm.state(), &bundle.dims)?;
@@ -139,7 +263,8 @@ pub fn run(
             let _ = std::io::Write::write_fmt(
                 &mut std::io::stderr(),
                 format_args!(
-                    "profile: {done}/{total} chunks, {:.1} s\n",
+                    "profile: {}: {done}/{total} chunks, {:.1} s\n",
+                    m.name,
                     started.elapsed().as_secs_f64()
                 ),
             );
@@ -156,7 +281,7 @@ pub fn run(
         (None, Some(p)) => &mut **p,
         (None, None) => return Err(ProfilingError::Request("no policy to profile".into()).into()),
     };
-    let (results, all_samples) = sweep::sweep(
+    let (results, samples) = sweep::sweep(
         policy,
         &language,
         &cfg,
@@ -166,7 +291,8 @@ pub fn run(
     )?;
 
     let mut report = SweepReport {
-        bundle: format!("{} ({}), \"{text}\"", m.name, req.model.display()),
+        name: m.name.clone(),
+        bundle: format!("{} ({}), \"{text}\"", m.name, path.display()),
         providers: match (&local, &req.policy) {
             (Some((_, policy)), _) => policy
                 .providers()
@@ -186,6 +312,7 @@ pub fn run(
         iters: req.iters,
         warmup: req.warmup,
         interrupted: results.len() < req.candidates.len(),
+        unverified: unverified_note,
         results,
         budget: None,
     };
@@ -199,6 +326,12 @@ pub fn run(
     }
     let mut out = placement_lines;
     out.push_str(&report.render());
+    if unverified_note {
+        let _ = writeln!(
+            out,
+            "(no verifier: K > 1 is timed as sampling K candidates and keeping the first, with --unverified; `run` refuses K > 1 for this bundle)"
+        );
+    }
     if remote.is_some() {
         let _ = writeln!(
             out,
@@ -220,30 +353,47 @@ pub fn run(
             let _ = writeln!(out, "ort profile {graph}: {}", file.display());
         }
     }
-    if let Some(path) = &req.json {
-        let text = serde_json::to_string_pretty(&report)
-            .map_err(|e| ProfilingError::Request(format!("cannot encode the report: {e}")))?;
-        crate::output::write_atomic("--json", path, text.as_bytes())?;
-        let _ = writeln!(out, "json       {}", path.display());
+    Ok(Measured {
+        report,
+        text: out,
+        samples,
+    })
+}
+
+/// Bundles side by side per K: p50 chunk latency and peak memory, and the latency as a
+/// multiple of the first bundle's (measured in the same run, so the ratio is the figure).
+fn compare_table(reports: &[SweepReport], labels: &[String]) -> String {
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "\ncompared in one run (p50 chunk ms / peak RSS MiB; × = p50 relative to {}):",
+        labels[0]
+    );
+    for (i, label) in labels.iter().enumerate() {
+        let _ = writeln!(s, "  [{}] {label}", i + 1);
     }
-    if let Some(path) = &req.plot {
-        plot::write_plot(
-            path,
-            &format!("{} — {}", m.name, report.machine),
-            &report.results,
-        )?;
-        let _ = writeln!(out, "plot       {}", path.display());
+    let mut header = format!("{:>4}", "K");
+    for i in 0..reports.len() {
+        let _ = write!(header, "  {:>28}", format!("[{}]", i + 1));
     }
-    if let Some(path) = &req.trace {
-        write_chrome_trace(
-            path,
-            &all_samples,
-            &profiler.thread_names(),
-            profiler.dropped(),
-        )?;
-        let _ = writeln!(out, "trace      {}", path.display());
+    let _ = writeln!(s, "{header}");
+    for (row, first) in reports[0].results.iter().enumerate() {
+        let mut line = format!("{:>4}", first.k);
+        for r in reports {
+            let cell = match r.results.get(row).filter(|x| x.k == first.k) {
+                Some(x) => format!(
+                    "{:.1} ms / {} ({:.2}×)",
+                    x.chunk.p50_ms,
+                    x.peak_rss_mib.map_or("-".into(), |m| format!("{m:.0}")),
+                    x.chunk.p50_ms / first.chunk.p50_ms
+                ),
+                None => "-".into(),
+            };
+            let _ = write!(line, "  {cell:>28}");
+        }
+        let _ = writeln!(s, "{line}");
     }
-    Ok(out)
+    s
 }
 
 /// Quick calibration for `run --latency-budget`: measures each K of `candidates` on one

@@ -3,7 +3,7 @@
 
 use std::time::Duration;
 
-use ndarray::Array2;
+use ndarray::{Array2, Array3};
 
 use super::executor::{ChunkBuf, Transition};
 use crate::{
@@ -40,8 +40,9 @@ pub struct Producer {
     transition: Transition,
     seed: u64,
     next_id: u64,
-    /// The last chunk handed out (obs step, raw actions), for inpainting the next one.
-    last: Option<(u64, Array2<f32>)>,
+    /// The last chunk handed out (obs step, raw actions, its motion in pixels), for
+    /// inpainting the next one.
+    last: Option<(u64, Array2<f32>, Array3<f32>)>,
     selection: Selection,
 }
 
@@ -112,8 +113,8 @@ impl Producer {
         reuse: Option<ChunkBuf>,
     ) -> Result<Produced, PolicyError> {
         let guidance = match (self.transition, &self.last) {
-            (Transition::Inpaint, Some((last_step, last))) => {
-                self.guidance(obs_step, *last_step, last, delay)
+            (Transition::Inpaint, Some((last_step, last, motion))) => {
+                self.guidance(obs_step, *last_step, last, motion, delay)
             }
             _ => None,
         };
@@ -156,7 +157,7 @@ impl Producer {
         buf.dim = a;
         buf.actions.clear();
         buf.actions.extend(chunk.action.iter());
-        self.last = Some((obs_step, chunk.action.clone()));
+        self.last = Some((obs_step, chunk.action.clone(), chunk.motion.clone()));
         Ok(Produced {
             buf,
             chunk,
@@ -169,6 +170,7 @@ impl Producer {
         obs_step: u64,
         last_step: u64,
         last: &Array2<f32>,
+        last_motion: &Array3<f32>,
         delay: u32,
     ) -> Option<Guidance> {
         let offset = obs_step.checked_sub(last_step)? as usize;
@@ -182,6 +184,19 @@ impl Producer {
             .slice_mut(ndarray::s![..h - offset, ..])
             .assign(&last.slice(ndarray::s![offset.., ..]));
         let model = self.policy.actions_to_model(committed.view());
-        Some(Guidance::ramp(model, delay as usize, h - offset))
+        let guidance = Guidance::ramp(model, delay as usize, h - offset);
+        // The committed rows' motion too, when the last chunk has it (not an action-only
+        // bundle, nor a chunk picked by a rule other than the verifier).
+        if last_motion.len_of(ndarray::Axis(0)) != h || last_motion.len_of(ndarray::Axis(1)) == 0 {
+            return Some(guidance);
+        }
+        let mut motion = Array3::<f32>::zeros(last_motion.dim());
+        motion
+            .slice_mut(ndarray::s![..h - offset, .., ..])
+            .assign(&last_motion.slice(ndarray::s![offset.., .., ..]));
+        Some(match self.policy.motion_to_model(motion.view()) {
+            Some(m) => guidance.with_motion(m),
+            None => guidance,
+        })
     }
 }

@@ -320,7 +320,7 @@ pub fn pipeline_spec(
         safety,
         dims: bundle.dims,
         views: m.observation.views.clone(),
-        motion_views: m.motion.views.clone(),
+        motion_views: m.motion_views().to_vec(),
         cores: CorePlan::of_process().clone(),
         robot_role: crate::rt::ThreadRole::Worker,
     })

@@ -33,7 +33,7 @@ use ort::{
 
 use super::{
     keep_outputs, no_verifier, run_err,
-    sampler::{Backend, Candidates, Outputs},
+    sampler::{has_motion, Backend, Candidates, Outputs},
     Graphs, ObsValues, Plan, PolicyError, Source, Stage, Step,
 };
 use crate::engine::{Engine, GraphSession, Provider};
@@ -228,6 +228,11 @@ impl Backend for Binding<'_> {
         x_action: Array3<f32>,
         x_motion: Array4<f32>,
     ) -> Result<Candidates<OnDevice>, PolicyError> {
+        if !has_motion(&x_motion) {
+            // The Euler graph updates actions and motion together; an action-only chunk's
+            // few actions cross per step instead (K·H·A floats), never an empty tensor.
+            return Ok(Candidates::Host(x_action, x_motion));
+        }
         let label = self.graphs.denoiser.plan.label.as_str();
         let (action_shape, motion_shape) = (x_action.shape().to_vec(), x_motion.shape().to_vec());
         let action = owned(x_action.into_dyn(), label, "x_action")?;
@@ -258,7 +263,11 @@ impl Backend for Binding<'_> {
         let binding = self.steps.as_mut().ok_or_else(|| not_started(label))?;
         bind_step_inputs(plan, binding, x_action, x_motion, t)?;
         // Re-bound every step: the binding would otherwise hand back the same buffers.
-        for name in ["v_action", "v_motion"] {
+        let outputs: &[&str] = match has_motion(x_motion) {
+            true => &["v_action", "v_motion"],
+            false => &["v_action"],
+        };
+        for &name in outputs {
             binding
                 .bind_output_to_device(name, &self.bound.host)
                 .map_err(|e| bind_err(label, name, e))?;

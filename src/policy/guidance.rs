@@ -7,8 +7,12 @@
 //! initial noise, so the path is the one the flow would take to `a`); the rest of the overlap
 //! is blended in with a decaying weight, and rows past the overlap are left to the model. At
 //! σ = 0 the frozen rows equal the committed actions exactly.
+//!
+//! The committed motion rows (the executing chunk's predicted motion for the same future
+//! steps) are held the same way, with the same weights, so the motion the verifier scores
+//! describes the actions that will actually run, not a motion the frozen rows contradict.
 
-use ndarray::{Array1, Array2, Array3, Axis};
+use ndarray::{Array1, Array2, Array3, Array4, Axis};
 
 /// Committed actions and how strongly each row of the new chunk is held to them.
 #[derive(Debug, Clone, PartialEq)]
@@ -17,6 +21,9 @@ pub struct Guidance {
     pub actions: Array2<f32>,
     /// Per-row weight in `[0, 1]`, `[H]`: 1 frozen, 0 free.
     pub weights: Array1<f32>,
+    /// Committed motion in model units, `[H, Vm, 10]`, held with the same weights; `None`
+    /// when there is none to hold (an action-only bundle, or a chunk without motion).
+    pub motion: Option<Array3<f32>>,
 }
 
 impl Guidance {
@@ -38,7 +45,35 @@ impl Guidance {
                 }
             })
             .collect();
-        Self { actions, weights }
+        Self {
+            actions,
+            weights,
+            motion: None,
+        }
+    }
+
+    /// The same guidance also holding the motion rows to `motion` (model units, `[H, Vm, 10]`).
+    pub fn with_motion(mut self, motion: Array3<f32>) -> Self {
+        self.motion = Some(motion);
+        self
+    }
+
+    /// Pulls the motion `x` `[K, H, Vm, 10]` towards the committed motion at noise level
+    /// `sigma`, row by row with the action rows' weights; nothing without committed motion.
+    pub(crate) fn apply_motion(&self, x: &mut Array4<f32>, noise: &Array4<f32>, sigma: f32) {
+        let Some(motion) = &self.motion else { return };
+        for (mut cand, eps) in x.outer_iter_mut().zip(noise.outer_iter()) {
+            for (j, (&w, m)) in self.weights.iter().zip(motion.outer_iter()).enumerate() {
+                if w == 0.0 {
+                    continue;
+                }
+                let mut row = cand.index_axis_mut(Axis(0), j);
+                for ((x, &m), &e) in row.iter_mut().zip(m).zip(eps.index_axis(Axis(0), j)) {
+                    let target = (1.0 - sigma) * m + sigma * e;
+                    *x = w * target + (1.0 - w) * *x;
+                }
+            }
+        }
     }
 
     /// Pulls `x` `[K, H, A]` towards the committed actions at noise level `sigma`.
@@ -97,5 +132,29 @@ mod tests {
         let mut x = Array3::from_elem((3, 4, 2), 9.0);
         g.apply(&mut x, &noise, 1.0);
         assert_eq!(x[[1, 0, 1]], 0.5);
+    }
+
+    #[test]
+    fn committed_motion_rows_are_held_like_the_actions() {
+        let committed = Array3::from_shape_fn((4, 1, 10), |(j, _, c)| (j * 10 + c) as f32);
+        let g = Guidance::ramp(Array2::zeros((4, 2)), 2, 3);
+        let noise = Array4::from_elem((3, 4, 1, 10), 0.5);
+        let mut x = Array4::from_elem((3, 4, 1, 10), 9.0);
+        // Without committed motion nothing moves.
+        g.apply_motion(&mut x, &noise, 0.0);
+        assert!(x.iter().all(|&v| v == 9.0));
+        let g = g.with_motion(committed.clone());
+        g.apply_motion(&mut x, &noise, 0.0);
+        for k in 0..3 {
+            let cand = x.index_axis(Axis(0), k);
+            assert_eq!(
+                cand.slice(ndarray::s![..2, .., ..]),
+                committed.slice(ndarray::s![..2, .., ..])
+            );
+            let w = g.weights[2];
+            let blended = w * committed[[2, 0, 3]] + (1.0 - w) * 9.0;
+            assert_eq!(cand[[2, 0, 3]], blended, "the ramp row is blended");
+            assert_eq!(cand[[3, 0, 0]], 9.0, "free rows untouched");
+        }
     }
 }

@@ -118,8 +118,9 @@ fn run_with<'s>(
 struct Dynamic<'a> {
     /// Actions `[K, H, A]`.
     x_action: TensorRef<'a, f32>,
-    /// Motion `[K, H, Vm, 10]`, also the verifier's `motion`.
-    x_motion: TensorRef<'a, f32>,
+    /// Motion `[K, H, Vm, 10]`, also the verifier's `motion`; `None` for an action-only
+    /// bundle, whose graphs take no motion (an empty tensor is never built).
+    x_motion: Option<TensorRef<'a, f32>>,
     /// Flow time `[K]`.
     t: TensorRef<'a, f32>,
 }
@@ -134,7 +135,12 @@ impl<'a> Dynamic<'a> {
     ) -> Result<Self, PolicyError> {
         Ok(Self {
             x_action: TensorRef::from_array_view(x_action.view()).map_err(|e| run_err(label, e))?,
-            x_motion: TensorRef::from_array_view(x_motion.view()).map_err(|e| run_err(label, e))?,
+            x_motion: match super::sampler::has_motion(x_motion) {
+                true => Some(
+                    TensorRef::from_array_view(x_motion.view()).map_err(|e| run_err(label, e))?,
+                ),
+                false => None,
+            },
             t: TensorRef::from_array_view(t.view()).map_err(|e| run_err(label, e))?,
         })
     }
@@ -165,9 +171,11 @@ fn feed<'i, 'v>(
                 Source::LangMask => (&obs.lang_mask).into(),
                 Source::State => (&obs.state).into(),
                 Source::XAction => dynamic.ok_or_else(|| missing(name))?.x_action.view().into(),
-                Source::XMotion | Source::Motion => {
-                    dynamic.ok_or_else(|| missing(name))?.x_motion.view().into()
-                }
+                Source::XMotion | Source::Motion => dynamic
+                    .and_then(|d| d.x_motion.as_ref())
+                    .ok_or_else(|| missing(name))?
+                    .view()
+                    .into(),
                 Source::T => dynamic.ok_or_else(|| missing(name))?.t.view().into(),
                 Source::Encoder(n) => cache.get(n).ok_or_else(|| missing(name))?.into(),
             };

@@ -56,8 +56,10 @@ impl Observation {
 /// Where the initial noise comes from.
 #[derive(Debug, Clone)]
 pub enum Noise {
-    /// Standard normal from ChaCha8 seeded with this value: `K*H*A` action values, then
-    /// `K*H*Vm*10` motion values, row-major.
+    /// Standard normal, one ChaCha8 stream per candidate: candidate `k` draws from the
+    /// generator seeded with this value on stream `k`, its `H*A` action values and then its
+    /// `H*Vm*10` motion values, row-major. Candidate `k` is therefore the same whatever K
+    /// is, so runs at different K are paired (K = 1 is candidate 0 of K = 4).
     Seeded(u64),
     /// Given tensors (`--noise`), for cross-checking implementations.
     Given {
@@ -83,10 +85,21 @@ impl Noise {
         let m_shape = (k, dims.horizon, dims.motion_views, MOTION_COMPONENTS);
         match self {
             Noise::Seeded(seed) => {
-                let mut rng = ChaCha8Rng::seed_from_u64(*seed);
-                let mut normal = || -> f32 { StandardNormal.sample(&mut rng) };
-                let action = Array3::from_shape_simple_fn(a_shape, &mut normal);
-                let motion = Array4::from_shape_simple_fn(m_shape, &mut normal);
+                let mut action = Array3::zeros(a_shape);
+                let mut motion = Array4::zeros(m_shape);
+                for (c, (mut a, mut m)) in action
+                    .outer_iter_mut()
+                    .zip(motion.outer_iter_mut())
+                    .enumerate()
+                {
+                    let mut rng = ChaCha8Rng::seed_from_u64(*seed);
+                    rng.set_stream(c as u64);
+                    // Action before motion within a candidate: a bundle with more motion
+                    // views draws the same actions.
+                    for v in a.iter_mut().chain(m.iter_mut()) {
+                        *v = StandardNormal.sample(&mut rng);
+                    }
+                }
                 Ok((action, motion))
             }
             Noise::Given { action, motion } => {

@@ -34,7 +34,7 @@ pub use inputs::{Noise, Observation};
 pub use schedule::Step;
 
 use crate::{
-    bundle::{Bundle, Dims, Language, Role},
+    bundle::{Bundle, Dims, Language, Role, MOTION_COMPONENTS},
     engine::{Engine, GraphSession, Provider},
 };
 
@@ -168,6 +168,9 @@ pub trait ChunkPolicy {
     fn chunk(&mut self, req: &ChunkRequest<'_>) -> Result<Chunk, PolicyError>;
     /// Raw actions `[H, A]` in the model's units (for inpainting guidance).
     fn actions_to_model(&self, raw: ndarray::ArrayView2<'_, f32>) -> Array2<f32>;
+    /// Motion in pixels `[H, Vm, 10]` in the model's units (for inpainting guidance); `None`
+    /// when it cannot be held: an action-only bundle, or not the bundle's motion shape.
+    fn motion_to_model(&self, pixels: ndarray::ArrayView3<'_, f32>) -> Option<Array3<f32>>;
 }
 
 impl ChunkPolicy for Policy {
@@ -180,6 +183,9 @@ impl ChunkPolicy for Policy {
     fn actions_to_model(&self, raw: ndarray::ArrayView2<'_, f32>) -> Array2<f32> {
         Policy::actions_to_model(self, raw)
     }
+    fn motion_to_model(&self, pixels: ndarray::ArrayView3<'_, f32>) -> Option<Array3<f32>> {
+        motion_to_model(&self.bundle.manifest, pixels)
+    }
 }
 
 impl<P: ChunkPolicy + ?Sized> ChunkPolicy for Box<P> {
@@ -191,6 +197,9 @@ impl<P: ChunkPolicy + ?Sized> ChunkPolicy for Box<P> {
     }
     fn actions_to_model(&self, raw: ndarray::ArrayView2<'_, f32>) -> Array2<f32> {
         (**self).actions_to_model(raw)
+    }
+    fn motion_to_model(&self, pixels: ndarray::ArrayView3<'_, f32>) -> Option<Array3<f32>> {
+        (**self).motion_to_model(pixels)
     }
 }
 
@@ -216,6 +225,9 @@ pub struct Policy {
     binding: Option<bound::Bound>,
     /// On TensorRT: the largest K the engines' profiles accept (a larger K would rebuild them).
     engine_k_max: Option<usize>,
+    /// Timing only (`profile --unverified`): K > 1 without a verifier samples K candidates
+    /// and keeps the first, the cost of sampling with nothing to choose among them.
+    unverified: bool,
 }
 
 /// How [`Policy::load_with`] builds its sessions.
@@ -347,7 +359,16 @@ impl Policy {
             kept_outputs,
             binding,
             engine_k_max,
+            unverified: false,
         })
+    }
+
+    /// Lets K > 1 run without a verifier, keeping candidate 0, for timing the cost of
+    /// sampling K candidates (`profile --unverified`). Nothing chooses among them, so a run
+    /// never does this.
+    pub fn time_unverified_candidates(mut self) -> Self {
+        self.unverified = true;
+        self
     }
 
     /// Whether this policy exchanges tensors through IoBinding.
@@ -396,7 +417,12 @@ impl Policy {
                 "candidates is {k}; it must be between 1 and {MAX_CANDIDATES}"
             )));
         }
-        if k > 1 && self.verifier.is_none() {
+        if k > 1 && self.verifier.is_none() && !self.unverified && !self.dims.has_motion() {
+            return Err(PolicyError::Request(format!(
+                "{k} candidates requested, but the bundle is action-only (no [motion]), so it has no verifier to choose among them; use --candidates 1, or a bundle with motion and a verifier"
+            )));
+        }
+        if k > 1 && self.verifier.is_none() && !self.unverified {
             return Err(PolicyError::Request(format!(
                 "{k} candidates requested, but the bundle has no verifier graph to choose among them; use --candidates 1 or add [graphs] verifier"
             )));
@@ -457,6 +483,19 @@ impl Policy {
                     want.1
                 )));
             }
+            if let Some(m) = &g.motion {
+                let want = (self.dims.horizon, self.dims.motion_views, MOTION_COMPONENTS);
+                if !self.dims.has_motion() || m.dim() != want {
+                    return Err(PolicyError::Request(format!(
+                        "inpainting motion guidance is {:?}, the bundle's motion is [{}, {}, {}] (H, Vm, 10){}",
+                        m.shape(),
+                        want.0,
+                        want.1,
+                        want.2,
+                        if self.dims.has_motion() { "" } else { ": an action-only bundle takes no motion guidance" }
+                    )));
+                }
+            }
         }
         let noise = noise.draw(k, &self.dims)?;
         let mut timing = ChunkTiming::default();
@@ -514,17 +553,22 @@ impl Policy {
         let chosen = scores.as_ref().map_or(0, first_argmax);
         let m = &self.bundle.manifest;
         let a = &m.action;
-        let mo = &m.motion;
         let mut candidates_action = x_action;
         for mut row in candidates_action.lanes_mut(Axis(2)) {
             for ((v, s), o) in row.iter_mut().zip(&a.scale).zip(&a.offset) {
                 *v = *v * s + o;
             }
         }
+        // An action-only bundle has no motion: its candidates' motion is [K, H, 0, 10].
         let mut motion = x_motion.index_axis(Axis(0), chosen).to_owned();
-        for mut comp in motion.lanes_mut(Axis(2)) {
-            for ((v, s), o) in comp.iter_mut().zip(&mo.scale).zip(&mo.offset) {
-                *v = *v * s + o;
+        if let Some(mo) = &m.motion {
+            for (view, mut per_view) in motion.axis_iter_mut(Axis(1)).enumerate() {
+                let (offset, scale) = mo.affine(view);
+                for mut comp in per_view.lanes_mut(Axis(1)) {
+                    for ((v, s), o) in comp.iter_mut().zip(scale).zip(offset) {
+                        *v = *v * s + o;
+                    }
+                }
             }
         }
         let action = candidates_action.index_axis(Axis(0), chosen).to_owned();
@@ -705,6 +749,29 @@ pub fn actions_to_model(
     out
 }
 
+/// Motion in pixels `[H, Vm, 10]` to the model's units under `manifest`'s `[motion]` (the
+/// inverse of decoding); `None` for an action-only bundle or another shape.
+pub fn motion_to_model(
+    manifest: &crate::bundle::Manifest,
+    pixels: ndarray::ArrayView3<'_, f32>,
+) -> Option<Array3<f32>> {
+    let mo = manifest.motion.as_ref()?;
+    let (h, vm, c) = pixels.dim();
+    if h != manifest.action.horizon || vm != mo.views.len() || c != MOTION_COMPONENTS {
+        return None;
+    }
+    let mut out = pixels.to_owned();
+    for (view, mut per_view) in out.axis_iter_mut(Axis(1)).enumerate() {
+        let (offset, scale) = mo.affine(view);
+        for mut comp in per_view.lanes_mut(Axis(1)) {
+            for ((v, s), o) in comp.iter_mut().zip(scale).zip(offset) {
+                *v = (*v - o) / s;
+            }
+        }
+    }
+    Some(out)
+}
+
 /// Index of the first maximum; scores were checked finite.
 pub fn first_argmax(scores: &Array1<f32>) -> usize {
     let mut best = 0;
@@ -719,7 +786,7 @@ pub fn first_argmax(scores: &Array1<f32>) -> usize {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use ndarray::Array4;
+    use ndarray::{s, Array4};
 
     #[test]
     fn io_binding_only_when_every_graph_shares_a_provider() {
@@ -773,16 +840,31 @@ mod tests {
     }
 
     #[test]
-    fn seeded_noise_is_reproducible_and_action_comes_first() {
+    fn seeded_noise_is_reproducible_and_paired_across_k() {
         let dims = small_dims();
         let (a1, m1) = Noise::Seeded(5).draw(2, &dims).unwrap();
         let (a2, m2) = Noise::Seeded(5).draw(2, &dims).unwrap();
         assert_eq!((a1.clone(), m1.clone()), (a2, m2));
         let (a3, _) = Noise::Seeded(6).draw(2, &dims).unwrap();
         assert_ne!(a1, a3);
-        // One candidate is a prefix of the stream: its action values equal the first H*A draws.
-        let (a_one, _) = Noise::Seeded(5).draw(1, &dims).unwrap();
-        assert_eq!(a_one.as_slice().unwrap(), &a1.as_slice().unwrap()[..6]);
+        // Candidate k is the same at every K: K = 1 is candidate 0 of K = 2 and K = 8.
+        let (a_one, m_one) = Noise::Seeded(5).draw(1, &dims).unwrap();
+        let (a8, m8) = Noise::Seeded(5).draw(8, &dims).unwrap();
+        for (a, m) in [(&a1, &m1), (&a8, &m8)] {
+            assert_eq!(a.slice(s![..1, .., ..]), a_one);
+            assert_eq!(m.slice(s![..1, .., .., ..]), m_one);
+        }
+        assert_eq!(a8.slice(s![..2, .., ..]), a1);
+        assert_eq!(m8.slice(s![..2, .., .., ..]), m1);
+        // Candidates differ from one another, and motion is not the action stream again.
+        assert_ne!(a8.slice(s![0, .., ..]), a8.slice(s![1, .., ..]));
+        assert_ne!(m1[[0, 0, 0, 0]], a1[[0, 0, 0]]);
+        // Within a candidate the actions come first: a bundle with another motion size
+        // draws the same actions.
+        let mut wide = dims;
+        wide.motion_views = 3;
+        let (a_wide, _) = Noise::Seeded(5).draw(2, &wide).unwrap();
+        assert_eq!(a_wide, a1);
         assert_eq!(m1.shape(), &[2, 3, 1, 10]);
         let mean: f32 = m1.iter().sum::<f32>() / m1.len() as f32;
         assert!(mean.abs() < 0.5, "standard normal, mean {mean}");

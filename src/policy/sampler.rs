@@ -103,7 +103,10 @@ pub(super) fn sample<B: Backend>(
 ) -> Result<Sampled, PolicyError> {
     let k = x_action.len_of(Axis(0));
     // Inpainting needs each candidate's starting noise at every step.
-    let guidance = guidance.map(|g| (g, x_action.clone()));
+    let guidance = guidance.map(|g| {
+        let motion_noise = g.motion.as_ref().map(|_| x_motion.clone());
+        (g, x_action.clone(), motion_noise)
+    });
 
     let encoder_span = crate::stage_span!("encoder").entered();
     let t0 = Instant::now();
@@ -128,8 +131,11 @@ pub(super) fn sample<B: Backend>(
         let t0 = Instant::now();
         match &mut x {
             Candidates::Host(x_action, x_motion) => {
-                if let Some((g, eps)) = &guidance {
+                if let Some((g, eps, eps_motion)) = &guidance {
                     g.apply(x_action, eps, sigmas[i] as f32);
+                    if let Some(eps_motion) = eps_motion {
+                        g.apply_motion(x_motion, eps_motion, sigmas[i] as f32);
+                    }
                 }
                 let out = backend.velocity(x_action, x_motion, &t_buf)?;
                 euler_on_host(&out, i, step, x_action, x_motion)?;
@@ -138,7 +144,7 @@ pub(super) fn sample<B: Backend>(
         }
         timing.steps.push(t0.elapsed());
     }
-    let (mut x_action, x_motion) = match x {
+    let (mut x_action, mut x_motion) = match x {
         Candidates::Host(x_action, x_motion) => (x_action, x_motion),
         Candidates::Device(d) => {
             let (x_action, x_motion) = backend.download(d)?;
@@ -148,8 +154,11 @@ pub(super) fn sample<B: Backend>(
             (x_action, x_motion)
         }
     };
-    if let Some((g, eps)) = &guidance {
+    if let Some((g, eps, eps_motion)) = &guidance {
         g.apply(&mut x_action, eps, 0.0);
+        if let Some(eps_motion) = eps_motion {
+            g.apply_motion(&mut x_motion, eps_motion, 0.0);
+        }
     }
 
     // The verifier picks among candidates; with one candidate there is nothing to pick.
@@ -168,6 +177,12 @@ pub(super) fn sample<B: Backend>(
     Ok((x_action, x_motion, scores))
 }
 
+/// Whether candidates carry motion: `[K, H, Vm, 10]` with Vm > 0. An action-only bundle's
+/// are `[K, H, 0, 10]`, and its denoiser neither takes nor gives motion.
+pub(super) fn has_motion(x_motion: &Array4<f32>) -> bool {
+    x_motion.len_of(Axis(2)) > 0
+}
+
 /// Step `i` on the host: checks the denoiser's velocities, then `x += dt·v`.
 fn euler_on_host(
     out: &Outputs<'_>,
@@ -178,15 +193,18 @@ fn euler_on_host(
 ) -> Result<(), PolicyError> {
     let label = out.graph;
     let v_action = extract(label, &out.values, "v_action", x_action.shape())?;
-    let v_motion = extract(label, &out.values, "v_motion", x_motion.shape())?;
     finite(label, "v_action", Some(i), v_action.iter())?;
-    finite(label, "v_motion", Some(i), v_motion.iter())?;
     x_action.scaled_add(
         step.dt,
         &v_action
             .into_dimensionality::<ndarray::Ix3>()
             .map_err(|e| run_err(label, e))?,
     );
+    if !has_motion(x_motion) {
+        return Ok(());
+    }
+    let v_motion = extract(label, &out.values, "v_motion", x_motion.shape())?;
+    finite(label, "v_motion", Some(i), v_motion.iter())?;
     x_motion.scaled_add(
         step.dt,
         &v_motion

@@ -33,16 +33,85 @@ pub fn write_plot(path: &Path, title: &str, results: &[KResult]) -> Result<(), P
         .map_err(ProfilingError::Output)
 }
 
-/// The SVG document.
-pub fn svg(title: &str, results: &[KResult]) -> String {
-    let ks: Vec<f64> = results.iter().map(|r| r.k as f64).collect();
-    let p50: Vec<f64> = results.iter().map(|r| r.chunk.p50_ms).collect();
-    let p99: Vec<f64> = results.iter().map(|r| r.chunk.p99_ms).collect();
-    let mem: Vec<f64> = results
+/// Writes the comparison figure of several bundles measured in one run to `path` (`.svg`):
+/// p50 chunk latency and peak memory against K, one line per bundle.
+pub fn write_comparison(
+    path: &Path,
+    title: &str,
+    bundles: &[(&str, &[KResult])],
+) -> Result<(), ProfilingError> {
+    check_path(path)?;
+    if bundles.iter().all(|(_, r)| r.is_empty()) {
+        return Err(ProfilingError::Request(
+            "nothing was measured to plot".into(),
+        ));
+    }
+    crate::output::write_atomic("--plot", path, comparison_svg(title, bundles).as_bytes())
+        .map_err(ProfilingError::Output)
+}
+
+/// Colours of the comparison's lines, in bundle order.
+const PALETTE: [&str; 6] = [
+    "#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#17becf",
+];
+
+/// The comparison SVG: K on a shared axis (every K any bundle measured; a bundle's line
+/// skips the K it has no measurement for).
+pub fn comparison_svg(title: &str, bundles: &[(&str, &[KResult])]) -> String {
+    let mut ks: Vec<usize> = bundles
         .iter()
-        .map(|r| r.peak_rss_mib.unwrap_or(f64::NAN))
+        .flat_map(|(_, r)| r.iter().map(|x| x.k))
         .collect();
+    ks.sort_unstable();
+    ks.dedup();
+    let on_axis = |r: &[KResult], f: fn(&KResult) -> f64| -> Vec<f64> {
+        ks.iter()
+            .map(|k| r.iter().find(|x| x.k == *k).map_or(f64::NAN, f))
+            .collect()
+    };
+    let latency: Vec<Vec<f64>> = bundles
+        .iter()
+        .map(|(_, r)| on_axis(r, |x| x.chunk.p50_ms))
+        .collect();
+    let memory: Vec<Vec<f64>> = bundles
+        .iter()
+        .map(|(_, r)| on_axis(r, |x| x.peak_rss_mib.unwrap_or(f64::NAN)))
+        .collect();
+    let ks: Vec<f64> = ks.iter().map(|&k| k as f64).collect();
     let mut s = String::new();
+    header(&mut s, title);
+    panel(
+        &mut s,
+        70.0,
+        "chunk latency, p50 (ms)",
+        &ks,
+        &lines(bundles, &latency),
+    );
+    panel(
+        &mut s,
+        70.0 + PANEL_W + 90.0,
+        "peak resident memory (MiB)",
+        &ks,
+        &lines(bundles, &memory),
+    );
+    s.push_str("</svg>\n");
+    s
+}
+
+/// One named, coloured line per bundle.
+fn lines<'a>(
+    bundles: &[(&'a str, &[KResult])],
+    values: &'a [Vec<f64>],
+) -> Vec<(&'a str, &'static str, &'a [f64])> {
+    bundles
+        .iter()
+        .zip(values)
+        .enumerate()
+        .map(|(i, ((name, _), v))| (*name, PALETTE[i % PALETTE.len()], v.as_slice()))
+        .collect()
+}
+
+fn header(s: &mut String, title: &str) {
     let _ = writeln!(
         s,
         r#"<svg xmlns="http://www.w3.org/2000/svg" width="{W}" height="{H}" viewBox="0 0 {W} {H}" font-family="sans-serif" font-size="12">"#
@@ -54,6 +123,19 @@ pub fn svg(title: &str, results: &[KResult]) -> String {
         W / 2.0,
         escape(title)
     );
+}
+
+/// The SVG document.
+pub fn svg(title: &str, results: &[KResult]) -> String {
+    let ks: Vec<f64> = results.iter().map(|r| r.k as f64).collect();
+    let p50: Vec<f64> = results.iter().map(|r| r.chunk.p50_ms).collect();
+    let p99: Vec<f64> = results.iter().map(|r| r.chunk.p99_ms).collect();
+    let mem: Vec<f64> = results
+        .iter()
+        .map(|r| r.peak_rss_mib.unwrap_or(f64::NAN))
+        .collect();
+    let mut s = String::new();
+    header(&mut s, title);
     panel(
         &mut s,
         70.0,

@@ -47,7 +47,9 @@ pub struct KResult {
 /// A whole sweep.
 #[derive(Debug, Clone, Serialize)]
 pub struct SweepReport {
-    /// Bundle name.
+    /// The bundle's manifest name.
+    pub name: String,
+    /// Bundle name, directory and instruction.
     pub bundle: String,
     /// Execution provider per graph (with the fallback reason, if any).
     pub providers: Vec<(String, String, Option<String>)>,
@@ -65,6 +67,9 @@ pub struct SweepReport {
     pub budget: Option<BudgetChoice>,
     /// Ctrl-C stopped the sweep: `results` holds the K values measured before it.
     pub interrupted: bool,
+    /// K > 1 was timed without a verifier (`--unverified`): K candidates sampled, the
+    /// first kept.
+    pub unverified: bool,
 }
 
 /// The outcome of `--latency-budget`.

@@ -631,6 +631,12 @@ impl ChunkPolicy for RemotePolicy {
     fn actions_to_model(&self, raw: ndarray::ArrayView2<'_, f32>) -> Array2<f32> {
         crate::policy::actions_to_model(&self.bundle.manifest, raw)
     }
+
+    fn motion_to_model(&self, pixels: ndarray::ArrayView3<'_, f32>) -> Option<Array3<f32>> {
+        // Only a mowam server takes motion guidance (`mowam/guidance_motion`).
+        self.info.mowam.as_ref()?;
+        crate::policy::motion_to_model(&self.bundle.manifest, pixels)
+    }
 }
 
 #[cfg(test)]

@@ -11,7 +11,8 @@ use crate::{
 };
 
 /// Version of mowam's extensions to openpi's protocol (the `mowam/…` keys); metadata says it.
-pub const PROTOCOL: u64 = 1;
+/// 2 added `mowam/guidance_motion`.
+pub const PROTOCOL: u64 = 2;
 
 /// Prefix of an image key: `observation/<view>`.
 pub const IMAGE_PREFIX: &str = "observation/";
@@ -21,13 +22,14 @@ pub const STATE_KEY: &str = "observation/state";
 pub const PROMPT_KEY: &str = "prompt";
 
 /// The optional keys a mowam server takes besides the observation.
-pub const EXTENSION_KEYS: [&str; 8] = [
+pub const EXTENSION_KEYS: [&str; 9] = [
     "mowam/candidates",
     "mowam/seed",
     "mowam/noise_action",
     "mowam/noise_motion",
     "mowam/guidance_actions",
     "mowam/guidance_weights",
+    "mowam/guidance_motion",
     "mowam/step",
     "mowam/time_ns",
 ];
@@ -79,7 +81,7 @@ pub fn metadata(
         ("state_dim", Value::from(m.observation.state_dim)),
         ("action_horizon", Value::from(m.action.horizon)),
         ("action_dim", Value::from(m.action.dim)),
-        ("motion_views", strings(&m.motion.views)),
+        ("motion_views", strings(m.motion_views())),
         ("execute", Value::from(m.control.execute)),
         ("control_rate_hz", Value::from(m.control.rate_hz)),
         ("instructions", strings(&instructions)),
@@ -161,7 +163,7 @@ pub fn check_metadata(value: &Value, bundle: &Bundle, prompt: &str) -> Result<Se
     same(
         "motion_views",
         show(strings("motion_views")),
-        format!("{:?}", man.motion.views),
+        format!("{:?}", man.motion_views()),
     );
     same(
         "control_rate_hz",
@@ -272,6 +274,12 @@ pub fn encode_request(
                 "mowam/guidance_weights".into(),
                 NdArray::from_f32(g.weights.view()).to_value(),
             ));
+            if let Some(m) = &g.motion {
+                entries.push((
+                    "mowam/guidance_motion".into(),
+                    NdArray::from_f32(m.view()).to_value(),
+                ));
+            }
         }
         entries.push(("mowam/step".into(), Value::from(e.step)));
         entries.push(("mowam/time_ns".into(), Value::from(e.time_ns)));
@@ -460,14 +468,40 @@ pub fn decode_request(bytes: &[u8], bundle: &Bundle) -> Result<Request, String> 
                     weights[i]
                 ));
             }
-            Some(Guidance { actions, weights })
+            let motion = match array("mowam/guidance_motion")? {
+                None => None,
+                Some(_) if !d.has_motion() => {
+                    return Err("mowam/guidance_motion was given, but the server's bundle is action-only (no [motion]); send no motion guidance".into())
+                }
+                Some(mo) => {
+                    let motion: Array3<f32> = shaped::<Ix3>(
+                        mo.to_f32("mowam/guidance_motion").map_err(|e| e.0)?,
+                        "mowam/guidance_motion",
+                        &[d.horizon, d.motion_views, MOTION_COMPONENTS],
+                    )?;
+                    if let Some(i) = motion.iter().position(|v| !v.is_finite()) {
+                        return Err(format!(
+                            "mowam/guidance_motion holds a non-finite value at flat index {i}"
+                        ));
+                    }
+                    Some(motion)
+                }
+            };
+            Some(Guidance {
+                actions,
+                weights,
+                motion,
+            })
         }
-        _ => {
+        (None, Some(_)) | (Some(_), None) => {
             return Err(
                 "give both mowam/guidance_actions and mowam/guidance_weights, or neither".into(),
             )
         }
     };
+    if guidance.is_none() && array("mowam/guidance_motion")?.is_some() {
+        return Err("mowam/guidance_motion needs mowam/guidance_actions and mowam/guidance_weights (its rows take their weights)".into());
+    }
     Ok(Request {
         obs,
         instruction,
@@ -696,6 +730,61 @@ mod tests {
         assert_eq!(r.obs.state, observation(&b).state);
         assert_eq!((r.instruction, r.candidates, r.seed), (0, Some(2), Some(9)));
         assert_eq!((r.step, r.time_ns), (Some(41), Some(5)));
+    }
+
+    #[test]
+    fn motion_guidance_rides_with_the_action_guidance() {
+        let b = tiny();
+        let d = b.dims;
+        let g = Guidance::ramp(
+            Array2::from_shape_fn((d.horizon, d.action_dim), |(i, j)| (i + j) as f32 * 0.1),
+            2,
+            5,
+        )
+        .with_motion(Array3::from_shape_fn(
+            (d.horizon, d.motion_views, MOTION_COMPONENTS),
+            |(i, _, c)| (i * 10 + c) as f32 * 0.01,
+        ));
+        let bytes = encode_request(
+            &observation(&b),
+            &b.manifest.observation.views,
+            &b.instructions[0].text,
+            Some(Extensions {
+                candidates: 2,
+                noise: &Noise::Seeded(1),
+                guidance: Some(&g),
+                step: 3,
+                time_ns: 0,
+            }),
+        );
+        let r = decode_request(&bytes, &b).unwrap();
+        assert_eq!(r.guidance.as_ref(), Some(&g));
+
+        // Motion guidance alone, of the wrong shape, or non-finite: refused by name.
+        let motion = |m: Array3<f32>| NdArray::from_f32(m.view()).to_value();
+        let e = decoded(&b, |m| {
+            set(
+                m,
+                "mowam/guidance_motion",
+                motion(Array3::zeros((d.horizon, d.motion_views, 10))),
+            )
+        })
+        .unwrap_err();
+        assert!(e.contains("needs mowam/guidance_actions"), "{e}");
+        let with = |bad: Array3<f32>| {
+            let mut map = match wire::unpack(&bytes).unwrap() {
+                Value::Map(m) => m,
+                _ => unreachable!(),
+            };
+            set(&mut map, "mowam/guidance_motion", motion(bad));
+            decode_request(&wire::pack(&Value::Map(map)), &b).unwrap_err()
+        };
+        let e = with(Array3::zeros((d.horizon, d.motion_views + 1, 10)));
+        assert!(e.contains("mowam/guidance_motion"), "{e}");
+        let mut nan = Array3::zeros((d.horizon, d.motion_views, 10));
+        nan[[1, 0, 2]] = f32::NAN;
+        let e = with(nan);
+        assert!(e.contains("non-finite"), "{e}");
     }
 
     #[test]

@@ -27,6 +27,9 @@ pub const REACH_TOLERANCE: f64 = 0.03;
 pub const REACH_HEIGHT: f64 = 0.03;
 /// How far (m) toward +y the block must move for the push task.
 pub const PUSH_DISTANCE: f64 = 0.06;
+/// How far (m) above its height at reset the held cube's centre must be for the pick task:
+/// its own height, so the cube's bottom is well clear of the table, not just closed on.
+pub const LIFT_HEIGHT: f64 = 0.05;
 
 /// A task and its instruction.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -37,6 +40,8 @@ pub enum Task {
     ReachGreenBall,
     /// Push the blue block at least [`PUSH_DISTANCE`] toward the robot's left (+y).
     PushBlueBlockLeft,
+    /// Grasp the red cube and lift it at least [`LIFT_HEIGHT`] while holding it.
+    PickUpRedCube,
 }
 
 /// A task-level failure: an unknown task, or a scene without the task's object.
@@ -85,11 +90,12 @@ fn known_list() -> String {
 }
 
 impl Task {
-    /// Every task, in a fixed order.
-    pub const ALL: [Task; 3] = [
+    /// Every task, in a fixed order (new tasks go at the end: indices are stable).
+    pub const ALL: [Task; 4] = [
         Task::ReachRedCube,
         Task::PushBlueBlockLeft,
         Task::ReachGreenBall,
+        Task::PickUpRedCube,
     ];
 
     /// The instruction text (as listed in the bundle).
@@ -98,6 +104,7 @@ impl Task {
             Task::ReachRedCube => "reach the red cube",
             Task::ReachGreenBall => "reach the green ball",
             Task::PushBlueBlockLeft => "push the blue block to the left",
+            Task::PickUpRedCube => "pick up the red cube",
         }
     }
 
@@ -115,7 +122,7 @@ impl Task {
     /// Name of the object the task is about.
     pub fn object(self) -> &'static str {
         match self {
-            Task::ReachRedCube => "red cube",
+            Task::ReachRedCube | Task::PickUpRedCube => "red cube",
             Task::ReachGreenBall => "green ball",
             Task::PushBlueBlockLeft => "blue block",
         }
@@ -126,6 +133,9 @@ impl Task {
         match self {
             Task::ReachRedCube | Task::ReachGreenBall => 100,
             Task::PushBlueBlockLeft => 140,
+            // The expert lifts the cube in 45-60 ticks (at most about 75); the rest is
+            // slack for a slower learned policy.
+            Task::PickUpRedCube => 150,
         }
     }
 
@@ -162,6 +172,7 @@ pub struct TaskMonitor {
     task: Task,
     object: usize,
     start_y: f64,
+    start_z: f64,
     done_at: Option<u64>,
     best: f64,
 }
@@ -174,13 +185,17 @@ impl TaskMonitor {
             task,
             object,
             start_y: sim.objects()[object].pose.translation.y,
+            start_z: sim.objects()[object].pose.translation.z,
             done_at: None,
             best: f64::NAN,
         })
     }
 
-    /// How far the task is now: the TCP's distance to the reach point (reach tasks), or
-    /// how far the block has moved toward +y (push), in metres.
+    /// How far the task is now, in metres: the TCP's distance to the reach point (reach
+    /// tasks), how far the block has moved toward +y (push), or how far the cube's centre
+    /// is above its height at reset (pick). The lift is not clamped at zero: a held cube
+    /// pressed below its resting height (held objects pass through the table) reads
+    /// negative.
     pub fn progress(&self, sim: &SimArm) -> f64 {
         match self.task {
             Task::ReachRedCube | Task::ReachGreenBall => {
@@ -189,6 +204,7 @@ impl TaskMonitor {
                 (tcp - nalgebra::Vector3::from(p)).norm()
             }
             Task::PushBlueBlockLeft => sim.objects()[self.object].pose.translation.y - self.start_y,
+            Task::PickUpRedCube => sim.objects()[self.object].pose.translation.z - self.start_z,
         }
     }
 
@@ -200,6 +216,7 @@ impl TaskMonitor {
             Task::PushBlueBlockLeft => {
                 !sim.objects()[self.object].grasped && progress >= PUSH_DISTANCE
             }
+            Task::PickUpRedCube => sim.objects()[self.object].grasped && progress >= LIFT_HEIGHT,
         }
     }
 
@@ -207,7 +224,7 @@ impl TaskMonitor {
     pub fn update(&mut self, sim: &SimArm) -> bool {
         let progress = self.progress(sim);
         let better = match self.task {
-            Task::PushBlueBlockLeft => progress > self.best,
+            Task::PushBlueBlockLeft | Task::PickUpRedCube => progress > self.best,
             _ => progress < self.best,
         };
         if better || self.best.is_nan() {
@@ -220,7 +237,8 @@ impl TaskMonitor {
     }
 
     /// The best [`progress`](Self::progress) seen by [`update`](Self::update): the
-    /// closest approach (reach) or the furthest push (m); NaN before the first update.
+    /// closest approach (reach), the furthest push or the highest lift (m); NaN before the
+    /// first update.
     pub fn best_progress(&self) -> f64 {
         self.best
     }
@@ -246,6 +264,11 @@ mod tests {
             assert_eq!(Task::parse(t.text()).unwrap(), t);
         }
         assert_eq!(Task::parse("reach-red-cube").unwrap(), Task::ReachRedCube);
+        assert_eq!(
+            Task::parse("pick-up-red-cube").unwrap(),
+            Task::PickUpRedCube
+        );
+        assert_eq!(Task::ALL[3], Task::PickUpRedCube, "existing indices moved");
         let e = Task::parse("fly away").unwrap_err().to_string();
         assert!(
             e.contains("fly away") && e.contains("reach the red cube"),

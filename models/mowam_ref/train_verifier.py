@@ -1,0 +1,704 @@
+"""Train a new verifier for an existing bundle on the policy's own candidates.
+
+    python -m mowam_ref.train_verifier --model BUNDLE --data TRAIN --val VAL --out DIR
+        [--name NAME] [--cache-dir DIR] [--frames-per-episode 8] [--candidates 16] [--seed 0]
+        [--loss listnet|ranknet] [--tau 0.1] [--pair-margin 0.05] [--perturb-weight 0.2]
+        [--steps 2000] [--batch 16] [--lr 1e-3] [--threads 1] [--held DIR] [--report FILE]
+
+The committed verifier of mowam-mini was trained to rank a demonstration above reduced,
+shifted and truncated copies of it; on the policy's own candidates it is at chance
+(models/README.md, "Verifier evaluation"). This trains a fresh `model.Verifier` on what it
+has to rank at run time, and writes a copy of BUNDLE with only verifier.onnx replaced:
+
+1. Features and candidates come from the bundle itself, with onnxruntime: per sampled frame
+   of a `mowam-run collect` set, the encoder's outputs (the verifier graph's pass-through
+   inputs, `obs_pooled` for the reference model), the instruction the bundle ships, and K
+   candidates from the bundle's denoiser (`reference_sampler.infer`, seeded noise
+   `verifier_eval.candidate_noise`); their final x_motion (model units) is what the verifier
+   sees at run time. The target of each candidate is its ADE in pixels to the demonstrated
+   chunk (the trainer's target, `dataset.Demonstrations.chunks`), computed as
+   `verifier_eval.ade_px` does. All of it is cached to one .npz per (bundle, data, frames,
+   K, seed), so the graphs run once.
+2. The verifier (`model.Verifier`, sizes of the bundle's own verifier by default) is trained
+   with a ranking loss over each frame's K candidates ordered by ADE: ListNet (cross-entropy
+   of softmax(score) against softmax(-ADE / tau)) or RankNet (logistic loss on every pair
+   whose ADE differs by more than --pair-margin px), plus, at --perturb-weight, a logistic
+   ranking of the demonstration above its `losses.motion_negatives` (the old verifier's
+   training task), so clearly bad motion is still rejected.
+3. The checkpoint with the best per-frame pairwise AUC on --val (never the training frames)
+   is exported with `export.VerifierGraph` / `export.export_graph` (same input and output
+   names, dtypes and symbolic K as the bundle's verifier; checked against torch at K = 1, 2,
+   5), into a copy of the bundle: every file copied, verifier.onnx replaced, the manifest's
+   `name` changed, a header comment added, checksums rewritten (`manifest.rewrite_checksums`),
+   then loaded with `reference_sampler.load_bundle` and run at K = 4.
+
+--held DIR scores a held-out set with the old and the new verifier on the same candidates
+(the frames and noise `verifier_eval` uses for --samples 4 --seed 0 --candidates 8) and
+reports both, with bootstrap intervals over frames; nothing is selected on it.
+
+Needs torch, onnx, onnxscript, onnxruntime and numpy (the export env).
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import logging
+import math
+import re
+import shutil
+import sys
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from . import reference_sampler as rs
+from . import verifier_eval as ve
+from .manifest import MANIFEST, read_manifest, rewrite_checksums
+
+CACHE_VERSION = 1
+
+
+# ---- candidate cache (onnxruntime + numpy) ---------------------------------------------
+
+
+def encode(bundle: rs.Bundle, images, raw_state, lang, mask) -> dict[str, np.ndarray]:
+    """The encoder's outputs for one observation, fed as reference_sampler.infer feeds it."""
+    runtime = {"images": images[None], "lang": lang, "lang_mask": mask, "state": rs.normalise_state(bundle, raw_state)}
+    enc = bundle.sessions["encoder"]
+    names = [o.name for o in enc.get_outputs()]
+    return dict(zip(names, enc.run(names, {n: runtime[n] for n in bundle.inputs["encoder"]})))
+
+
+def bundle_key(bundle: rs.Bundle) -> str:
+    """What the cached candidates depend on: the encoder, denoiser and instruction files and
+    the manifest's numbers (normalisers, sampler), not the verifier."""
+    m = bundle.manifest
+    sums = {k: v for k, v in m.get("checksums", {}).items() if k != m["graphs"].get("verifier")}
+    parts = {s: m[s] for s in ("observation", "action", "motion", "sampler") if s in m}
+    return hashlib.sha256(json.dumps([sums, parts], sort_keys=True).encode()).hexdigest()[:16]
+
+
+def verifier_feature_names(bundle: rs.Bundle) -> list[str]:
+    """The encoder outputs the bundle's verifier takes (obs_pooled for the reference model)."""
+    return list(bundle.passthrough["verifier"])
+
+
+def build_cache(bundle: rs.Bundle, data: Path, per_episode: int, k: int, seed: int, log=print) -> dict[str, np.ndarray]:
+    """Frames `verifier_eval.sample_frames(demo, per_episode, seed)` of `data`, each with the
+    verifier's encoder features, the demonstrated chunk and K policy candidates."""
+    demo, _ = ve.load_data(bundle, Path(data))
+    frames = ve.sample_frames(demo, per_episode, seed)
+    positive = ve.positive_motion(demo, frames)  # px [B, H, Vm, 10]
+    scorer = ve.Scorer(bundle)
+    texts = [e["text"] for e in bundle.section("language")["instructions"]]
+    langs = {t: rs.load_instruction(bundle, t) for t in demo.instructions}
+    feats = {n: [] for n in verifier_feature_names(bundle)}
+    cand, old, task, start = [], [], [], time.perf_counter()
+    for i, f in enumerate(frames):
+        text = demo.texts[demo.frame_episode[f]]
+        lang, mask = langs[text]
+        images, raw_state = demo.images[f], demo.state[f]
+        encoded = encode(bundle, images, raw_state, lang, mask)
+        for n in feats:
+            feats[n].append(encoded[n][0])
+        chunk = rs.infer(bundle, images, raw_state, lang, mask, *ve.candidate_noise(bundle, k, seed, i))
+        cand.append(chunk.x_motion)
+        old.append(chunk.scores)
+        task.append(texts.index(text))
+        if log and (i + 1) % 50 == 0:
+            rate = (time.perf_counter() - start) / (i + 1)
+            log(f"  {data}: {i + 1}/{len(frames)} frames, {rate:.2f} s/frame, ~{rate * (len(frames) - i - 1) / 60:.1f} min left")
+    cand = np.stack(cand).astype(np.float32)  # [B, K, H, Vm, 10] model units
+    cand_px = scorer.denormalise(cand)
+    out = {
+        "frames": frames.astype(np.int64),
+        "episode": demo.frame_episode[frames].astype(np.int64),
+        "step": demo.frame_step[frames].astype(np.int64),
+        "task": np.array(task, np.int64),
+        "demo_px": positive.astype(np.float32),
+        "candidates": cand,
+        "ade": ve.ade_px(cand_px, positive[:, None]).astype(np.float32),
+        "path_px": ve.path_length_px(cand_px).astype(np.float32),
+        "old_scores": np.stack(old).astype(np.float32),
+    }
+    out.update({f"feat_{n}": np.stack(v).astype(np.float32) for n, v in feats.items()})
+    return out
+
+
+def cached(bundle: rs.Bundle, data: Path, per_episode: int, k: int, seed: int, cache_dir: Path | None, log=print) -> dict[str, np.ndarray]:
+    """build_cache, read from / written to cache_dir when given."""
+    meta = {"version": CACHE_VERSION, "bundle": bundle_key(bundle), "data": str(Path(data).resolve()), "per_episode": per_episode, "k": k, "seed": seed}
+    path = None
+    if cache_dir is not None:
+        tag = hashlib.sha256(json.dumps(meta, sort_keys=True).encode()).hexdigest()[:12]
+        path = Path(cache_dir) / f"candidates-{Path(data).name}-{tag}.npz"
+        if path.is_file():
+            with np.load(path) as f:
+                if json.loads(str(f["meta"])) == meta:
+                    log(f"candidates of {data}: cached in {path}")
+                    return {n: f[n] for n in f.files if n != "meta"}
+    log(f"candidates of {data}: {per_episode} frames per episode, K = {k}, seed {seed}")
+    out = build_cache(bundle, data, per_episode, k, seed, log)
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp.npz")
+        np.savez(tmp, meta=np.array(json.dumps(meta, sort_keys=True)), **out)
+        tmp.replace(path)
+        log(f"  wrote {path}")
+    return out
+
+
+# ---- candidate-level statistics (numpy) ------------------------------------------------
+
+
+def candidate_stats(scores: np.ndarray, ade: np.ndarray, path_px: np.ndarray | None = None) -> dict:
+    """verifier_eval's policy-sample figures for scores/ADE [B, K], plus per-frame values
+    (for bootstrap intervals)."""
+    rho = np.array([ve.spearman(s, -a) for s, a in zip(scores, ade)])
+    auc, agree, pairs = [], 0.0, 0
+    for s, a in zip(scores, ade):
+        g, n = ve.pairwise_auc(s, a)
+        agree, pairs = agree + g, pairs + n
+        auc.append(g / n if n else math.nan)
+    auc = np.array(auc)
+    chosen = ade[np.arange(len(ade)), np.argmax(scores, axis=1)]
+    out = {
+        "frames": int(len(ade)),
+        "candidates": int(ade.shape[1]),
+        "spearman_mean": ve.nanmean(rho),
+        "auc_mean": ve.nanmean(auc),
+        "auc_pooled": agree / pairs if pairs else math.nan,
+        "pairs": pairs,
+        "ade_chosen_px": float(chosen.mean()),
+        "ade_mean_px": float(ade.mean()),
+        "ade_best_px": float(ade.min(axis=1).mean()),
+        "_rho": rho,
+        "_auc": auc,
+        "_chosen": chosen,
+    }
+    if path_px is not None:
+        out["spearman_score_vs_path_length"] = ve.nanmean([ve.spearman(s, p) for s, p in zip(scores, path_px)])
+    return out
+
+
+def bootstrap_ci(values: np.ndarray, seed: int = 0, n: int = 4000) -> list[float]:
+    """95 % percentile interval of the mean over frames (frames are independent scenes)."""
+    v = np.asarray(values, np.float64)
+    v = v[np.isfinite(v)]
+    if len(v) < 2:
+        return [math.nan, math.nan]
+    rng = np.random.default_rng(seed)
+    means = v[rng.integers(0, len(v), (n, len(v)))].mean(axis=1)
+    return [float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))]
+
+
+def medoid_pick(candidates_px: np.ndarray) -> np.ndarray:
+    """Index of the candidate with the least mean ADE to the others (a consensus pick that
+    needs every candidate at once; a reference, not something a per-candidate verifier does)."""
+    b, k = candidates_px.shape[:2]
+    d = np.stack([ve.ade_px(candidates_px, candidates_px[:, j : j + 1]) for j in range(k)], axis=-1)  # [B, K, K]
+    return d.sum(axis=-1).argmin(axis=-1)
+
+
+def public(stats: dict) -> dict:
+    return {k: v for k, v in stats.items() if not k.startswith("_")}
+
+
+# ---- training (torch) ------------------------------------------------------------------
+
+
+def verifier_config(bundle: rs.Bundle, feats: dict[str, np.ndarray], hidden: int | None, heads: int, layers: int | None):
+    """A ModelConfig with the bundle's interface sizes and the verifier's sizes: hidden and
+    layers as the bundle's verifier.onnx has them (read from its initializers) unless given."""
+    from .config import ModelConfig
+
+    import onnx
+
+    proto = onnx.load(str(bundle.path / bundle.manifest["graphs"]["verifier"]), load_external_data=False)
+    init = {i.name: list(i.dims) for i in proto.graph.initializer}
+    if hidden is None:
+        hidden = init.get("model.verifier.cls", [0, 0, 64])[-1]
+    if layers is None:
+        found = {int(m.group(1)) for n in init for m in [re.match(r"model\.verifier\.layers\.(\d+)\.", n)] if m}
+        layers = max(found) + 1 if found else 2
+    d = bundle.dims
+    views = list(bundle.section("motion")["views"])
+    if set(feats) != {"obs_pooled"}:
+        raise SystemExit(f"the verifier takes {sorted(feats)}; model.Verifier takes obs_pooled only")
+    return ModelConfig(
+        views=d["V"],
+        height=d["height"],
+        width=d["width"],
+        state_dim=d["state_dim"],
+        lang_tokens=d["L"],
+        lang_dim=d["D"],
+        action_dim=d["A"],
+        horizon=d["H"],
+        motion_views=len(views),
+        motion_view_names=tuple(views),
+        hidden_video=int(feats["obs_pooled"].shape[-1]),
+        verifier_hidden=int(hidden),
+        verifier_heads=int(heads),
+        verifier_layers=int(layers),
+    )
+
+
+@dataclass
+class TrainSettings:
+    """The optimisation settings (the CLI's defaults)."""
+
+    seed: int = 0
+    loss: str = "listnet"  # or "ranknet"
+    tau: float = 0.1  # ListNet target temperature (px of ADE)
+    pair_margin: float = 0.05  # RankNet: pairs closer than this (px) are skipped
+    perturb_weight: float = 0.2  # demo-vs-perturbation ranking (0: off)
+    steps: int = 2000
+    batch: int = 16  # frames per step, each with its K candidates
+    lr: float = 1e-3
+    weight_decay: float = 0.01
+    eval_every: int = 100
+    features: str = "raw"  # "raw": the motion as given; "track": plus each step's cumulative centre offset
+    step_embed_std: float = 0.0  # > 0: re-initialise the verifier's step embedding at this std
+
+
+TRACK_PX = 2.0  # scale of the cumulative centre track feature (pixels per unit)
+
+
+def scored_verifier_class():
+    """The exported module (built on first use so the module imports without torch)."""
+    import torch
+    from torch import nn
+
+    from .model import Verifier
+
+    class ScoredVerifier(nn.Module):
+        """model.Verifier, optionally on the motion plus its cumulative centre track (what an
+        ADE is made of): `track` appends cumsum(dc) in pixels / TRACK_PX per step, computed
+        inside the graph from the model-unit motion with the bundle's [motion] normaliser.
+        `score` is what export.VerifierGraph calls."""
+
+        def __init__(self, cfg, features: str, offset, scale):
+            super().__init__()
+            if features not in ("raw", "track"):
+                raise ValueError(f"features {features!r}: expected raw or track")
+            self.features = features
+            extra = 2 if features == "track" else 0
+            self.verifier = Verifier(replace(cfg, motion_dim=cfg.motion_dim + extra))
+            self.register_buffer("offset", torch.as_tensor(offset, dtype=torch.float32)[:2].clone())
+            self.register_buffer("scale", torch.as_tensor(scale, dtype=torch.float32)[:2].clone())
+
+        def forward(self, motion, lang, lang_mask, obs_pooled):
+            if self.features == "track":
+                dc = motion[..., 0:2] * self.scale + self.offset  # [N, H, Vm, 2] px
+                motion = torch.cat([motion, dc.cumsum(dim=1) / TRACK_PX], dim=-1)
+            return self.verifier(motion, lang, lang_mask, obs_pooled)
+
+        def score(self, motion, lang, lang_mask, obs_pooled):
+            return self(motion, lang, lang_mask, obs_pooled)
+
+    return ScoredVerifier
+
+
+class Trainer:
+    """Batches of frames from a cache, the ranking losses, and validation scoring."""
+
+    def __init__(self, cfg, bundle: rs.Bundle, args: TrainSettings, log=print):
+        import torch
+
+        from .losses import MotionNormalizer
+
+        self.torch = torch
+        self.args = args
+        self.log = log or (lambda s: None)
+        torch.manual_seed(args.seed)
+        mot = bundle.section("motion")
+        offset, scale = rs._f32(mot["offset"]), rs._f32(mot["scale"])
+        self.model = scored_verifier_class()(cfg, args.features, offset, scale)
+        if args.step_embed_std > 0:
+            with torch.no_grad():
+                self.model.verifier.step_embed.normal_(0.0, args.step_embed_std)
+        self.normalizer = MotionNormalizer(offset, scale)
+        texts = [e["text"] for e in bundle.section("language")["instructions"]]
+        pairs = [rs.load_instruction(bundle, t) for t in texts]
+        self.lang = torch.from_numpy(np.concatenate([p[0] for p in pairs]))  # [T, L, D]
+        self.mask = torch.from_numpy(np.concatenate([p[1] for p in pairs]))  # [T, L]
+
+    def scores(self, cache: dict, idx: np.ndarray, motion=None):
+        """Scores [B, K'] of motion [B, K', H, Vm, 10] (model units; default the candidates)."""
+        torch = self.torch
+        m = torch.from_numpy(cache["candidates"][idx]) if motion is None else motion
+        b, k = m.shape[:2]
+        task = torch.from_numpy(cache["task"][idx]).repeat_interleave(k)
+        pooled = torch.from_numpy(cache["feat_obs_pooled"][idx]).repeat_interleave(k, dim=0)
+        s = self.model(m.reshape(b * k, *m.shape[2:]), self.lang[task], self.mask[task], pooled)
+        return s.reshape(b, k)
+
+    def losses(self, cache: dict, idx: np.ndarray, gen) -> dict:
+        torch = self.torch
+        F = torch.nn.functional
+        a = self.args
+        ade = torch.from_numpy(cache["ade"][idx])
+        s = self.scores(cache, idx)
+        out = {}
+        if a.loss == "listnet":
+            target = torch.softmax(-ade / a.tau, dim=1)
+            out["rank"] = -(target * torch.log_softmax(s, dim=1)).sum(dim=1).mean()
+        else:  # ranknet: closer candidate above, on every pair more than pair_margin px apart
+            diff_ade = ade[:, None, :] - ade[:, :, None]  # [B, i, j] = ade_j - ade_i
+            keep = (diff_ade > a.pair_margin).float()  # i closer than j
+            ds = s[:, :, None] - s[:, None, :]  # s_i - s_j
+            out["rank"] = (F.softplus(-ds) * keep).sum() / keep.sum().clamp(min=1.0)
+        if a.perturb_weight > 0:
+            from .losses import motion_negatives
+
+            demo = torch.from_numpy(cache["demo_px"][idx])
+            negs = torch.stack(list(motion_negatives(demo, gen).values()), dim=1)  # [B, 3, H, Vm, 10]
+            real = ((negs - demo[:, None]).abs().amax(dim=(2, 3, 4)) >= ve.SAME_PX).float()
+            both = self.normalizer.normalize(torch.cat([demo[:, None], negs], dim=1))
+            sp = self.scores(cache, idx, both)
+            term = F.softplus(-(sp[:, :1] - sp[:, 1:]))
+            out["perturb"] = (term * real).sum() / real.sum().clamp(min=1.0)
+        out["total"] = out["rank"] + a.perturb_weight * out.get("perturb", 0.0)
+        return out
+
+    def score_all(self, cache: dict, batch: int = 64) -> np.ndarray:
+        torch = self.torch
+        self.model.eval()
+        with torch.no_grad():
+            out = [self.scores(cache, np.arange(i, min(i + batch, len(cache["ade"])))).numpy() for i in range(0, len(cache["ade"]), batch)]
+        self.model.train()
+        return np.concatenate(out)
+
+    def perturb_accuracy(self, cache: dict, seed: int) -> dict:
+        """P(score(demo) > score(neg)) per kind of losses.motion_negatives on a cache's frames."""
+        torch = self.torch
+        from .losses import motion_negatives
+
+        demo = torch.from_numpy(cache["demo_px"])
+        negs = motion_negatives(demo, torch.Generator().manual_seed(seed))
+        kinds = list(negs)
+        both = self.normalizer.normalize(torch.stack([demo] + [negs[k] for k in kinds], dim=1))
+        self.model.eval()
+        with torch.no_grad():
+            s = torch.cat([self.scores(cache, np.arange(i, min(i + 64, len(demo))), both[i : i + 64]) for i in range(0, len(demo), 64)])
+        self.model.train()
+        out = {}
+        for j, k in enumerate(kinds):
+            real = (negs[k] - demo).abs().amax(dim=(1, 2, 3)) >= ve.SAME_PX
+            m = (s[:, 0] - s[:, 1 + j])[real].numpy()
+            out[k] = float(((m > 0).sum() + 0.5 * (m == 0).sum()) / len(m)) if len(m) else math.nan
+        return out
+
+    def fit(self, train: dict, val: dict) -> dict:
+        torch = self.torch
+        a = self.args
+        opt = torch.optim.AdamW(self.model.parameters(), lr=a.lr, weight_decay=a.weight_decay)
+        warm = max(1, a.steps // 20)
+        sched = torch.optim.lr_scheduler.LambdaLR(
+            opt, lambda i: min(1.0, (i + 1) / warm) * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(i, a.steps) / a.steps)))
+        )
+        rng = np.random.default_rng(a.seed)
+        gen = torch.Generator().manual_seed(a.seed)
+        n = len(train["ade"])
+        history, best, best_state = [], None, None
+        running, start = {}, time.perf_counter()
+        for step in range(1, a.steps + 1):
+            idx = rng.choice(n, size=min(a.batch, n), replace=False)
+            losses = self.losses(train, idx, gen)
+            opt.zero_grad()
+            losses["total"].backward()
+            torch.nn.utils.clip_grad_norm_(self.model.parameters(), 1.0)
+            opt.step()
+            sched.step()
+            for k, v in losses.items():
+                running[k] = running.get(k, 0.0) + float(v.detach())
+            if step % a.eval_every == 0 or step == a.steps:
+                stats = candidate_stats(self.score_all(val), val["ade"], val["path_px"])
+                row = {
+                    "step": step,
+                    "minutes": (time.perf_counter() - start) / 60,
+                    **{f"train_{k}": v / a.eval_every for k, v in running.items()},
+                    "val_auc_mean": stats["auc_mean"],
+                    "val_spearman": stats["spearman_mean"],
+                    "val_ade_chosen_px": stats["ade_chosen_px"],
+                    "val_length_rho": stats["spearman_score_vs_path_length"],
+                }
+                running = {}
+                history.append(row)
+                self.log(
+                    f"step {step}: loss {row['train_total']:.4f} (rank {row['train_rank']:.4f}"
+                    + (f", perturb {row['train_perturb']:.4f}" if "train_perturb" in row else "")
+                    + f"); val AUC {stats['auc_mean']:.3f}, Spearman {stats['spearman_mean']:.3f}, "
+                    f"chosen ADE {stats['ade_chosen_px']:.3f} px (random {stats['ade_mean_px']:.3f}, best {stats['ade_best_px']:.3f}), "
+                    f"length rho {stats['spearman_score_vs_path_length']:.2f}; {row['minutes']:.1f} min"
+                )
+                if best is None or stats["auc_mean"] > best["val_auc_mean"]:
+                    best = row
+                    best_state = {k: v.detach().clone() for k, v in self.model.state_dict().items()}
+        self.model.load_state_dict(best_state)
+        self.model.eval()
+        return {"history": history, "best": best}
+
+
+# ---- export ----------------------------------------------------------------------------
+
+
+def export_verifier(verifier, cfg, path: Path, doc: str, cache: dict, lang, mask) -> float:
+    """verifier.onnx of a ScoredVerifier (it has the `score` that export.VerifierGraph calls)
+    through export.export_graph; returns the max |torch - onnxruntime| at K = 1, 2, 5 on real
+    candidates."""
+    import onnx
+    import onnxruntime as ort
+    import torch
+
+    from .export import VerifierGraph, export_graph
+
+    verifier.eval()
+    t = int(cache["task"][0])
+    example = (
+        torch.from_numpy(cache["candidates"][0, :2]),
+        lang[t : t + 1],
+        mask[t : t + 1],
+        torch.from_numpy(cache["feat_obs_pooled"][:1]),
+    )
+    proto = export_graph("verifier", VerifierGraph(verifier).eval(), example, cfg)
+    proto.producer_name = "mowam_ref.train_verifier"
+    proto.doc_string = doc
+    onnx.save_model(proto, path)
+    onnx.checker.check_model(str(path), full_check=True)
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = 1
+    sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    worst = 0.0
+    pool = cache["candidates"].reshape(-1, *cache["candidates"].shape[2:])  # candidates of every frame
+    for i, k in enumerate((1, 2, 5)):
+        f = i % len(cache["ade"])
+        t = int(cache["task"][f])
+        motion = np.resize(pool, (k, *pool.shape[1:]))  # K = 5 may exceed one frame's K
+        args = (torch.from_numpy(motion), lang[t : t + 1], mask[t : t + 1], torch.from_numpy(cache["feat_obs_pooled"][f : f + 1]))
+        with torch.no_grad():
+            expected = verifier(*args).numpy()
+        (got,) = sess.run(["score"], {n: x.numpy() for n, x in zip(["motion", "lang", "lang_mask", "obs_pooled"], args)})
+        if got.shape != (k,):
+            raise RuntimeError(f"verifier.onnx at K = {k}: score shape {got.shape}")
+        worst = max(worst, float(np.abs(got - expected).max()))
+    if not worst <= 1e-4:
+        raise RuntimeError(f"verifier.onnx differs from torch by {worst:.3e}")
+    return worst
+
+
+def io_signature(path: Path) -> list:
+    import onnxruntime as ort
+
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    sig = lambda args: [(a.name, a.type, ["K" if isinstance(d, str) else d for d in a.shape]) for a in args]  # noqa: E731
+    return [sig(sess.get_inputs()), sig(sess.get_outputs())]
+
+
+def copy_bundle(src: Path, out: Path) -> None:
+    """Copies every file of the bundle into `out`, except top-level *.md (the source's model
+    card describes the source); `out`'s own *.md are kept. Refuses an `out` holding anything
+    but bundle files and *.md."""
+    if out.exists():
+        for e in out.iterdir():
+            if e.suffix == ".md":
+                continue
+            if e.name == "instructions" and e.is_dir():
+                shutil.rmtree(e)
+            elif e.name == MANIFEST or e.suffix in (".onnx", ".data"):
+                e.unlink()
+            else:
+                raise SystemExit(f"{out} holds {e.name}, which is not a bundle file; choose another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    for e in src.iterdir():
+        if e.suffix == ".md":
+            continue
+        if e.is_dir():
+            shutil.copytree(e, out / e.name)
+        else:
+            shutil.copy2(e, out / e.name)
+
+
+def edit_manifest(out: Path, name: str, comment: list[str]) -> None:
+    """New `name`, `comment` lines appended to the header comment block, checksums rewritten."""
+    path = out / MANIFEST
+    lines = path.read_text().split("\n")
+    header = 0
+    while header < len(lines) and lines[header].startswith("#"):
+        header += 1
+    lines[header:header] = ["#", *comment]
+    text = "\n".join(lines)
+    text, n = re.subn(r'^name = ".*"$', f"name = {json.dumps(name)}", text, count=1, flags=re.MULTILINE)
+    if n != 1:
+        raise RuntimeError(f"{path}: no top-level `name = \"...\"` line to replace")
+    path.write_text(text)
+    rewrite_checksums(out)
+
+
+# ---- main ------------------------------------------------------------------------------
+
+
+def held_report(old: rs.Bundle, new: rs.Bundle, data: Path, cache_dir: Path | None, trainer, log) -> dict:
+    """Old and new verifier on the same held-out candidates (verifier_eval's frames and noise
+    for --samples 4 --seed 0 --candidates 8), with bootstrap intervals over frames."""
+    cache = cached(old, data, 4, 8, 0, cache_dir, log)
+    new_scores = trainer.score_all(cache)
+    cand_px = ve.Scorer(old).denormalise(cache["candidates"])
+    medoid = medoid_pick(cand_px)
+    out = {"data": str(data), "frames": int(len(cache["ade"])), "candidates": 8}
+    per = {}
+    for label, s in (("old", cache["old_scores"]), ("new", new_scores)):
+        st = candidate_stats(s, cache["ade"], cache["path_px"])
+        per[label] = st
+        out[label] = public(st) | {
+            "auc_mean_ci95": bootstrap_ci(st["_auc"]),
+            "spearman_ci95": bootstrap_ci(st["_rho"]),
+            "ade_chosen_ci95": bootstrap_ci(st["_chosen"]),
+        }
+    out["new_minus_old"] = {
+        "auc_mean": per["new"]["auc_mean"] - per["old"]["auc_mean"],
+        "auc_mean_ci95": bootstrap_ci(per["new"]["_auc"] - per["old"]["_auc"]),
+        "ade_chosen_px": per["new"]["ade_chosen_px"] - per["old"]["ade_chosen_px"],
+        "ade_chosen_ci95": bootstrap_ci(per["new"]["_chosen"] - per["old"]["_chosen"]),
+    }
+    out["medoid_ade_px"] = float(cache["ade"][np.arange(len(medoid)), medoid].mean())
+    out["perturbation_accuracy_new"] = trainer.perturb_accuracy(cache, 0)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    logging.getLogger("torch.onnx._internal.exporter._registration").setLevel(logging.ERROR)
+    p = argparse.ArgumentParser(prog="python -m mowam_ref.train_verifier", description=__doc__.splitlines()[0])
+    p.add_argument("--model", type=Path, required=True, help="bundle whose verifier is replaced (encoder and denoiser are kept)")
+    p.add_argument("--data", type=Path, required=True, help="training `mowam-run collect` set")
+    p.add_argument("--val", type=Path, required=True, help="validation `collect` set (checkpoint selection)")
+    p.add_argument("--out", type=Path, required=True, help="the new bundle directory")
+    p.add_argument("--name", help="manifest name (default: the bundle's name + '-v2')")
+    p.add_argument("--cache-dir", type=Path, help="cache the candidates here (.npz per set)")
+    p.add_argument("--frames-per-episode", type=int, default=8, help="training frames sampled per episode (default 8)")
+    p.add_argument("--val-frames-per-episode", type=int, default=4, help="validation frames per episode (default 4)")
+    p.add_argument("--candidates", type=int, default=16, help="policy candidates per frame, K (default 16)")
+    p.add_argument("--seed", type=int, default=0, help="seed of frames, noise, init and batches")
+    p.add_argument("--loss", choices=("listnet", "ranknet"), default="listnet")
+    p.add_argument("--tau", type=float, default=0.1, help="ListNet target temperature, px of ADE (default 0.1)")
+    p.add_argument("--pair-margin", type=float, default=0.05, help="RankNet: pairs closer than this in ADE (px) are skipped")
+    p.add_argument("--perturb-weight", type=float, default=0.2, help="weight of demo-vs-perturbation ranking (0: off)")
+    p.add_argument("--features", choices=("raw", "track"), default="raw", help="raw motion, or plus its cumulative centre track (computed in the graph)")
+    p.add_argument("--step-embed-std", type=float, default=0.0, help="re-initialise the step embedding at this std (default: model.py's 0.02)")
+    p.add_argument("--hidden", type=int, help="verifier width (default: the bundle verifier's)")
+    p.add_argument("--heads", type=int, default=2, help="verifier heads (default 2, as mowam-mini's)")
+    p.add_argument("--layers", type=int, help="verifier layers (default: the bundle verifier's)")
+    p.add_argument("--steps", type=int, default=2000)
+    p.add_argument("--batch", type=int, default=16, help="frames per step (each with K candidates)")
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--weight-decay", type=float, default=0.01)
+    p.add_argument("--eval-every", type=int, default=100)
+    p.add_argument("--threads", type=int, default=1, help="torch and onnxruntime threads (default 1)")
+    p.add_argument("--held", type=Path, help="held-out `collect` set: old vs new verifier on it (reported, never selected on)")
+    p.add_argument("--report", type=Path, help="write the training and evaluation report (JSON) here")
+    a = p.parse_args(argv)
+    log = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
+
+    import torch
+
+    torch.set_num_threads(a.threads)
+    try:
+        bundle = rs.load_bundle(a.model, a.threads)
+    except rs.SamplerError as e:
+        print(f"error: {a.model}: {e}", file=sys.stderr)
+        return 2
+    if not bundle.has_verifier:
+        print(f"error: {a.model} has no verifier (an action-only bundle cannot score motion)", file=sys.stderr)
+        return 2
+    if a.candidates < 2:
+        p.error("--candidates must be at least 2 (a ranking needs two)")
+    if a.out.resolve() == a.model.resolve():
+        p.error("--out must differ from --model")
+    try:
+        train = cached(bundle, a.data, a.frames_per_episode, a.candidates, a.seed, a.cache_dir, log)
+        val = cached(bundle, a.val, a.val_frames_per_episode, a.candidates, a.seed + 1, a.cache_dir, log)
+    except ve.EvalError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    feats = {n[5:]: train[n] for n in train if n.startswith("feat_")}
+    cfg = verifier_config(bundle, feats, a.hidden, a.heads, a.layers)
+    settings = TrainSettings(**{f: getattr(a, f) for f in TrainSettings.__dataclass_fields__})
+    trainer = Trainer(cfg, bundle, settings, log)
+    from .model import param_count
+
+    n_params = param_count(trainer.model)
+    log(f"verifier: hidden {cfg.verifier_hidden}, {cfg.verifier_layers} layers, {cfg.verifier_heads} heads, {n_params} parameters; "
+        f"{len(train['ade'])} training frames x K = {a.candidates}, {len(val['ade'])} validation frames")
+    old_val = candidate_stats(val["old_scores"], val["ade"], val["path_px"])
+    log(f"old verifier on val: AUC {old_val['auc_mean']:.3f}, Spearman {old_val['spearman_mean']:.3f}, chosen ADE {old_val['ade_chosen_px']:.3f} px")
+    fit = trainer.fit(train, val)
+    best = fit["best"]
+    log(f"best on val: step {best['step']}, AUC {best['val_auc_mean']:.3f}")
+
+    old_name = bundle.manifest.get("name", a.model.name)
+    name = a.name or f"{old_name}-v2"
+    copy_bundle(a.model, a.out)
+    doc = f"MoWAM verifier ({name}: retrained on {old_name}'s own candidates by mowam_ref.train_verifier)"
+    diff = export_verifier(trainer.model, cfg, a.out / bundle.manifest["graphs"]["verifier"], doc, val, trainer.lang, trainer.mask)
+    log(f"verifier.onnx: torch vs onnxruntime max |diff| = {diff:.3e}")
+    old_sig = io_signature(a.model / bundle.manifest["graphs"]["verifier"])
+    new_sig = io_signature(a.out / bundle.manifest["graphs"]["verifier"])
+    if old_sig != new_sig:
+        raise RuntimeError(f"verifier I/O changed: {old_sig} -> {new_sig}")
+    loss = f"ListNet (tau {a.tau} px)" if a.loss == "listnet" else f"RankNet (pairs > {a.pair_margin} px apart)"
+    edit_manifest(
+        a.out,
+        name,
+        [
+            f"# VERIFIER REPLACED (`python -m mowam_ref.train_verifier`): {old_name}'s encoder, denoiser, instructions",
+            f"# and numbers unchanged; verifier.onnx retrained ({n_params} parameters, step {best['step']} of {a.steps}) to rank",
+            f"# {old_name}'s own K = {a.candidates} candidates by ADE to the demonstration: {loss}, plus demo-vs-perturbation",
+            f"# ranking at weight {a.perturb_weight}; {len(train['ade'])} frames of {a.data.name}, selected on {a.val.name}.",
+        ],
+    )
+    new_bundle = rs.load_bundle(a.out, a.threads)
+    t = int(val["task"][0])
+    text = new_bundle.section("language")["instructions"][t]["text"]
+    demo, _ = ve.load_data(new_bundle, a.val)
+    f0 = int(val["frames"][0])
+    lang, mask = rs.load_instruction(new_bundle, demo.texts[demo.frame_episode[f0]])
+    chunk = rs.infer(new_bundle, demo.images[f0], demo.state[f0], lang, mask, *rs.default_noise(new_bundle, 4, 0))
+    log(f"wrote {a.out} ({text!r} ...): loads, K = 4 scores {np.array2string(chunk.scores, precision=3)}")
+
+    report = {
+        "bundle": str(a.model),
+        "out": str(a.out),
+        "name": name,
+        "args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(a).items()},
+        "parameters": n_params,
+        "train_frames": int(len(train["ade"])),
+        "val_frames": int(len(val["ade"])),
+        "onnx_max_abs_diff": diff,
+        "val_old": public(old_val),
+        "val_new": public(candidate_stats(trainer.score_all(val), val["ade"], val["path_px"])),
+        "val_perturbation_accuracy_new": trainer.perturb_accuracy(val, 0),
+        "best": best,
+        "history": fit["history"],
+    }
+    if a.held is not None:
+        report["held"] = held_report(bundle, new_bundle, a.held, a.cache_dir, trainer, log)
+        h = report["held"]
+        for label in ("old", "new"):
+            s = h[label]
+            log(
+                f"held-out {label}: AUC {s['auc_mean']:.3f} [{s['auc_mean_ci95'][0]:.3f}, {s['auc_mean_ci95'][1]:.3f}], "
+                f"Spearman {s['spearman_mean']:.3f}, chosen ADE {s['ade_chosen_px']:.3f} px (random {s['ade_mean_px']:.3f}, "
+                f"best {s['ade_best_px']:.3f}), length rho {s['spearman_score_vs_path_length']:.2f}"
+            )
+        log(f"held-out medoid pick (reference): {h['medoid_ade_px']:.3f} px; new verifier's perturbation accuracy {h['perturbation_accuracy_new']}")
+    if a.report is not None:
+        a.report.write_text(json.dumps(ve.finite(report), indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
