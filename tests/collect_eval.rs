@@ -401,3 +401,38 @@ fn run_on_a_sim_task_prints_its_success_test() {
     assert!(out.contains("\"wave hello\""), "{out}");
     assert!(!out.contains("success    "), "{out}");
 }
+
+/// Paired candidates: each candidate has its own noise stream, so `first` at K = 4 runs the
+/// K = 1 candidate, and its episodes are the K = 1 episodes.
+#[test]
+fn the_first_of_k_candidates_is_the_single_candidate() {
+    let tmp = tempfile::tempdir().unwrap();
+    let doc = eval_json(
+        &[
+            "--task",
+            "push the blue block to the left",
+            "--episodes",
+            "3",
+            "--candidates",
+            "1,4",
+            "--select",
+            "first",
+            "--jobs",
+            "1",
+            "--seed",
+            "700000",
+        ],
+        &tmp.path().join("e.json"),
+    );
+    let rows = doc["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 2, "{doc}");
+    let (one, first) = (&rows[0], &rows[1]);
+    assert_eq!(
+        (one["candidates"].as_u64(), first["candidates"].as_u64()),
+        (Some(1), Some(4))
+    );
+    assert_eq!(one["outcomes"], first["outcomes"], "{doc}");
+    let best = |r: &serde_json::Value| r["median_best_progress_m"].as_f64().unwrap();
+    // Same noise and graphs; only the batch size differs, which may round differently.
+    assert!((best(one) - best(first)).abs() < 1e-4, "{doc}");
+}

@@ -253,7 +253,8 @@ class TrainSettings:
 
     seed: int = 0
     loss: str = "listnet"  # or "ranknet"
-    tau: float = 0.1  # ListNet target temperature (px of ADE)
+    tau: float = 0.1  # ListNet target temperature (px of ADE, or of the frame's ADE std with tau_per_frame)
+    tau_per_frame: bool = False
     pair_margin: float = 0.05  # RankNet: pairs closer than this (px) are skipped
     perturb_weight: float = 0.2  # demo-vs-perturbation ranking (0: off)
     steps: int = 2000
@@ -263,6 +264,7 @@ class TrainSettings:
     eval_every: int = 100
     features: str = "raw"  # "raw": the motion as given; "track": plus each step's cumulative centre offset
     step_embed_std: float = 0.0  # > 0: re-initialise the verifier's step embedding at this std
+    input_scale: str = "within"  # "within": standardise inputs by the candidates' within-frame spread; "none"
 
 
 TRACK_PX = 2.0  # scale of the cumulative centre track feature (pixels per unit)
@@ -286,16 +288,33 @@ def scored_verifier_class():
             if features not in ("raw", "track"):
                 raise ValueError(f"features {features!r}: expected raw or track")
             self.features = features
-            extra = 2 if features == "track" else 0
-            self.verifier = Verifier(replace(cfg, motion_dim=cfg.motion_dim + extra))
+            self.dim = cfg.motion_dim + (2 if features == "track" else 0)
+            self.verifier = Verifier(replace(cfg, motion_dim=self.dim))
             self.register_buffer("offset", torch.as_tensor(offset, dtype=torch.float32)[:2].clone())
             self.register_buffer("scale", torch.as_tensor(scale, dtype=torch.float32)[:2].clone())
+            # Input standardisation (set_input_scale): identity until fitted.
+            self.register_buffer("in_offset", torch.zeros(self.dim))
+            self.register_buffer("in_scale", torch.ones(self.dim))
 
-        def forward(self, motion, lang, lang_mask, obs_pooled):
+        def features_of(self, motion):
             if self.features == "track":
                 dc = motion[..., 0:2] * self.scale + self.offset  # [N, H, Vm, 2] px
                 motion = torch.cat([motion, dc.cumsum(dim=1) / TRACK_PX], dim=-1)
-            return self.verifier(motion, lang, lang_mask, obs_pooled)
+            return motion
+
+        def set_input_scale(self, candidates, floor: float = 1e-3):
+            """Standardise each input component by its spread among one frame's candidates
+            (candidates [B, K, H, Vm, 10], model units): the policy's candidates differ by
+            ~0.01-0.1 model units, far less than frames differ, and unscaled a transformer
+            with LayerNorms scores them all alike."""
+            with torch.no_grad():
+                f = self.features_of(candidates.reshape(-1, *candidates.shape[2:])).reshape(*candidates.shape[:4], -1)
+                self.in_offset.copy_(f.mean(dim=(0, 1, 2, 3)))
+                self.in_scale.copy_(f.std(dim=1).mean(dim=(0, 1, 2)).clamp(min=floor))
+
+        def forward(self, motion, lang, lang_mask, obs_pooled):
+            x = (self.features_of(motion) - self.in_offset) / self.in_scale
+            return self.verifier(x, lang, lang_mask, obs_pooled)
 
         def score(self, motion, lang, lang_mask, obs_pooled):
             return self(motion, lang, lang_mask, obs_pooled)
@@ -345,7 +364,10 @@ class Trainer:
         s = self.scores(cache, idx)
         out = {}
         if a.loss == "listnet":
-            target = torch.softmax(-ade / a.tau, dim=1)
+            # tau in px, or (tau_per_frame) in units of the frame's own ADE spread, so a frame
+            # whose candidates all lie close together still has a ranking to teach.
+            tau = a.tau * ade.std(dim=1, keepdim=True).clamp(min=1e-3) if a.tau_per_frame else a.tau
+            target = torch.softmax(-ade / tau, dim=1)
             out["rank"] = -(target * torch.log_softmax(s, dim=1)).sum(dim=1).mean()
         else:  # ranknet: closer candidate above, on every pair more than pair_margin px apart
             diff_ade = ade[:, None, :] - ade[:, :, None]  # [B, i, j] = ade_j - ade_i
@@ -396,6 +418,8 @@ class Trainer:
     def fit(self, train: dict, val: dict) -> dict:
         torch = self.torch
         a = self.args
+        if a.input_scale == "within":
+            self.model.set_input_scale(torch.from_numpy(train["candidates"]))
         opt = torch.optim.AdamW(self.model.parameters(), lr=a.lr, weight_decay=a.weight_decay)
         warm = max(1, a.steps // 20)
         sched = torch.optim.lr_scheduler.LambdaLR(
@@ -585,9 +609,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0, help="seed of frames, noise, init and batches")
     p.add_argument("--loss", choices=("listnet", "ranknet"), default="listnet")
     p.add_argument("--tau", type=float, default=0.1, help="ListNet target temperature, px of ADE (default 0.1)")
+    p.add_argument("--tau-per-frame", action="store_true", help="ListNet: tau in units of each frame's ADE standard deviation")
     p.add_argument("--pair-margin", type=float, default=0.05, help="RankNet: pairs closer than this in ADE (px) are skipped")
     p.add_argument("--perturb-weight", type=float, default=0.2, help="weight of demo-vs-perturbation ranking (0: off)")
     p.add_argument("--features", choices=("raw", "track"), default="raw", help="raw motion, or plus its cumulative centre track (computed in the graph)")
+    p.add_argument("--input-scale", choices=("within", "none"), default="within", help="standardise the verifier's inputs by the candidates' within-frame spread (default) or not")
     p.add_argument("--step-embed-std", type=float, default=0.0, help="re-initialise the step embedding at this std (default: model.py's 0.02)")
     p.add_argument("--hidden", type=int, help="verifier width (default: the bundle verifier's)")
     p.add_argument("--heads", type=int, default=2, help="verifier heads (default 2, as mowam-mini's)")

@@ -27,8 +27,8 @@ pub enum Selection {
     /// The verifier's choice (the policy's `chosen`).
     Verifier,
     /// Another rule (evaluation controls: first, random, oracle): given the chunk with every
-    /// candidate's actions and the verifier's scores, the index to run. The policy returns the
-    /// motion of its own choice only, so a chunk whose pick differs carries no motion.
+    /// candidate's actions and motion and the verifier's scores, the index to run; the chunk
+    /// then carries that candidate's actions and motion.
     Pick(Box<dyn FnMut(&Chunk) -> usize + Send>),
 }
 
@@ -136,7 +136,15 @@ impl Producer {
                     .candidates_action
                     .index_axis(ndarray::Axis(0), j)
                     .to_owned();
-                chunk.motion = ndarray::Array3::zeros((chunk.action.nrows(), 0, 10));
+                // The pick's own motion when the policy gave every candidate's (a server
+                // that returns actions only gives none).
+                chunk.motion = match chunk.candidates_motion.shape() {
+                    [kk, _, vm, _] if *kk == k && *vm > 0 => chunk
+                        .candidates_motion
+                        .index_axis(ndarray::Axis(0), j)
+                        .to_owned(),
+                    _ => ndarray::Array3::zeros((chunk.action.nrows(), 0, 10)),
+                };
                 chunk.chosen = j;
             }
         }

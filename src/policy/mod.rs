@@ -25,7 +25,7 @@ use std::{
     time::{Duration, Instant},
 };
 
-use ndarray::{Array1, Array2, Array3, ArrayView, Axis, Dimension};
+use ndarray::{Array1, Array2, Array3, Array4, ArrayView, Axis, Dimension};
 use ort::value::{DynValue, Tensor};
 
 pub use error::PolicyError;
@@ -137,6 +137,9 @@ pub struct Chunk {
     pub chosen: usize,
     /// float32 `[K, H, A]`, raw units, every candidate.
     pub candidates_action: Array3<f32>,
+    /// float32 `[K, H, Vm, 10]`, pixels, every candidate's motion (Vm = 0 when there is none:
+    /// an action-only bundle, or a server that returns actions only).
+    pub candidates_motion: Array4<f32>,
     /// Per-stage wall time.
     pub timing: ChunkTiming,
 }
@@ -560,17 +563,18 @@ impl Policy {
             }
         }
         // An action-only bundle has no motion: its candidates' motion is [K, H, 0, 10].
-        let mut motion = x_motion.index_axis(Axis(0), chosen).to_owned();
+        let mut candidates_motion = x_motion;
         if let Some(mo) = &m.motion {
-            for (view, mut per_view) in motion.axis_iter_mut(Axis(1)).enumerate() {
+            for (view, mut per_view) in candidates_motion.axis_iter_mut(Axis(2)).enumerate() {
                 let (offset, scale) = mo.affine(view);
-                for mut comp in per_view.lanes_mut(Axis(1)) {
+                for mut comp in per_view.lanes_mut(Axis(2)) {
                     for ((v, s), o) in comp.iter_mut().zip(scale).zip(offset) {
                         *v = *v * s + o;
                     }
                 }
             }
         }
+        let motion = candidates_motion.index_axis(Axis(0), chosen).to_owned();
         let action = candidates_action.index_axis(Axis(0), chosen).to_owned();
         drop(decode_span);
         timing.total = started.elapsed();
@@ -580,6 +584,7 @@ impl Policy {
             scores,
             chosen,
             candidates_action,
+            candidates_motion,
             timing,
         }
     }

@@ -615,12 +615,21 @@ impl ChunkPolicy for RemotePolicy {
         let candidates_action = reply
             .candidates_action
             .unwrap_or_else(|| reply.action.clone().insert_axis(Axis(0)));
+        let candidates_motion = reply.candidates_motion.unwrap_or_else(|| {
+            ndarray::Array4::zeros((
+                candidates_action.shape()[0],
+                d.horizon,
+                0,
+                MOTION_COMPONENTS,
+            ))
+        });
         Ok(Chunk {
             action: reply.action,
             motion,
             scores: reply.scores,
             chosen: reply.chosen,
             candidates_action,
+            candidates_motion,
             timing: ChunkTiming {
                 total: started.elapsed(),
                 ..ChunkTiming::default()

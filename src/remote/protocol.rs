@@ -546,6 +546,10 @@ pub fn encode_reply(chunk: &Chunk, timing: ServerTiming, req: &Request) -> Vec<u
             NdArray::from_f32(chunk.candidates_action.view()).to_value(),
         ),
         (
+            "candidates_motion",
+            NdArray::from_f32(chunk.candidates_motion.view()).to_value(),
+        ),
+        (
             "scores",
             chunk
                 .scores
@@ -579,6 +583,8 @@ pub struct Reply {
     pub motion: Option<Array3<f32>>,
     /// `[K, H, A]`; `None` from a server that is not mowam.
     pub candidates_action: Option<Array3<f32>>,
+    /// `[K, H, Vm, 10]`; `None` from a server that is not mowam.
+    pub candidates_motion: Option<Array4<f32>>,
     /// `[K]`, when a verifier ran.
     pub scores: Option<Array1<f32>>,
     /// The executed candidate.
@@ -635,6 +641,7 @@ pub fn decode_reply(bytes: &[u8], bundle: &Bundle, mowam: bool) -> Result<Reply,
             action,
             motion: None,
             candidates_action: None,
+            candidates_motion: None,
             scores: None,
             chosen: 0,
             timing,
@@ -667,10 +674,23 @@ pub fn decode_reply(bytes: &[u8], bundle: &Bundle, mowam: bool) -> Result<Reply,
             "the reply's actions are not candidate {chosen} of candidates_actions"
         ));
     }
+    let cand_motion =
+        f32s("candidates_motion")?.ok_or("the mowam reply has no \"candidates_motion\"")?;
+    let cand_motion: Array4<f32> = shaped::<Ix4>(
+        cand_motion,
+        "candidates_motion",
+        &[k, d.horizon, d.motion_views, MOTION_COMPONENTS],
+    )?;
+    if cand_motion.index_axis(ndarray::Axis(0), chosen) != motion {
+        return Err(format!(
+            "the reply's motion is not candidate {chosen} of candidates_motion"
+        ));
+    }
     Ok(Reply {
         action,
         motion: Some(motion),
         candidates_action: Some(cands),
+        candidates_motion: Some(cand_motion),
         scores,
         chosen,
         timing,
@@ -897,6 +917,7 @@ mod tests {
             scores: Some(Array1::from(vec![0.1, 0.9])),
             chosen: 1,
             candidates_action: cands,
+            candidates_motion: Array4::zeros((k, d.horizon, d.motion_views, MOTION_COMPONENTS)),
             timing: Default::default(),
         };
         let req = decoded(&b, |_| {}).unwrap();
@@ -965,6 +986,7 @@ mod tests {
             scores: None,
             chosen: 0,
             candidates_action: Array3::zeros((1, d.horizon, d.action_dim)),
+            candidates_motion: Array4::zeros((1, d.horizon, d.motion_views, MOTION_COMPONENTS)),
             timing: Default::default(),
         };
         let req = decode_request(&valid_req, &b).unwrap();
