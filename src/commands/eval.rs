@@ -844,7 +844,7 @@ fn render(req: &EvalRequest, name: &str, rows: &[EvalRow]) -> String {
         };
         let _ = writeln!(
             s,
-            "| {} | {} | {} | {} | {}/{} ({:.0} %, {:.0}–{:.0} %) | {} | {} | {} | {:.3} | {:.2} | {:.2} |",
+            "| {} | {} | {} | {} | {}/{} ({:.0} %, {:.0}–{:.0} %) | {} | {} | {} | {:.3} | {} | {} |",
             r.task,
             r.set.to_uppercase(),
             r.candidates,
@@ -859,11 +859,21 @@ fn render(req: &EvalRequest, name: &str, rows: &[EvalRow]) -> String {
             r.mean_success_tick
                 .map_or("-".to_string(), |t| format!("{t:.0}")),
             r.median_best_progress_m,
-            r.motion_ade_px,
-            r.action_proj_ade_px
+            px(r.motion_ade_px),
+            px(r.action_proj_ade_px)
         );
     }
     s
+}
+
+/// An ADE in pixels for the table; `-` where nothing was measured (an action-only bundle
+/// has no motion to probe).
+fn px(v: f64) -> String {
+    if v.is_finite() {
+        format!("{v:.2}")
+    } else {
+        "-".into()
+    }
 }
 
 #[cfg(test)]
