@@ -1,14 +1,16 @@
 """Train a new verifier for an existing bundle on the policy's own candidates.
 
-    python -m mowam_ref.train_verifier --model BUNDLE --data TRAIN --val VAL --out DIR
+    python -m mowam_ref.train_verifier --model BUNDLE --data TRAIN [--data TRAIN2 ...] --val VAL --out DIR
         [--name NAME] [--cache-dir DIR] [--frames-per-episode 8] [--candidates 16] [--seed 0]
-        [--loss listnet|ranknet] [--tau 0.1] [--pair-margin 0.05] [--perturb-weight 0.2]
-        [--steps 2000] [--batch 16] [--lr 1e-3] [--threads 1] [--held DIR] [--report FILE]
+        [--features consensus|track|raw] [--loss ranknet|listnet] [--pair-margin 0.02] [--tau 0.1]
+        [--perturb-weight 0.2] [--steps 1200] [--batch 16] [--lr 1e-3] [--threads 1]
+        [--held DIR] [--report FILE]
 
 The committed verifier of mowam-mini was trained to rank a demonstration above reduced,
 shifted and truncated copies of it; on the policy's own candidates it is at chance
 (models/README.md, "Verifier evaluation"). This trains a fresh `model.Verifier` on what it
-has to rank at run time, and writes a copy of BUNDLE with only verifier.onnx replaced:
+has to rank at run time, and writes a copy of BUNDLE with only verifier.onnx replaced
+(models/README.md, "Retraining the verifier"):
 
 1. Features and candidates come from the bundle itself, with onnxruntime: per sampled frame
    of a `mowam-run collect` set, the encoder's outputs (the verifier graph's pass-through
@@ -19,12 +21,15 @@ has to rank at run time, and writes a copy of BUNDLE with only verifier.onnx rep
    chunk (the trainer's target, `dataset.Demonstrations.chunks`), computed as
    `verifier_eval.ade_px` does. All of it is cached to one .npz per (bundle, data, frames,
    K, seed), so the graphs run once.
-2. The verifier (`model.Verifier`, sizes of the bundle's own verifier by default) is trained
-   with a ranking loss over each frame's K candidates ordered by ADE: ListNet (cross-entropy
-   of softmax(score) against softmax(-ADE / tau)) or RankNet (logistic loss on every pair
-   whose ADE differs by more than --pair-margin px), plus, at --perturb-weight, a logistic
-   ranking of the demonstration above its `losses.motion_negatives` (the old verifier's
-   training task), so clearly bad motion is still rejected.
+2. The verifier (`model.Verifier`, sizes of the bundle's own verifier by default) gets the
+   motion plus features computed from it inside the graph (`ScoredVerifier`: with
+   `consensus`, the default, each candidate's deviation from the mean of the K candidates of
+   the call), and is trained with a ranking loss over each frame's K candidates ordered by
+   ADE: RankNet (logistic loss on every pair whose ADE differs by more than --pair-margin px)
+   or ListNet (cross-entropy of softmax(score) against softmax(-ADE / tau)), plus, at
+   --perturb-weight, a logistic ranking of the demonstration above its
+   `losses.motion_negatives` (the old verifier's training task), so clearly bad motion is
+   still rejected.
 3. The checkpoint with the best per-frame pairwise AUC on --val (never the training frames)
    is exported with `export.VerifierGraph` / `export.export_graph` (same input and output
    names, dtypes and symbolic K as the bundle's verifier; checked against torch at K = 1, 2,
@@ -36,7 +41,8 @@ has to rank at run time, and writes a copy of BUNDLE with only verifier.onnx rep
 (the frames and noise `verifier_eval` uses for --samples 4 --seed 0 --candidates 8) and
 reports both, with bootstrap intervals over frames; nothing is selected on it.
 
-Needs torch, onnx, onnxscript, onnxruntime and numpy (the export env).
+Needs torch, onnx, onnxscript, onnxruntime and numpy (the export env); the cache and the
+statistics need onnxruntime and numpy only.
 """
 
 from __future__ import annotations
@@ -252,19 +258,19 @@ class TrainSettings:
     """The optimisation settings (the CLI's defaults)."""
 
     seed: int = 0
-    loss: str = "listnet"  # or "ranknet"
+    loss: str = "ranknet"  # or "listnet"
     tau: float = 0.1  # ListNet target temperature (px of ADE, or of the frame's ADE std with tau_per_frame)
     tau_per_frame: bool = False
-    pair_margin: float = 0.05  # RankNet: pairs closer than this (px) are skipped
+    pair_margin: float = 0.02  # RankNet: pairs closer than this (px) are skipped
     perturb_weight: float = 0.2  # demo-vs-perturbation ranking (0: off)
-    steps: int = 2000
+    steps: int = 1200
     batch: int = 16  # frames per step, each with its K candidates
     lr: float = 1e-3
     weight_decay: float = 0.01
     eval_every: int = 100
-    features: str = "raw"  # "raw": the motion as given; "track": plus each step's cumulative centre offset
+    features: str = "consensus"  # raw | track | consensus (ScoredVerifier)
     step_embed_std: float = 0.0  # > 0: re-initialise the verifier's step embedding at this std
-    input_scale: str = "within"  # "within": standardise inputs by the candidates' within-frame spread; "none"
+    input_scale: str = "global"  # standardise inputs over all training candidates ("global"), by their within-frame spread ("within"), or not ("none")
 
 
 TRACK_PX = 2.0  # scale of the cumulative centre track feature (pixels per unit)
@@ -278,42 +284,68 @@ def scored_verifier_class():
     from .model import Verifier
 
     class ScoredVerifier(nn.Module):
-        """model.Verifier, optionally on the motion plus its cumulative centre track (what an
-        ADE is made of): `track` appends cumsum(dc) in pixels / TRACK_PX per step, computed
-        inside the graph from the model-unit motion with the bundle's [motion] normaliser.
-        `score` is what export.VerifierGraph calls."""
+        """model.Verifier on the motion plus derived per-step features, computed inside the
+        graph from the model-unit motion with the bundle's [motion] normaliser, then
+        standardised (set_input_scale). `score` is what export.VerifierGraph calls.
+
+        - raw: the motion alone (what model.Verifier takes in a trained bundle);
+        - track: plus the cumulative centre offset cumsum(dc) in px / TRACK_PX (what an ADE
+          is mostly made of);
+        - consensus: plus each candidate's deviation from the mean of the K candidates it is
+          scored with (motion and track) and its per-step keypoint distance to their mean
+          keypoints. The score of a candidate then depends on the others in the same call:
+          the runtime scores all K final candidates in one call (docs/bundle-format.md,
+          "Sampling"), and with K = 1 the verifier does not run.
+        """
+
+        FEATURES = {"raw": 0, "track": 2, "consensus": 2 + 12 + 1}
 
         def __init__(self, cfg, features: str, offset, scale):
             super().__init__()
-            if features not in ("raw", "track"):
-                raise ValueError(f"features {features!r}: expected raw or track")
+            if features not in self.FEATURES:
+                raise ValueError(f"features {features!r}: expected one of {sorted(self.FEATURES)}")
             self.features = features
-            self.dim = cfg.motion_dim + (2 if features == "track" else 0)
+            self.dim = cfg.motion_dim + self.FEATURES[features]
             self.verifier = Verifier(replace(cfg, motion_dim=self.dim))
-            self.register_buffer("offset", torch.as_tensor(offset, dtype=torch.float32)[:2].clone())
-            self.register_buffer("scale", torch.as_tensor(scale, dtype=torch.float32)[:2].clone())
+            self.register_buffer("offset", torch.as_tensor(offset, dtype=torch.float32).clone())
+            self.register_buffer("scale", torch.as_tensor(scale, dtype=torch.float32).clone())
             # Input standardisation (set_input_scale): identity until fitted.
             self.register_buffer("in_offset", torch.zeros(self.dim))
             self.register_buffer("in_scale", torch.ones(self.dim))
 
-        def features_of(self, motion):
-            if self.features == "track":
-                dc = motion[..., 0:2] * self.scale + self.offset  # [N, H, Vm, 2] px
-                motion = torch.cat([motion, dc.cumsum(dim=1) / TRACK_PX], dim=-1)
-            return motion
+        def features_of(self, motion, k: int | None = None):
+            """motion [N, H, Vm, 10] model units -> [N, H, Vm, dim]; consensus groups are
+            consecutive runs of k candidates (None: all N, as in one graph call)."""
+            if self.features == "raw":
+                return motion
+            px = motion * self.scale + self.offset
+            track = px[..., 0:2].cumsum(dim=1)  # [N, H, Vm, 2] centre offset from now
+            feats = [motion, track / TRACK_PX]
+            if self.features == "consensus":
+                n = motion.shape[0]
+                g = n if k is None else k
+                grouped = lambda x: x.reshape(n // g, g, *x.shape[1:])  # noqa: E731
+                dev = lambda x: (grouped(x) - grouped(x).mean(dim=1, keepdim=True)).reshape(x.shape)  # noqa: E731
+                span, off = px[..., 6:8], px[..., 8:10]
+                kp = torch.stack([track - span / 2, track + span / 2, track + off], dim=-2)  # [N, H, Vm, 3, 2]
+                dist = dev(kp).norm(dim=-1).mean(dim=-1, keepdim=True)  # [N, H, Vm, 1] px
+                feats += [dev(motion), dev(track) / TRACK_PX, dist]
+            return torch.cat(feats, dim=-1)
 
-        def set_input_scale(self, candidates, floor: float = 1e-3):
-            """Standardise each input component by its spread among one frame's candidates
-            (candidates [B, K, H, Vm, 10], model units): the policy's candidates differ by
-            ~0.01-0.1 model units, far less than frames differ, and unscaled a transformer
-            with LayerNorms scores them all alike."""
+        def set_input_scale(self, candidates, mode: str = "global", floor: float = 1e-3):
+            """Standardise each input component over the training candidates [B, K, H, Vm, 10]
+            (model units): `global` by its spread over all of them, `within` by its spread
+            among one frame's candidates (which differ by ~0.01-0.1 model units, far less than
+            frames do)."""
             with torch.no_grad():
-                f = self.features_of(candidates.reshape(-1, *candidates.shape[2:])).reshape(*candidates.shape[:4], -1)
+                b, k = candidates.shape[:2]
+                f = self.features_of(candidates.reshape(-1, *candidates.shape[2:]), k).reshape(b, k, *candidates.shape[2:4], -1)
                 self.in_offset.copy_(f.mean(dim=(0, 1, 2, 3)))
-                self.in_scale.copy_(f.std(dim=1).mean(dim=(0, 1, 2)).clamp(min=floor))
+                spread = f.std(dim=1).mean(dim=(0, 1, 2)) if mode == "within" else f.std(dim=(0, 1, 2, 3))
+                self.in_scale.copy_(spread.clamp(min=floor))
 
-        def forward(self, motion, lang, lang_mask, obs_pooled):
-            x = (self.features_of(motion) - self.in_offset) / self.in_scale
+        def forward(self, motion, lang, lang_mask, obs_pooled, k: int | None = None):
+            x = (self.features_of(motion, k) - self.in_offset) / self.in_scale
             return self.verifier(x, lang, lang_mask, obs_pooled)
 
         def score(self, motion, lang, lang_mask, obs_pooled):
@@ -335,7 +367,9 @@ class Trainer:
         self.log = log or (lambda s: None)
         torch.manual_seed(args.seed)
         mot = bundle.section("motion")
-        offset, scale = rs._f32(mot["offset"]), rs._f32(mot["scale"])
+        # 10 numbers shared by every view, or (where the manifest has them) one row per view,
+        # [Vm, 10], which broadcasts over [N, H, Vm, 10] the same way.
+        offset, scale = (rs._f32(mot[k]).reshape(-1, 10).squeeze(0) for k in ("offset", "scale"))
         self.model = scored_verifier_class()(cfg, args.features, offset, scale)
         if args.step_embed_std > 0:
             with torch.no_grad():
@@ -353,7 +387,7 @@ class Trainer:
         b, k = m.shape[:2]
         task = torch.from_numpy(cache["task"][idx]).repeat_interleave(k)
         pooled = torch.from_numpy(cache["feat_obs_pooled"][idx]).repeat_interleave(k, dim=0)
-        s = self.model(m.reshape(b * k, *m.shape[2:]), self.lang[task], self.mask[task], pooled)
+        s = self.model(m.reshape(b * k, *m.shape[2:]), self.lang[task], self.mask[task], pooled, k)
         return s.reshape(b, k)
 
     def losses(self, cache: dict, idx: np.ndarray, gen) -> dict:
@@ -418,8 +452,8 @@ class Trainer:
     def fit(self, train: dict, val: dict) -> dict:
         torch = self.torch
         a = self.args
-        if a.input_scale == "within":
-            self.model.set_input_scale(torch.from_numpy(train["candidates"]))
+        if a.input_scale != "none":
+            self.model.set_input_scale(torch.from_numpy(train["candidates"]), a.input_scale)
         opt = torch.optim.AdamW(self.model.parameters(), lr=a.lr, weight_decay=a.weight_decay)
         warm = max(1, a.steps // 20)
         sched = torch.optim.lr_scheduler.LambdaLR(
@@ -563,6 +597,30 @@ def edit_manifest(out: Path, name: str, comment: list[str]) -> None:
     rewrite_checksums(out)
 
 
+def seeds_of(data: Path) -> str:
+    """'first-last' scene seeds of a collect set (its meta.json)."""
+    seeds = [e["seed"] for e in json.loads((Path(data) / "meta.json").read_text())["episodes"]]
+    return f"{min(seeds)}-{max(seeds)}" if seeds else "none"
+
+
+def manifest_comment(old_name: str, a, n_params: int, step: int, frames: int) -> list[str]:
+    loss = f"ListNet (tau {a.tau}{' x frame ADE std' if a.tau_per_frame else ' px'})" if a.loss == "listnet" else f"RankNet (pairs > {a.pair_margin} px apart)"
+    lines = [
+        f"# VERIFIER REPLACED by `python -m mowam_ref.train_verifier` (models/README.md, \"Retraining the",
+        f"# verifier\"): encoder, denoiser, instructions and numbers are {old_name}'s, unchanged (the parameter",
+        f"# count above is the old verifier's). The new verifier.onnx ({n_params} parameters, inputs {a.features!r},",
+        f"# step {step} of {a.steps}) ranks {old_name}'s own K = {a.candidates} candidates by ADE to the demonstration:",
+        f"# {loss}, plus demo-vs-perturbation ranking at weight {a.perturb_weight}; {frames} frames of scene seeds",
+        f"# {', '.join(seeds_of(d) for d in a.data)}, selected on seeds {seeds_of(a.val)}.",
+    ]
+    if a.features == "consensus":
+        lines += [
+            "# Its score of a candidate depends on the other candidates of the call (their mean): score all",
+            "# K candidates of a chunk in one call, as the runtime does.",
+        ]
+    return lines
+
+
 # ---- main ------------------------------------------------------------------------------
 
 
@@ -598,7 +656,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.getLogger("torch.onnx._internal.exporter._registration").setLevel(logging.ERROR)
     p = argparse.ArgumentParser(prog="python -m mowam_ref.train_verifier", description=__doc__.splitlines()[0])
     p.add_argument("--model", type=Path, required=True, help="bundle whose verifier is replaced (encoder and denoiser are kept)")
-    p.add_argument("--data", type=Path, required=True, help="training `mowam-run collect` set")
+    p.add_argument("--data", type=Path, action="append", required=True, help="training `mowam-run collect` set (repeat for several)")
     p.add_argument("--val", type=Path, required=True, help="validation `collect` set (checkpoint selection)")
     p.add_argument("--out", type=Path, required=True, help="the new bundle directory")
     p.add_argument("--name", help="manifest name (default: the bundle's name + '-v2')")
@@ -607,18 +665,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--val-frames-per-episode", type=int, default=4, help="validation frames per episode (default 4)")
     p.add_argument("--candidates", type=int, default=16, help="policy candidates per frame, K (default 16)")
     p.add_argument("--seed", type=int, default=0, help="seed of frames, noise, init and batches")
-    p.add_argument("--loss", choices=("listnet", "ranknet"), default="listnet")
+    p.add_argument("--loss", choices=("ranknet", "listnet"), default="ranknet")
     p.add_argument("--tau", type=float, default=0.1, help="ListNet target temperature, px of ADE (default 0.1)")
     p.add_argument("--tau-per-frame", action="store_true", help="ListNet: tau in units of each frame's ADE standard deviation")
-    p.add_argument("--pair-margin", type=float, default=0.05, help="RankNet: pairs closer than this in ADE (px) are skipped")
+    p.add_argument("--pair-margin", type=float, default=0.02, help="RankNet: pairs closer than this in ADE (px) are skipped (default 0.02)")
     p.add_argument("--perturb-weight", type=float, default=0.2, help="weight of demo-vs-perturbation ranking (0: off)")
-    p.add_argument("--features", choices=("raw", "track"), default="raw", help="raw motion, or plus its cumulative centre track (computed in the graph)")
-    p.add_argument("--input-scale", choices=("within", "none"), default="within", help="standardise the verifier's inputs by the candidates' within-frame spread (default) or not")
+    p.add_argument("--features", choices=("raw", "track", "consensus"), default="consensus", help="the verifier's inputs, computed in the graph from the motion: raw, + cumulative centre track, + deviation from the K candidates' mean (see ScoredVerifier)")
+    p.add_argument("--input-scale", choices=("global", "within", "none"), default="global", help="standardise the verifier's inputs over all training candidates (default), by their within-frame spread, or not")
     p.add_argument("--step-embed-std", type=float, default=0.0, help="re-initialise the step embedding at this std (default: model.py's 0.02)")
     p.add_argument("--hidden", type=int, help="verifier width (default: the bundle verifier's)")
     p.add_argument("--heads", type=int, default=2, help="verifier heads (default 2, as mowam-mini's)")
     p.add_argument("--layers", type=int, help="verifier layers (default: the bundle verifier's)")
-    p.add_argument("--steps", type=int, default=2000)
+    p.add_argument("--steps", type=int, default=1200)
     p.add_argument("--batch", type=int, default=16, help="frames per step (each with K candidates)")
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--weight-decay", type=float, default=0.01)
@@ -645,7 +703,9 @@ def main(argv: list[str] | None = None) -> int:
     if a.out.resolve() == a.model.resolve():
         p.error("--out must differ from --model")
     try:
-        train = cached(bundle, a.data, a.frames_per_episode, a.candidates, a.seed, a.cache_dir, log)
+        # Each set gets its own frame/noise seed (seed + 10 i), so two sets never share noise.
+        parts = [cached(bundle, d, a.frames_per_episode, a.candidates, a.seed + 10 * i, a.cache_dir, log) for i, d in enumerate(a.data)]
+        train = {n: np.concatenate([p[n] for p in parts]) for n in parts[0]}
         val = cached(bundle, a.val, a.val_frames_per_episode, a.candidates, a.seed + 1, a.cache_dir, log)
     except ve.EvalError as e:
         print(f"error: {e}", file=sys.stderr)
@@ -675,31 +735,20 @@ def main(argv: list[str] | None = None) -> int:
     new_sig = io_signature(a.out / bundle.manifest["graphs"]["verifier"])
     if old_sig != new_sig:
         raise RuntimeError(f"verifier I/O changed: {old_sig} -> {new_sig}")
-    loss = f"ListNet (tau {a.tau} px)" if a.loss == "listnet" else f"RankNet (pairs > {a.pair_margin} px apart)"
-    edit_manifest(
-        a.out,
-        name,
-        [
-            f"# VERIFIER REPLACED (`python -m mowam_ref.train_verifier`): {old_name}'s encoder, denoiser, instructions",
-            f"# and numbers unchanged; verifier.onnx retrained ({n_params} parameters, step {best['step']} of {a.steps}) to rank",
-            f"# {old_name}'s own K = {a.candidates} candidates by ADE to the demonstration: {loss}, plus demo-vs-perturbation",
-            f"# ranking at weight {a.perturb_weight}; {len(train['ade'])} frames of {a.data.name}, selected on {a.val.name}.",
-        ],
-    )
+    edit_manifest(a.out, name, manifest_comment(old_name, a, n_params, best["step"], len(train["ade"])))
+    # The written bundle loads (checksums, signatures) and runs K = 4 on a validation frame.
     new_bundle = rs.load_bundle(a.out, a.threads)
-    t = int(val["task"][0])
-    text = new_bundle.section("language")["instructions"][t]["text"]
     demo, _ = ve.load_data(new_bundle, a.val)
     f0 = int(val["frames"][0])
     lang, mask = rs.load_instruction(new_bundle, demo.texts[demo.frame_episode[f0]])
     chunk = rs.infer(new_bundle, demo.images[f0], demo.state[f0], lang, mask, *rs.default_noise(new_bundle, 4, 0))
-    log(f"wrote {a.out} ({text!r} ...): loads, K = 4 scores {np.array2string(chunk.scores, precision=3)}")
+    log(f"wrote {a.out}: loads; K = 4 scores {np.array2string(chunk.scores, precision=3)}")
 
     report = {
         "bundle": str(a.model),
         "out": str(a.out),
         "name": name,
-        "args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(a).items()},
+        "args": {k: ([str(x) for x in v] if isinstance(v, list) else str(v) if isinstance(v, Path) else v) for k, v in vars(a).items()},
         "parameters": n_params,
         "train_frames": int(len(train["ade"])),
         "val_frames": int(len(val["ade"])),

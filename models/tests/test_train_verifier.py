@@ -10,6 +10,8 @@ function of the motion, and that the written bundle is the old one with only the
 
 import contextlib
 import io
+import json
+import math
 import shutil
 import tempfile
 import tomllib
@@ -97,7 +99,7 @@ class TrainerTest(unittest.TestCase):
                     opt.zero_grad()
                     out["total"].backward()
                     opt.step()
-                    values.append(float(out["total"]))
+                    values.append(float(out["total"].detach()))
                 self.assertLess(values[-1], 0.7 * values[0], values)
 
     def test_learns_a_simple_function_of_the_motion(self):
@@ -109,6 +111,18 @@ class TrainerTest(unittest.TestCase):
         stats = tv.candidate_stats(t.score_all(val), val["ade"], val["path_px"])
         self.assertGreater(stats["auc_mean"], 0.8, (before, stats["auc_mean"]))
         self.assertLess(stats["ade_chosen_px"], stats["ade_mean_px"])
+
+    def test_consensus_features_are_per_group(self):
+        t = self.trainer(features="consensus")
+        m = torch.from_numpy(synthetic_cache(3, 4, 3)["candidates"].reshape(12, 32, 1, 10))
+        together = t.model.features_of(m, k=4)
+        self.assertEqual(together.shape, (12, 32, 1, 10 + 15))
+        for g in range(3):  # grouped in training = one graph call per frame at run time
+            torch.testing.assert_close(together[4 * g : 4 * g + 4], t.model.features_of(m[4 * g : 4 * g + 4]))
+        # A candidate's consensus features (and so its score) depend on its companions.
+        self.assertFalse(torch.allclose(t.model.features_of(m[:4])[0], t.model.features_of(m[[0, 5, 6, 7]])[0]))
+        raw = self.trainer(features="raw")
+        torch.testing.assert_close(raw.model.features_of(m), m)
 
     def test_statistics(self):
         scores = np.array([[3.0, 2.0, 1.0], [1.0, 2.0, 3.0]])
@@ -124,13 +138,19 @@ class TrainerTest(unittest.TestCase):
 @unittest.skipUnless(HAS_TORCH, "torch is not installed in this env")
 class EndToEndTest(unittest.TestCase):
     def test_writes_a_bundle_with_only_the_verifier_replaced(self):
+        for features in ("raw", "consensus"):
+            with self.subTest(features=features):
+                self.check_bundle(features)
+
+    def check_bundle(self, features):
         with tempfile.TemporaryDirectory() as tmp:
             out, cache = Path(tmp) / "bundle", Path(tmp) / "cache"
             args = [
                 "--model", TINY, "--data", DATA, "--val", DATA, "--out", out, "--cache-dir", cache,
                 "--frames-per-episode", 2, "--val-frames-per-episode", 2, "--candidates", 4,
                 "--steps", 4, "--eval-every", 2, "--batch", 2, "--hidden", 32, "--layers", 1,
-                "--name", "mowam-tiny-v2-test", "--report", Path(tmp) / "report.json",
+                "--name", "mowam-tiny-v2-test", "--report", Path(tmp) / "report.json", "--features", features,
+                "--loss", "ranknet" if features == "consensus" else "listnet",
             ]
             err = io.StringIO()
             with contextlib.redirect_stderr(err):
@@ -140,6 +160,9 @@ class EndToEndTest(unittest.TestCase):
             manifest = tomllib.loads((out / "mowam.toml").read_text())
             self.assertEqual(manifest["name"], "mowam-tiny-v2-test")
             self.assertIn("VERIFIER REPLACED", (out / "mowam.toml").read_text())
+            report = json.loads((Path(tmp) / "report.json").read_text())
+            self.assertEqual([r["step"] for r in report["history"]], [2, 4])
+            self.assertTrue(all(math.isfinite(r["train_total"]) for r in report["history"]))
             for rel in ("encoder.onnx", "denoiser.onnx", *[i["file"] for i in manifest["language"]["instructions"]]):
                 self.assertEqual((out / rel).read_bytes(), (TINY / rel).read_bytes(), rel)
             self.assertNotEqual((out / "verifier.onnx").read_bytes(), (TINY / "verifier.onnx").read_bytes())
