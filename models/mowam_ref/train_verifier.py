@@ -561,17 +561,9 @@ def copy_bundle(src: Path, out: Path) -> None:
     """Copies every file of the bundle into `out`, except top-level *.md (the source's model
     card describes the source); `out`'s own *.md are kept. Refuses an `out` holding anything
     but bundle files and *.md."""
-    if out.exists():
-        for e in out.iterdir():
-            if e.suffix == ".md":
-                continue
-            if e.name == "instructions" and e.is_dir():
-                shutil.rmtree(e)
-            elif e.name == MANIFEST or e.suffix in (".onnx", ".data"):
-                e.unlink()
-            else:
-                raise SystemExit(f"{out} holds {e.name}, which is not a bundle file; choose another --out")
-    out.mkdir(parents=True, exist_ok=True)
+    from .export_trained import clear_bundle
+
+    clear_bundle(out)
     for e in src.iterdir():
         if e.suffix == ".md":
             continue
