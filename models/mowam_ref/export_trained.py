@@ -42,6 +42,20 @@ def load(checkpoint: Path) -> tuple[MoWAM, ModelConfig, dict]:
     return model.eval(), cfg, ckpt
 
 
+def write_trained_instructions(out: Path, cfg: ModelConfig, texts: list[str]) -> list[dict]:
+    """One padded `.npz` embedding per trained instruction under out/instructions; the
+    manifest's `[[language.instructions]]` entries."""
+    embedder = HashingEmbedder(cfg.lang_tokens, cfg.lang_dim)
+    (out / "instructions").mkdir()
+    entries = []
+    for text in texts:
+        lang, mask = embedder.embed(text, fill=False)
+        rel = f"instructions/{slug(text)}.npz"
+        write_npz(out / rel, lang=lang, mask=mask)
+        entries.append({"text": text, "file": rel})
+    return entries
+
+
 def clear_bundle(out: Path) -> None:
     """Removes bundle files, keeps the model card (*.md); refuses a directory with anything else."""
     if out.exists():
@@ -95,14 +109,7 @@ def export_checkpoint(checkpoint: Path, out: Path, name: str | None = None, log=
     name = name or ("mowam-mini" if model.has_motion else "mowam-mini-nomotion")
     clear_bundle(out)
     export_graphs(model, cfg, out, 0, f"MoWAM {{graph}} ({name}, trained {ckpt['steps']} steps)", log)
-    embedder = HashingEmbedder(cfg.lang_tokens, cfg.lang_dim)
-    (out / "instructions").mkdir()
-    entries = []
-    for text in ckpt["instructions"]:
-        lang, mask = embedder.embed(text, fill=False)
-        rel = f"instructions/{slug(text)}.npz"
-        write_npz(out / rel, lang=lang, mask=mask)
-        entries.append({"text": text, "file": rel})
+    entries = write_trained_instructions(out, cfg, ckpt["instructions"])
     write_manifest(out, manifest_text(name, checkpoint, cfg, model, ckpt, entries, resize))
     log(f"wrote {out}")
 

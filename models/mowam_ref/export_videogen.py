@@ -65,10 +65,8 @@ from .export import (
     strip_debug_metadata,
     write_instructions,
 )
-from .language import HashingEmbedder, slug
 from .manifest import DEFAULT_RESIZE, RESIZE_MODES, bundle_sections, toml_value, write_manifest
 from .model import MoWAM, modulate
-from .npz import write_npz
 
 ATTENTION_MODES = ("joint", "separate")
 FUTURE_OUTPUT = "v_future"
@@ -295,7 +293,7 @@ def export_videogen(
 ) -> dict:
     """Build (seeded preset, or trained checkpoint), export, check and write the bundle."""
     if checkpoint is not None:
-        from .export_trained import load  # the checkpoint format's one reader
+        from .export_trained import load, write_trained_instructions  # the checkpoint format's one reader
 
         model, cfg, ckpt = load(checkpoint)
         if not model.has_motion:
@@ -326,14 +324,7 @@ def export_videogen(
     if checkpoint is None:
         instructions = write_instructions(out, cfg)
     else:
-        embedder = HashingEmbedder(cfg.lang_tokens, cfg.lang_dim)
-        (out / "instructions").mkdir()
-        instructions = []
-        for text in ckpt["instructions"]:
-            lang, mask = embedder.embed(text, fill=False)
-            rel = f"instructions/{slug(text)}.npz"
-            write_npz(out / rel, lang=lang, mask=mask)
-            instructions.append({"text": text, "file": rel})
+        instructions = write_trained_instructions(out, cfg, ckpt["instructions"])
     write_manifest(out, manifest_text(name, cfg, model, weights, normalisers, sampler, instructions, frames, attention, resize))
     return report
 
