@@ -3,6 +3,7 @@
     python -m mowam_ref.export_videogen --preset tiny|medium --out DIR [--seed N] [--frames F]
                                         [--attention joint|separate] [--name NAME]
     python -m mowam_ref.export_videogen --checkpoint RUN/checkpoint.pt --out DIR [--frames F] ...
+    python -m mowam_ref.export_videogen --config configs/mini.toml --out DIR [--seed N] ...   untrained, that config's network
     ... [--time PLAIN_BUNDLE [-k 1,4,8] [--iters N]]   per-step denoiser latency, plain vs this
 
 MoWAM never generates future video at inference; a Joint-WAM denoises future-frame tokens
@@ -45,7 +46,7 @@ import torch
 from torch import nn
 
 from . import config as C
-from .config import PRESETS, ModelConfig
+from .config import PRESETS, ModelConfig, model_config_from_table
 from .export import (
     MAX_IR_VERSION,
     OPSET,
@@ -290,8 +291,10 @@ def export_videogen(
     checkpoint: Path | None = None,
     resize: str = DEFAULT_RESIZE,
     log=print,
+    config: Path | None = None,
 ) -> dict:
-    """Build (seeded preset, or trained checkpoint), export, check and write the bundle."""
+    """Build (seeded preset or training config, or trained checkpoint), export, check and
+    write the bundle."""
     if checkpoint is not None:
         from .export_trained import load, write_trained_instructions  # the checkpoint format's one reader
 
@@ -305,17 +308,28 @@ def export_videogen(
         weights = [f"# TRAINED for {ckpt['steps']} steps (checkpoint {checkpoint.name}); the future-frame path is the trained one."]
         seed = 0  # export_trained's example-input seed
     else:
-        cfg = PRESETS[preset]
+        sampler = C.SAMPLER
+        if config is not None:  # a training config's network, untrained (timing does not depend on weights)
+            import tomllib
+
+            with open(config, "rb") as f:
+                table = tomllib.load(f)
+            cfg = model_config_from_table(table["model"])
+            if cfg.motion_views == 0:
+                raise SystemExit(f"{config} is action-only (motion_views = 0); the video-generating variant is of the motion model")
+            sampler = table.get("sampler", sampler)
+            base, origin = f"mowam-{config.stem}", f"config {config.name}"
+        else:
+            cfg = PRESETS[preset]
+            base, origin = f"mowam-{preset}", f"preset {preset!r}"
         torch.manual_seed(seed)
         model = MoWAM(cfg).eval()
-        base = f"mowam-{preset}"
         normalisers = {
             "state_offset": C.STATE_OFFSET, "state_scale": C.STATE_SCALE,
             "action_offset": C.ACTION_OFFSET, "action_scale": C.ACTION_SCALE,
             "motion_offset": C.MOTION_OFFSET, "motion_scale": C.MOTION_SCALE,
         }
-        sampler = C.SAMPLER
-        weights = [f"# RANDOMLY INITIALISED (seed {seed}, preset {preset!r}), not trained; hand-set normalisers."]
+        weights = [f"# RANDOMLY INITIALISED (seed {seed}, {origin}), not trained; hand-set normalisers."]
     frames = cfg.future_frames if frames is None else frames
     name = name or f"{base}-videogen" + ("" if frames == cfg.future_frames else f"-f{frames}")
     prepare_out(out)  # refuses a directory with a model card, so mowam-mini cannot be overwritten
@@ -425,8 +439,9 @@ def main(argv: list[str] | None = None) -> int:
     src = parser.add_mutually_exclusive_group(required=True)
     src.add_argument("--preset", choices=sorted(PRESETS), help="random seeded weights of this preset")
     src.add_argument("--checkpoint", type=Path, help="trained weights (mowam_ref.train checkpoint.pt)")
+    src.add_argument("--config", type=Path, help="random seeded weights of a training config's [model] (e.g. configs/mini.toml)")
     parser.add_argument("--out", type=Path, required=True, help="bundle directory to (re)create")
-    parser.add_argument("--seed", type=int, default=0, help="weight init and example-input seed (with --preset)")
+    parser.add_argument("--seed", type=int, default=0, help="weight init and example-input seed (with --preset or --config)")
     parser.add_argument("--frames", type=int, help="future frames denoised per step (default: the model's future_frames)")
     parser.add_argument("--attention", choices=ATTENTION_MODES, default="joint",
                         help="joint: action-motion layers also attend to the future K/V (default); separate: unchanged action path")
@@ -439,7 +454,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     start = time.perf_counter()
-    export_videogen(args.out, args.preset, args.seed, args.frames, args.attention, args.name, args.checkpoint, args.resize)
+    export_videogen(args.out, args.preset, args.seed, args.frames, args.attention, args.name, args.checkpoint, args.resize, config=args.config)
     print(f"wrote {args.out} in {time.perf_counter() - start:.1f} s")
     if args.time:
         compare(args.time, args.out, [int(x) for x in args.k.split(",")], args.iters)

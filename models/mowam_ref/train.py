@@ -253,6 +253,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--resume", type=Path, help="start from this checkpoint's weights and normalisers")
     parser.add_argument("--stop-after", type=int, help="stop after this many steps (a multiple of log_every), keeping the schedule of --steps")
     parser.add_argument("--goal-weight", type=float, help="override [train] goal_weight")
+    parser.add_argument("--threads", type=int, help="override [train] threads (torch intra-op threads)")
     args = parser.parse_args(argv)
     cfg = load_config(args.config)
     if args.steps:
@@ -261,6 +262,8 @@ def main(argv: list[str] | None = None) -> int:
         cfg["train"]["resume"] = str(args.resume)
     if args.goal_weight is not None:
         cfg["train"]["goal_weight"] = args.goal_weight
+    if args.threads:
+        cfg["train"]["threads"] = args.threads
     train(cfg, args.data, args.out, args.max_minutes, log=lambda s: print(s, flush=True), stop_after=args.stop_after)
     return 0
 

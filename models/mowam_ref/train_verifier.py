@@ -5,6 +5,21 @@
         [--features consensus|track|raw] [--loss ranknet|listnet] [--pair-margin 0.02] [--tau 0.1]
         [--perturb-weight 0.2] [--steps 1200] [--batch 16] [--lr 1e-3] [--threads 1]
         [--held DIR] [--report FILE]
+    python -m mowam_ref.train_verifier --model BUNDLE --oracle DUMP [--oracle DUMP2 ...] --oracle-val DUMP
+        --out DIR [--oracle-held DUMP] [--outcome-margin 0] [the options above but --data/--val/--candidates]
+
+With --oracle the targets are closed-loop outcomes instead of ADE to a demonstration: the
+records of `mowam-run eval --dump-candidates` (docs/dataset.md, "Candidate dumps"), one per
+chunk the simulator oracle scored, each with the observation the policy encoded, its K
+candidates' motion and every candidate's outcome (task progress after its rows on a copy of
+the simulator; a success above all). Features come from the bundle's encoder on the dumped
+observation (`encode`), the motion is mapped to model units with the bundle's [motion]
+affine (what the runtime's verifier scores), and RankNet ranks every pair of a chunk's
+candidates whose outcomes differ by more than --outcome-margin (`load_oracle`). The same
+Trainer, checkpoint selection (per-chunk AUC on --oracle-val) and export write the bundle;
+the report has, on --oracle-val and --oracle-held, the per-chunk pairwise AUC and Spearman
+against the outcomes of the old verifier (its dumped scores), the new one and the untrained
+nearest-the-mean rule, with bootstrap intervals over chunks (`oracle_report`).
 
 The committed verifier of mowam-mini was trained to rank a demonstration above reduced,
 shifted and truncated copies of it; on the policy's own candidates it is at chance
@@ -156,6 +171,205 @@ def cached(bundle: rs.Bundle, data: Path, per_episode: int, k: int, seed: int, c
         tmp.replace(path)
         log(f"  wrote {path}")
     return out
+
+
+# ---- oracle dumps: closed-loop outcomes (onnxruntime + numpy) --------------------------
+
+DUMP_FORMAT = 1  # `format` of a `mowam-run eval --dump-candidates` index.json
+SUCCESS_ABOVE = 500.0  # a dumped outcome is 1e3 + progress on success; progress is metres
+
+
+class DumpError(Exception):
+    """A `mowam-run eval --dump-candidates` directory that cannot be used with this bundle."""
+
+
+def read_dump_index(root: Path) -> dict:
+    """index.json of a dump, checked for the layout this reader knows."""
+    path = Path(root) / "index.json"
+    if not path.is_file():
+        raise DumpError(f"{root}: no index.json; not a `mowam-run eval --dump-candidates` directory (or one cut short by an error)")
+    index = json.loads(path.read_text())
+    if index.get("format") != DUMP_FORMAT:
+        raise DumpError(f"{path}: format {index.get('format')!r}; this reader knows {DUMP_FORMAT}")
+    return index
+
+
+def verifier_scores(bundle: rs.Bundle, encoded: dict, lang, mask, motion_model: np.ndarray) -> np.ndarray:
+    """The bundle's verifier on motion [K, H, Vm, 10] (model units), fed as the runtime feeds it."""
+    runtime = {"lang": lang, "lang_mask": mask, "motion": motion_model.astype(np.float32)}
+    feeds = {n: runtime[n] for n in bundle.inputs["verifier"] if n in runtime}
+    feeds.update({n: encoded[n] for n in bundle.passthrough["verifier"]})
+    (scores,) = bundle.sessions["verifier"].run(["score"], feeds)
+    return scores.astype(np.float32)
+
+
+def load_oracle(bundle: rs.Bundle, roots: list[Path], log=print) -> dict[str, np.ndarray]:
+    """The records of one or more dumps (docs/dataset.md, "Candidate dumps") as a cache the
+    Trainer reads: per record, the encoder's features of the dumped observation (`encode`),
+    the candidates' motion in model units (pixels -> (px - offset) / scale per view with the
+    bundle's [motion] affine: the final x_motion the runtime's verifier scored), and as the
+    cost to rank by (`ade`, lower is better, the key the trainer reads) minus the oracle's
+    outcome, so a success (1e3 + progress) is above every failure. Records whose K outcomes
+    are all equal (a push chunk that never reaches the block) hold no pair and are left out.
+    `old_scores` are the runtime verifier's dumped scores; `old_rescored` the same verifier
+    through onnxruntime here (a check that the features and units are the runtime's)."""
+    log = log or (lambda s: None)
+    d, mot = bundle.dims, bundle.section("motion")
+    scorer = ve.Scorer(bundle)
+    texts = [e["text"] for e in bundle.section("language")["instructions"]]
+    feats = {n: [] for n in verifier_feature_names(bundle)}
+    cols = {k: [] for k in ("candidates", "outcomes", "old_scores", "old_rescored", "task", "seed", "episode", "tick", "chunk", "path_px", "chosen")}
+    episode = -1
+    langs, kept, dropped, start = {}, 0, 0, time.perf_counter()
+    want_k = None
+    for root in roots:
+        index = read_dump_index(root)
+        if not index.get("complete", False):
+            log(f"warning: {root}: index.json says the dump is not complete; using the episodes it lists")
+        for key, want in (("height", d["height"]), ("width", d["width"]), ("horizon", d["H"]), ("action_dim", d["A"]), ("state_dim", d["state_dim"])):
+            if index.get(key) != want:
+                raise DumpError(f"{root}: {key} {index.get(key)} but the bundle has {want}")
+        if list(index.get("motion_views", [])) != list(mot["views"]) or list(index.get("views", [])) != list(bundle.section("observation")["views"]):
+            raise DumpError(f"{root}: views {index.get('views')} / motion views {index.get('motion_views')} are not the bundle's")
+        affine = index.get("motion_affine", [])
+        for v, a in enumerate(affine):
+            if not (np.allclose(a["offset"], scorer.offset[v], rtol=0, atol=1e-7) and np.allclose(a["scale"], scorer.scale[v], rtol=0, atol=1e-7)):
+                raise DumpError(f"{root}: the dump's [motion] normaliser of view {v} is not the bundle's: its pixels would map to other model units")
+        if index.get("model") != bundle.manifest.get("name"):
+            log(f"note: {root} was dumped with {index.get('model')!r}, not {bundle.manifest.get('name')!r}: its candidates are that bundle's")
+        for e in index["episodes"]:
+            episode += 1
+            with np.load(Path(root) / e["file"]) as f:
+                rec = {n: f[n] for n in f.files}
+            text = bytes(rec["instruction"]).decode()
+            if text not in texts:
+                raise DumpError(f"{root}/{e['file']}: instruction {text!r} is not one of the bundle's: {texts}")
+            if text not in langs:
+                langs[text] = rs.load_instruction(bundle, text)
+            lang, mask = langs[text]
+            n, k = rec["outcomes"].shape
+            if want_k is None:
+                want_k = k
+            elif k != want_k:
+                raise DumpError(f"{root}/{e['file']}: K = {k}, but earlier records have K = {want_k}; dump one K per set")
+            for i in range(n):
+                o = rec["outcomes"][i]
+                if np.all(o == o[0]):
+                    dropped += 1
+                    continue
+                encoded = encode(bundle, rec["images"][i], rec["state"][i], lang, mask)
+                for name in feats:
+                    feats[name].append(encoded[name][0])
+                px = rec["candidates_motion"][i]
+                model = scorer.normalise(px)
+                cols["candidates"].append(model)
+                cols["outcomes"].append(o)
+                cols["old_scores"].append(rec["scores"][i] if "scores" in rec else np.full(k, np.nan, np.float32))
+                cols["old_rescored"].append(verifier_scores(bundle, encoded, lang, mask, model))
+                cols["task"].append(texts.index(text))
+                cols["seed"].append(int(rec["episode_seed"]))
+                cols["episode"].append(episode)
+                cols["tick"].append(int(rec["tick"][i]))
+                cols["chunk"].append(int(rec["chunk"][i]))
+                cols["path_px"].append(ve.path_length_px(px))
+                cols["chosen"].append(int(rec["chosen"][i]))
+                kept += 1
+    if kept == 0:
+        raise DumpError(f"{', '.join(map(str, roots))}: no record has candidates with different outcomes")
+    log(f"oracle records of {', '.join(map(str, roots))}: {kept} with different outcomes ({dropped} with all-equal outcomes left out), "
+        f"K = {want_k}, {time.perf_counter() - start:.0f} s")
+    out = {n: np.stack(v) for n, v in cols.items()}
+    out["candidates"] = out["candidates"].astype(np.float32)
+    out["ade"] = (-out["outcomes"]).astype(np.float64)  # the trainer's cost: lower is better
+    out.update({f"feat_{n}": np.stack(v).astype(np.float32) for n, v in feats.items()})
+    return out
+
+
+def nearest_mean_scores(candidates_px: np.ndarray) -> np.ndarray:
+    """The untrained consensus rule: minus each candidate's ADE (px) to the mean of the K
+    candidates of its frame or chunk."""
+    return -ve.ade_px(candidates_px, candidates_px.mean(axis=1, keepdims=True))
+
+
+def oracle_stats(scores: np.ndarray, outcomes: np.ndarray) -> dict:
+    """Per chunk, against the oracle's outcomes [B, K] (higher is better): Spearman(score,
+    outcome), the pairwise AUC over pairs with different outcomes (as `eval`'s verifier
+    diagnostics count them), and whether the top-scored candidate is among the best (chance:
+    the share of best candidates)."""
+    st = candidate_stats(scores, -outcomes)
+    top = outcomes[np.arange(len(outcomes)), np.argmax(scores, axis=1)]
+    best = outcomes.max(axis=1)
+    hit = (top == best).astype(np.float64)
+    chance = (outcomes == best[:, None]).mean(axis=1)
+    return {
+        "chunks": st["frames"],
+        "candidates": st["candidates"],
+        "spearman_mean": st["spearman_mean"],
+        "auc_mean": st["auc_mean"],
+        "auc_pooled": st["auc_pooled"],
+        "pairs": st["pairs"],
+        "pick_is_best": float(hit.mean()),
+        "pick_is_best_chance": float(chance.mean()),
+        "pick_success": float((top > SUCCESS_ABOVE).mean()),
+        "any_success": float((best > SUCCESS_ABOVE).mean()),
+        "_rho": st["_rho"],
+        "_auc": st["_auc"],
+        "_hit": hit,
+    }
+
+
+def oracle_report(cache: dict, rules: dict[str, np.ndarray], texts: list[str]) -> dict:
+    """oracle_stats of each rule's scores on one set, with 95 % bootstrap intervals over
+    chunks, per task too, and each rule minus the first ("old") as paired differences."""
+    out = {
+        "chunks": int(len(cache["outcomes"])),
+        "episodes": int(len(np.unique(cache["episode"]))),  # files (a row's episode)
+        "scenes": len(set(zip(cache["task"].tolist(), cache["seed"].tolist()))),  # (task, seed): rows share them
+    }
+    per = {}
+    for label, s in rules.items():
+        st = oracle_stats(s, cache["outcomes"])
+        per[label] = st
+        out[label] = public(st) | {
+            "auc_mean_ci95": bootstrap_ci(st["_auc"]),
+            "spearman_ci95": bootstrap_ci(st["_rho"]),
+            "pick_is_best_ci95": bootstrap_ci(st["_hit"]),
+            "per_task": {
+                texts[t]: public(oracle_stats(s[cache["task"] == t], cache["outcomes"][cache["task"] == t]))
+                for t in np.unique(cache["task"])
+            },
+        }
+    first = next(iter(rules))
+    for label in list(rules)[1:]:
+        out[f"{label}_minus_{first}"] = {
+            "auc_mean": per[label]["auc_mean"] - per[first]["auc_mean"],
+            "auc_mean_ci95": bootstrap_ci(per[label]["_auc"] - per[first]["_auc"]),
+            "spearman_mean": per[label]["spearman_mean"] - per[first]["spearman_mean"],
+            "spearman_ci95": bootstrap_ci(per[label]["_rho"] - per[first]["_rho"]),
+        }
+    return out
+
+
+def oracle_rules(cache: dict, scorer: "ve.Scorer", trainer=None) -> dict[str, np.ndarray]:
+    """The scores compared on an oracle set: the bundle's own verifier (as dumped), the new
+    one (when trained), and the nearest-the-mean rule."""
+    rules = {"old": cache["old_scores"]}
+    if trainer is not None:
+        rules["new"] = trainer.score_all(cache)
+    rules["nearest_mean"] = nearest_mean_scores(scorer.denormalise(cache["candidates"]))
+    return rules
+
+
+def log_oracle_report(label: str, r: dict, log) -> None:
+    for rule in ("old", "new", "nearest_mean"):
+        if rule not in r:
+            continue
+        s = r[rule]
+        log(
+            f"{label} {rule}: AUC {s['auc_mean']:.3f} [{s['auc_mean_ci95'][0]:.3f}, {s['auc_mean_ci95'][1]:.3f}], "
+            f"Spearman {s['spearman_mean']:.3f} [{s['spearman_ci95'][0]:.3f}, {s['spearman_ci95'][1]:.3f}], "
+            f"pick is best {s['pick_is_best']:.3f} (chance {s['pick_is_best_chance']:.3f}); {r['chunks']} chunks"
+        )
 
 
 # ---- candidate-level statistics (numpy) ------------------------------------------------
@@ -365,6 +579,9 @@ class Trainer:
         self.torch = torch
         self.args = args
         self.log = log or (lambda s: None)
+        # What `ade` holds: ADE to the demonstration (px), or minus the oracle's outcome
+        # ("oracle"); only the log's words differ.
+        self.cost = "ade"
         torch.manual_seed(args.seed)
         mot = bundle.section("motion")
         # 10 numbers shared by every view, or (where the manifest has them) one row per view,
@@ -487,12 +704,17 @@ class Trainer:
                 }
                 running = {}
                 history.append(row)
+                against = (
+                    f"chosen ADE {stats['ade_chosen_px']:.3f} px (random {stats['ade_mean_px']:.3f}, best {stats['ade_best_px']:.3f}), "
+                    if self.cost == "ade"
+                    else "(against the oracle's outcomes), "
+                )
                 self.log(
                     f"step {step}: loss {row['train_total']:.4f} (rank {row['train_rank']:.4f}"
                     + (f", perturb {row['train_perturb']:.4f}" if "train_perturb" in row else "")
                     + f"); val AUC {stats['auc_mean']:.3f}, Spearman {stats['spearman_mean']:.3f}, "
-                    f"chosen ADE {stats['ade_chosen_px']:.3f} px (random {stats['ade_mean_px']:.3f}, best {stats['ade_best_px']:.3f}), "
-                    f"length rho {stats['spearman_score_vs_path_length']:.2f}; {row['minutes']:.1f} min"
+                    + against
+                    + f"length rho {stats['spearman_score_vs_path_length']:.2f}; {row['minutes']:.1f} min"
                 )
                 if best is None or stats["auc_mean"] > best["val_auc_mean"]:
                     best = row
@@ -590,9 +812,38 @@ def edit_manifest(out: Path, name: str, comment: list[str]) -> None:
 
 
 def seeds_of(data: Path) -> str:
-    """'first-last' scene seeds of a collect set (its meta.json)."""
-    seeds = [e["seed"] for e in json.loads((Path(data) / "meta.json").read_text())["episodes"]]
+    """'first-last' scene seeds of a collect set (its meta.json) or of a dump (index.json)."""
+    index = Path(data) / "index.json"
+    if index.is_file():
+        seeds = [e["seed"] for e in json.loads(index.read_text())["episodes"]]
+    else:
+        seeds = [e["seed"] for e in json.loads((Path(data) / "meta.json").read_text())["episodes"]]
     return f"{min(seeds)}-{max(seeds)}" if seeds else "none"
+
+
+def oracle_manifest_comment(old_name: str, a, n_params: int, step: int, chunks: int, k: int) -> list[str]:
+    lines = [
+        f"# VERIFIER REPLACED by `python -m mowam_ref.train_verifier --oracle` (models/README.md, \"Retraining the",
+        f"# verifier\"): encoder, denoiser, instructions and numbers are {old_name}'s, unchanged (the parameter",
+        f"# count above is the old verifier's). The new verifier.onnx ({n_params} parameters, inputs {a.features!r},",
+        f"# step {step} of {a.steps}) ranks {old_name}'s own K = {k} candidates by their closed-loop outcome on a copy",
+        f"# of the simulator (`mowam-run eval --dump-candidates`): RankNet on pairs whose outcomes differ by more",
+        f"# than {a.outcome_margin} (a success above every failure); {chunks} chunks of scene seeds",
+        f"# {', '.join(seeds_of(d) for d in a.oracle)}, selected on seeds {seeds_of(a.oracle_val)}.",
+    ]
+    if a.features == "consensus":
+        lines += [
+            "# Its score of a candidate depends on the other candidates of the call (their mean): score all",
+            "# K candidates of a chunk in one call, as the runtime does.",
+        ]
+    return lines
+
+
+def first_dump_record(root: Path) -> tuple[np.ndarray, np.ndarray, str]:
+    """(images, raw state, instruction) of a dump's first record."""
+    e = read_dump_index(root)["episodes"][0]
+    with np.load(Path(root) / e["file"]) as f:
+        return f["images"][0], f["state"][0], bytes(f["instruction"]).decode()
 
 
 def manifest_comment(old_name: str, a, n_params: int, step: int, frames: int) -> list[str]:
@@ -648,8 +899,12 @@ def main(argv: list[str] | None = None) -> int:
     logging.getLogger("torch.onnx._internal.exporter._registration").setLevel(logging.ERROR)
     p = argparse.ArgumentParser(prog="python -m mowam_ref.train_verifier", description=__doc__.splitlines()[0])
     p.add_argument("--model", type=Path, required=True, help="bundle whose verifier is replaced (encoder and denoiser are kept)")
-    p.add_argument("--data", type=Path, action="append", required=True, help="training `mowam-run collect` set (repeat for several)")
-    p.add_argument("--val", type=Path, required=True, help="validation `collect` set (checkpoint selection)")
+    p.add_argument("--data", type=Path, action="append", help="training `mowam-run collect` set (repeat for several): rank by ADE to the demonstration")
+    p.add_argument("--val", type=Path, help="validation `collect` set (checkpoint selection)")
+    p.add_argument("--oracle", type=Path, action="append", help="training `mowam-run eval --dump-candidates` directory (repeat for several): rank by the oracle's closed-loop outcomes instead of ADE")
+    p.add_argument("--oracle-val", type=Path, help="validation dump (other scene seeds; checkpoint selection)")
+    p.add_argument("--oracle-held", type=Path, help="held-out dump: old, new and nearest-the-mean on it (reported, never selected on)")
+    p.add_argument("--outcome-margin", type=float, default=0.0, help="--oracle: pairs whose outcomes differ by no more than this (m of task progress) are skipped (default 0)")
     p.add_argument("--out", type=Path, required=True, help="the new bundle directory")
     p.add_argument("--name", help="manifest name (default: the bundle's name + '-v2')")
     p.add_argument("--cache-dir", type=Path, help="cache the candidates here (.npz per set)")
@@ -661,7 +916,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--tau", type=float, default=0.1, help="ListNet target temperature, px of ADE (default 0.1)")
     p.add_argument("--tau-per-frame", action="store_true", help="ListNet: tau in units of each frame's ADE standard deviation")
     p.add_argument("--pair-margin", type=float, default=0.02, help="RankNet: pairs closer than this in ADE (px) are skipped (default 0.02)")
-    p.add_argument("--perturb-weight", type=float, default=0.2, help="weight of demo-vs-perturbation ranking (0: off)")
+    p.add_argument("--perturb-weight", type=float, help="weight of demo-vs-perturbation ranking (0: off; default 0.2, and 0 with --oracle, which has no demonstrations)")
     p.add_argument("--features", choices=("raw", "track", "consensus"), default="consensus", help="the verifier's inputs, computed in the graph from the motion: raw, + cumulative centre track, + deviation from the K candidates' mean (see ScoredVerifier)")
     p.add_argument("--input-scale", choices=("global", "within", "none"), default="global", help="standardise the verifier's inputs over all training candidates (default), by their within-frame spread, or not")
     p.add_argument("--step-embed-std", type=float, default=0.0, help="re-initialise the step embedding at this std (default: model.py's 0.02)")
@@ -690,50 +945,90 @@ def main(argv: list[str] | None = None) -> int:
     if not bundle.has_verifier:
         print(f"error: {a.model} has no verifier (an action-only bundle cannot score motion)", file=sys.stderr)
         return 2
+    oracle = bool(a.oracle)
+    if oracle and (a.data or a.val):
+        p.error("give --data/--val (rank by ADE to demonstrations) or --oracle/--oracle-val (rank by closed-loop outcomes), not both")
+    if oracle and a.oracle_val is None:
+        p.error("--oracle needs --oracle-val (a dump of other scene seeds, for checkpoint selection)")
+    if not oracle and (not a.data or a.val is None):
+        p.error("give --data and --val (collect sets), or --oracle and --oracle-val (eval dumps)")
+    if not oracle and (a.oracle_val or a.oracle_held):
+        p.error("--oracle-val and --oracle-held go with --oracle")
+    if oracle and a.loss == "listnet":
+        p.error("--loss listnet needs ADE targets; with --oracle use ranknet (outcomes rank, they have no temperature)")
+    if oracle and (a.perturb_weight or 0) > 0:
+        p.error("--perturb-weight needs demonstrations, which a dump has none of; leave it out with --oracle")
+    if a.perturb_weight is None:
+        a.perturb_weight = 0.0 if oracle else 0.2
     if a.candidates < 2:
         p.error("--candidates must be at least 2 (a ranking needs two)")
     if a.out.resolve() == a.model.resolve():
         p.error("--out must differ from --model")
     try:
-        # Each set gets its own frame/noise seed (seed + 10 i), so two sets never share noise.
-        parts = [cached(bundle, d, a.frames_per_episode, a.candidates, a.seed + 10 * i, a.cache_dir, log) for i, d in enumerate(a.data)]
-        train = {n: np.concatenate([p[n] for p in parts]) for n in parts[0]}
-        val = cached(bundle, a.val, a.val_frames_per_episode, a.candidates, a.seed + 1, a.cache_dir, log)
-    except ve.EvalError as e:
+        if oracle:
+            train = load_oracle(bundle, a.oracle, log)
+            val = load_oracle(bundle, [a.oracle_val], log)
+            if train["candidates"].shape[1] != val["candidates"].shape[1]:
+                raise DumpError(f"the training dumps have K = {train['candidates'].shape[1]}, --oracle-val K = {val['candidates'].shape[1]}")
+        else:
+            # Each set gets its own frame/noise seed (seed + 10 i), so two sets never share noise.
+            parts = [cached(bundle, d, a.frames_per_episode, a.candidates, a.seed + 10 * i, a.cache_dir, log) for i, d in enumerate(a.data)]
+            train = {n: np.concatenate([p[n] for p in parts]) for n in parts[0]}
+            val = cached(bundle, a.val, a.val_frames_per_episode, a.candidates, a.seed + 1, a.cache_dir, log)
+    except (ve.EvalError, DumpError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    k = int(train["candidates"].shape[1])
     feats = {n[5:]: train[n] for n in train if n.startswith("feat_")}
     cfg = verifier_config(bundle, feats, a.hidden, a.heads, a.layers)
     settings = TrainSettings(**{f: getattr(a, f) for f in TrainSettings.__dataclass_fields__})
+    if oracle:
+        # Outcome differences are metres of task progress, not pixels of ADE.
+        settings = replace(settings, pair_margin=a.outcome_margin)
     trainer = Trainer(cfg, bundle, settings, log)
+    trainer.cost = "oracle" if oracle else "ade"
     from .model import param_count
 
     n_params = param_count(trainer.model)
+    what = "chunks" if oracle else "frames"
     log(f"verifier: hidden {cfg.verifier_hidden}, {cfg.verifier_layers} layers, {cfg.verifier_heads} heads, {n_params} parameters; "
-        f"{len(train['ade'])} training frames x K = {a.candidates}, {len(val['ade'])} validation frames")
+        f"{len(train['ade'])} training {what} x K = {k}, {len(val['ade'])} validation {what}")
     old_val = candidate_stats(val["old_scores"], val["ade"], val["path_px"])
-    log(f"old verifier on val: AUC {old_val['auc_mean']:.3f}, Spearman {old_val['spearman_mean']:.3f}, chosen ADE {old_val['ade_chosen_px']:.3f} px")
+    log(f"old verifier on val: AUC {old_val['auc_mean']:.3f}, Spearman {old_val['spearman_mean']:.3f}"
+        + ("" if oracle else f", chosen ADE {old_val['ade_chosen_px']:.3f} px"))
+    if oracle:
+        rescored = max(float(np.abs(c["old_rescored"] - c["old_scores"]).max()) for c in (train, val))
+        log(f"old verifier here vs its scores in the dump: max |diff| {rescored:.2e} (the same inputs as at run time)")
     fit = trainer.fit(train, val)
     best = fit["best"]
     log(f"best on val: step {best['step']}, AUC {best['val_auc_mean']:.3f}")
 
     old_name = bundle.manifest.get("name", a.model.name)
-    name = a.name or f"{old_name}-v2"
+    name = a.name or f"{old_name}-{'oracle-verifier' if oracle else 'v2'}"
     copy_bundle(a.model, a.out)
-    doc = f"MoWAM verifier ({name}: retrained on {old_name}'s own candidates by mowam_ref.train_verifier)"
+    target = "closed-loop outcomes" if oracle else "ADE to demonstrations"
+    doc = f"MoWAM verifier ({name}: retrained on {old_name}'s own candidates, ranked by {target}, by mowam_ref.train_verifier)"
     diff = export_verifier(trainer.model, cfg, a.out / bundle.manifest["graphs"]["verifier"], doc, val, trainer.lang, trainer.mask)
     log(f"verifier.onnx: torch vs onnxruntime max |diff| = {diff:.3e}")
     old_sig = io_signature(a.model / bundle.manifest["graphs"]["verifier"])
     new_sig = io_signature(a.out / bundle.manifest["graphs"]["verifier"])
     if old_sig != new_sig:
         raise RuntimeError(f"verifier I/O changed: {old_sig} -> {new_sig}")
-    edit_manifest(a.out, name, manifest_comment(old_name, a, n_params, best["step"], len(train["ade"])))
+    if oracle:
+        comment = oracle_manifest_comment(old_name, a, n_params, best["step"], len(train["ade"]), k)
+    else:
+        comment = manifest_comment(old_name, a, n_params, best["step"], len(train["ade"]))
+    edit_manifest(a.out, name, comment)
     # The written bundle loads (checksums, signatures) and runs K = 4 on a validation frame.
     new_bundle = rs.load_bundle(a.out, a.threads)
-    demo, _ = ve.load_data(new_bundle, a.val)
-    f0 = int(val["frames"][0])
-    lang, mask = rs.load_instruction(new_bundle, demo.texts[demo.frame_episode[f0]])
-    chunk = rs.infer(new_bundle, demo.images[f0], demo.state[f0], lang, mask, *rs.default_noise(new_bundle, 4, 0))
+    if oracle:
+        images, raw_state, text = first_dump_record(a.oracle_val)
+    else:
+        demo, _ = ve.load_data(new_bundle, a.val)
+        f0 = int(val["frames"][0])
+        images, raw_state, text = demo.images[f0], demo.state[f0], demo.texts[demo.frame_episode[f0]]
+    lang, mask = rs.load_instruction(new_bundle, text)
+    chunk = rs.infer(new_bundle, images, raw_state, lang, mask, *rs.default_noise(new_bundle, 4, 0))
     log(f"wrote {a.out}: loads; K = 4 scores {np.array2string(chunk.scores, precision=3)}")
 
     report = {
@@ -742,15 +1037,36 @@ def main(argv: list[str] | None = None) -> int:
         "name": name,
         "args": {k: ([str(x) for x in v] if isinstance(v, list) else str(v) if isinstance(v, Path) else v) for k, v in vars(a).items()},
         "parameters": n_params,
+        "target": "oracle outcomes" if oracle else "ADE to the demonstration",
+        "candidates": k,
         "train_frames": int(len(train["ade"])),
         "val_frames": int(len(val["ade"])),
         "onnx_max_abs_diff": diff,
         "val_old": public(old_val),
         "val_new": public(candidate_stats(trainer.score_all(val), val["ade"], val["path_px"])),
-        "val_perturbation_accuracy_new": trainer.perturb_accuracy(val, 0),
         "best": best,
         "history": fit["history"],
     }
+    if not oracle:
+        report["val_perturbation_accuracy_new"] = trainer.perturb_accuracy(val, 0)
+    else:
+        texts = [e["text"] for e in bundle.section("language")["instructions"]]
+        scorer = ve.Scorer(bundle)
+        report["old_rescored_max_abs_diff"] = rescored
+        sets = {"val": val}
+        if a.oracle_held is not None:
+            try:
+                sets["held"] = load_oracle(bundle, [a.oracle_held], log)
+            except DumpError as e:
+                print(f"error: {e}", file=sys.stderr)
+                return 2
+        report["oracle"] = {}
+        for label, c in sets.items():
+            r = oracle_report(c, oracle_rules(c, scorer, trainer), texts)
+            r["data"] = str(a.oracle_val if label == "val" else a.oracle_held)
+            r["seeds"] = seeds_of(Path(r["data"]))
+            report["oracle"][label] = r
+            log_oracle_report(f"{label} ({r['seeds']})", r, log)
     if a.held is not None:
         report["held"] = held_report(bundle, new_bundle, a.held, a.cache_dir, trainer, log)
         h = report["held"]

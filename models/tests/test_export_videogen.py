@@ -163,5 +163,26 @@ class VideogenDenoiserTest(unittest.TestCase):
             VideogenDenoiserGraph(MoWAM(replace(self.cfg, motion_views=0)), 1)
 
 
+@unittest.skipUnless(HAS_TORCH, "torch is not installed in this env")
+class VideogenFromConfigTest(unittest.TestCase):
+    """--config: a training config's network (here configs/mini.toml: both motion views, conv
+    stem, 16-pixel patches), untrained, for the cost curve of mini-sized bundles."""
+
+    def test_mini_config_exports_with_its_motion_views(self):
+        torch.set_num_threads(1)
+        configs = Path(__file__).resolve().parents[1] / "configs"
+        with tempfile.TemporaryDirectory() as tmp:
+            out = Path(tmp) / "videogen"
+            export_videogen(out, None, seed=0, log=lambda *_: None, config=configs / "mini.toml")
+            manifest = tomllib.loads((out / "mowam.toml").read_text())
+            self.assertEqual(manifest["name"], "mowam-mini-videogen")
+            self.assertEqual(manifest["motion"]["views"], ["agentview", "wrist"])
+            outs = {o.name for o in onnx.load(out / "denoiser.onnx").graph.output}
+            self.assertIn("v_future", outs)
+            nomotion = Path(tmp) / "nomotion-videogen"
+            with self.assertRaisesRegex(SystemExit, "action-only"):
+                export_videogen(nomotion, None, log=lambda *_: None, config=configs / "mini-nomotion.toml")
+
+
 if __name__ == "__main__":
     unittest.main()

@@ -209,6 +209,13 @@ struct EvalArgs {
     /// Also write the results as JSON.
     #[arg(long, value_name = "FILE")]
     json: Option<PathBuf>,
+    /// Write a verifier training record for every chunk with K > 1 the oracle scored into
+    /// DIR (new or empty): the observation the policy encoded, every candidate's motion (px)
+    /// and actions, the verifier's scores, the pick and each candidate's oracle outcome; one
+    /// .npz per episode and index.json (schema: docs/dataset.md, "Candidate dumps"). Needs
+    /// --delay-steps 0.
+    #[arg(long, value_name = "DIR")]
+    dump_candidates: Option<PathBuf>,
     /// Where chunks come from: `local`, or `remote:ws://HOST:PORT[?…]` (as for `run`).
     #[arg(long, value_parser = parse_policy)]
     policy: Option<mowam::plan::PolicySpec>,
@@ -395,6 +402,7 @@ struct ProfilingArgs {
 }
 
 #[derive(Args)]
+#[command(after_long_help = mowam::profiling::roofline::HELP)]
 struct ProfileArgs {
     /// Bundle directory (default: [model] dir, else the committed tiny bundle).
     #[arg(long, value_name = "DIR")]
@@ -666,6 +674,7 @@ fn run(cli: Cli, profiler: &Profiler) -> anyhow::Result<String> {
                 transition: a.transition,
                 select: a.select,
                 json: a.json,
+                dump_candidates: a.dump_candidates,
                 policy: a.policy.unwrap_or_default(),
             };
             Ok(mowam::commands::eval::run(&req, engine)?)

@@ -379,6 +379,290 @@ fn push_location(tensor: &TensorProto, out: &mut Vec<String>) {
     }
 }
 
+// ---- the whole graph, for counting work (`crate::profiling::flops`) ----
+//
+// Separate messages from the signature's above: these keep node attributes, `value_info` and
+// initializer contents, which validation has no use for (and `raw_data` would copy every
+// weight during validation).
+
+#[derive(Clone, PartialEq, Message)]
+struct OpsModelProto {
+    #[prost(message, optional, tag = "7")]
+    graph: Option<OpsGraphProto>,
+    #[prost(message, repeated, tag = "25")]
+    functions: Vec<OpsFunctionProto>,
+}
+
+#[derive(Clone, PartialEq, Message)]
+struct OpsFunctionProto {
+    #[prost(string, tag = "1")]
+    name: String,
+    #[prost(string, tag = "10")]
+    domain: String,
+}
+
+#[derive(Clone, PartialEq, Message)]
+pub(crate) struct OpsGraphProto {
+    #[prost(message, repeated, tag = "1")]
+    pub node: Vec<OpsNodeProto>,
+    #[prost(message, repeated, tag = "5")]
+    pub initializer: Vec<DataTensorProto>,
+    #[prost(message, repeated, tag = "11")]
+    pub input: Vec<ValueInfoProto>,
+    #[prost(message, repeated, tag = "12")]
+    pub output: Vec<ValueInfoProto>,
+    #[prost(message, repeated, tag = "13")]
+    pub value_info: Vec<ValueInfoProto>,
+}
+
+#[derive(Clone, PartialEq, Message)]
+pub(crate) struct OpsNodeProto {
+    #[prost(string, repeated, tag = "1")]
+    pub input: Vec<String>,
+    #[prost(string, repeated, tag = "2")]
+    pub output: Vec<String>,
+    #[prost(string, tag = "3")]
+    pub name: String,
+    #[prost(string, tag = "4")]
+    pub op_type: String,
+    #[prost(message, repeated, tag = "5")]
+    pub attribute: Vec<OpsAttributeProto>,
+    #[prost(string, tag = "7")]
+    pub domain: String,
+}
+
+#[derive(Clone, PartialEq, Message)]
+pub(crate) struct OpsAttributeProto {
+    #[prost(string, tag = "1")]
+    pub name: String,
+    #[prost(float, tag = "2")]
+    pub f: f32,
+    #[prost(int64, tag = "3")]
+    pub i: i64,
+    #[prost(bytes = "vec", tag = "4")]
+    pub s: Vec<u8>,
+    #[prost(message, optional, tag = "5")]
+    pub t: Option<DataTensorProto>,
+    #[prost(int64, repeated, tag = "8")]
+    pub ints: Vec<i64>,
+    /// `AttributeType`: 1 FLOAT, 2 INT, 3 STRING, 4 TENSOR, 7 INTS; 0 in old files.
+    #[prost(int32, tag = "20")]
+    pub r#type: i32,
+}
+
+#[derive(Clone, PartialEq, Message)]
+pub(crate) struct DataTensorProto {
+    #[prost(int64, repeated, tag = "1")]
+    pub dims: Vec<i64>,
+    #[prost(int32, tag = "2")]
+    pub data_type: i32,
+    #[prost(int32, repeated, tag = "5")]
+    pub int32_data: Vec<i32>,
+    #[prost(int64, repeated, tag = "7")]
+    pub int64_data: Vec<i64>,
+    #[prost(string, tag = "8")]
+    pub name: String,
+    #[prost(bytes = "vec", tag = "9")]
+    pub raw_data: Vec<u8>,
+}
+
+impl GraphSignature {
+    /// Decodes the main graph of an ONNX model file whole — nodes and attributes, declared
+    /// shapes of inputs, outputs and intermediates, initializer shapes — for counting its
+    /// work. (An associated function so that `profiling` can reach it: this module is
+    /// private to `bundle`.)
+    pub(crate) fn decode_ops(
+        bytes: &[u8],
+    ) -> Result<crate::profiling::flops::OpGraph, DecodeFailure> {
+        let model = OpsModelProto::decode(bytes)?;
+        Ok(op_graph(
+            model.graph.unwrap_or_default(),
+            model.functions.into_iter().map(|f| (f.domain, f.name)),
+        ))
+    }
+
+    /// A model computing `sum(Expand(x, shape) · Expand(y, shape))` for the GEMM peak of
+    /// `profile`: `x`, `y` float32 [1, 1] and `shape` int64 [2] are inputs, so nothing folds
+    /// at load time and the only large work is one `shape[0]×shape[1]` matrix product; the
+    /// scalar output keeps device-to-host copies out of the timing. With ones in, the sum is
+    /// n³ for square n: exact in float32 for n ≤ 4096 whatever the summation order (every
+    /// partial sum is a multiple of n below 2³⁶), so the caller can check the product ran.
+    /// (An associated function for the same reason as [`GraphSignature::decode_ops`].)
+    pub(crate) fn gemm_peak_model_bytes() -> Vec<u8> {
+        let tensor = |name: &str, elem: ElemType, dims: &[i64]| ValueInfoProto {
+            name: name.to_string(),
+            r#type: Some(TypeProto {
+                tensor_type: Some(TensorTypeProto {
+                    elem_type: elem.onnx_code(),
+                    shape: Some(TensorShapeProto {
+                        dim: dims
+                            .iter()
+                            .map(|&n| DimensionProto {
+                                value: Some(DimValue::Fixed(n)),
+                            })
+                            .collect(),
+                    }),
+                }),
+            }),
+        };
+        let node = |op: &str, inputs: &[&str], out: &str| NodeProto {
+            input: inputs.iter().map(|s| s.to_string()).collect(),
+            output: vec![out.into()],
+            op_type: op.into(),
+            name: format!("peak_{out}"),
+            ..Default::default()
+        };
+        let model = ModelProto {
+            ir_version: 10,
+            producer_name: "mowam-profile-peak".into(),
+            graph: Some(GraphProto {
+                name: "gemm_peak".into(),
+                node: vec![
+                    node("Expand", &["x", "shape"], "a"),
+                    node("Expand", &["y", "shape"], "b"),
+                    node("MatMul", &["a", "b"], "c"),
+                    node("ReduceSum", &["c"], "sum"),
+                ],
+                input: vec![
+                    tensor("x", ElemType::F32, &[1, 1]),
+                    tensor("y", ElemType::F32, &[1, 1]),
+                    tensor("shape", ElemType::I64, &[2]),
+                ],
+                output: vec![ValueInfoProto {
+                    name: "sum".into(),
+                    r#type: Some(TypeProto {
+                        tensor_type: Some(TensorTypeProto {
+                            elem_type: ElemType::F32.onnx_code(),
+                            shape: None,
+                        }),
+                    }),
+                }],
+                ..Default::default()
+            }),
+            opset_import: vec![OperatorSetIdProto {
+                domain: String::new(),
+                version: 18,
+            }],
+            ..Default::default()
+        };
+        model.encode_to_vec()
+    }
+}
+
+fn op_graph(
+    graph: OpsGraphProto,
+    functions: impl Iterator<Item = (String, String)>,
+) -> crate::profiling::flops::OpGraph {
+    use crate::profiling::flops::{OpGraph, OpNode};
+    let initializers: std::collections::HashMap<_, _> = graph
+        .initializer
+        .into_iter()
+        .map(|t| (t.name.clone(), const_tensor(t)))
+        .collect();
+    let inputs = graph
+        .input
+        .iter()
+        .filter(|v| !initializers.contains_key(&v.name))
+        .map(|v| v.name.clone())
+        .collect();
+    // Graph inputs and outputs declare what the file promises; value_info only annotates, so
+    // it never overrides them.
+    let mut declared = std::collections::HashMap::new();
+    for v in graph
+        .value_info
+        .iter()
+        .chain(&graph.input)
+        .chain(&graph.output)
+    {
+        declared.insert(v.name.clone(), sig_of(v));
+    }
+    let nodes = graph
+        .node
+        .into_iter()
+        .map(|n| OpNode {
+            name: n.name,
+            op_type: n.op_type,
+            domain: n.domain,
+            inputs: n.input,
+            outputs: n.output,
+            attrs: n
+                .attribute
+                .into_iter()
+                .map(|a| (a.name.clone(), attr_of(a)))
+                .collect(),
+        })
+        .collect();
+    OpGraph {
+        nodes,
+        declared,
+        initializers,
+        inputs,
+        functions: functions.collect(),
+    }
+}
+
+fn attr_of(a: OpsAttributeProto) -> crate::profiling::flops::Attr {
+    use crate::profiling::flops::Attr;
+    match a.r#type {
+        1 => Attr::Float(a.f),
+        2 => Attr::Int(a.i),
+        3 => Attr::Str(String::from_utf8_lossy(&a.s).into_owned()),
+        4 => a.t.map_or(Attr::Other, |t| Attr::Tensor(const_tensor(t))),
+        7 => Attr::Ints(a.ints),
+        // Files from before attributes carried their type: whichever field is set.
+        0 if !a.ints.is_empty() => Attr::Ints(a.ints),
+        0 if a.t.is_some() => a.t.map_or(Attr::Other, |t| Attr::Tensor(const_tensor(t))),
+        0 if !a.s.is_empty() => Attr::Str(String::from_utf8_lossy(&a.s).into_owned()),
+        0 if a.f != 0.0 => Attr::Float(a.f),
+        0 => Attr::Int(a.i),
+        _ => Attr::Other,
+    }
+}
+
+fn const_tensor(t: DataTensorProto) -> crate::profiling::flops::ConstTensor {
+    use crate::profiling::flops::{ConstTensor, MAX_KEPT_INTS};
+    let dtype = ElemType::from_onnx(t.data_type);
+    let count = t
+        .dims
+        .iter()
+        .try_fold(1usize, |acc, &d| acc.checked_mul(usize::try_from(d).ok()?));
+    let ints = match (dtype, count) {
+        (ElemType::I64 | ElemType::Other(6), Some(n)) if n <= MAX_KEPT_INTS => {
+            let width = if dtype == ElemType::I64 { 8 } else { 4 };
+            let values: Vec<i64> = if !t.raw_data.is_empty() {
+                if t.raw_data.len() != n * width {
+                    Vec::new()
+                } else {
+                    t.raw_data
+                        .chunks_exact(width)
+                        .map(|c| {
+                            let mut b = [0u8; 8];
+                            b[..width].copy_from_slice(c);
+                            if width == 8 {
+                                i64::from_le_bytes(b)
+                            } else {
+                                i64::from(i32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                            }
+                        })
+                        .collect()
+                }
+            } else if dtype == ElemType::I64 {
+                t.int64_data
+            } else {
+                t.int32_data.into_iter().map(i64::from).collect()
+            };
+            // A count that disagrees with the shape (external data, a truncated file) is no value.
+            (values.len() == n).then_some(values)
+        }
+        _ => None,
+    };
+    ConstTensor {
+        dims: t.dims,
+        dtype,
+        ints,
+    }
+}
+
 /// One float32 tensor of the arithmetic probe: name, shape and row-major values.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ProbeTensor {
@@ -602,6 +886,425 @@ mod tests {
                 );
             }
         }
+    }
+
+    // ---- counting work (crate::profiling::flops) on hand-built graphs ----
+
+    use crate::profiling::flops::{count_model, FlopsError, GraphWork};
+
+    enum D {
+        N(i64),
+        S(&'static str),
+    }
+
+    fn vi(name: &str, elem: ElemType, dims: Option<&[D]>) -> ValueInfoProto {
+        ValueInfoProto {
+            name: name.into(),
+            r#type: Some(TypeProto {
+                tensor_type: Some(TensorTypeProto {
+                    elem_type: elem.onnx_code(),
+                    shape: dims.map(|dims| TensorShapeProto {
+                        dim: dims
+                            .iter()
+                            .map(|d| DimensionProto {
+                                value: Some(match d {
+                                    D::N(n) => DimValue::Fixed(*n),
+                                    D::S(s) => DimValue::Param(s.to_string()),
+                                }),
+                            })
+                            .collect(),
+                    }),
+                }),
+            }),
+        }
+    }
+
+    fn f32_vi(name: &str, dims: &[D]) -> ValueInfoProto {
+        vi(name, ElemType::F32, Some(dims))
+    }
+
+    /// A weight: shape only, no data (as external data would be).
+    fn weight(name: &str, dims: &[i64]) -> DataTensorProto {
+        DataTensorProto {
+            name: name.into(),
+            dims: dims.to_vec(),
+            data_type: ElemType::F32.onnx_code(),
+            ..Default::default()
+        }
+    }
+
+    fn int64s(name: &str, dims: &[i64], values: &[i64]) -> DataTensorProto {
+        DataTensorProto {
+            name: name.into(),
+            dims: dims.to_vec(),
+            data_type: ElemType::I64.onnx_code(),
+            raw_data: values.iter().flat_map(|v| v.to_le_bytes()).collect(),
+            ..Default::default()
+        }
+    }
+
+    fn int_attr(name: &str, i: i64) -> OpsAttributeProto {
+        OpsAttributeProto {
+            name: name.into(),
+            i,
+            r#type: 2,
+            ..Default::default()
+        }
+    }
+
+    fn ints_attr(name: &str, ints: &[i64]) -> OpsAttributeProto {
+        OpsAttributeProto {
+            name: name.into(),
+            ints: ints.to_vec(),
+            r#type: 7,
+            ..Default::default()
+        }
+    }
+
+    fn op(
+        op_type: &str,
+        name: &str,
+        inputs: &[&str],
+        outputs: &[&str],
+        attribute: Vec<OpsAttributeProto>,
+    ) -> OpsNodeProto {
+        OpsNodeProto {
+            op_type: op_type.into(),
+            name: name.into(),
+            input: inputs.iter().map(|s| s.to_string()).collect(),
+            output: outputs.iter().map(|s| s.to_string()).collect(),
+            attribute,
+            ..Default::default()
+        }
+    }
+
+    fn model(graph: OpsGraphProto) -> Vec<u8> {
+        OpsModelProto {
+            graph: Some(graph),
+            functions: Vec::new(),
+        }
+        .encode_to_vec()
+    }
+
+    fn count(graph: OpsGraphProto, feeds: &[(&str, &[u64])]) -> GraphWork {
+        count_model("test.onnx", &model(graph), feeds).unwrap()
+    }
+
+    #[test]
+    fn a_matmul_of_known_shape_counts_from_first_principles() {
+        // [K, 3, 5] · [5, 7] at K = 4: 4·3·7 outputs, each 5 multiply-adds.
+        let graph = OpsGraphProto {
+            node: vec![op("MatMul", "mm", &["x", "w"], &["y"], vec![])],
+            initializer: vec![weight("w", &[5, 7])],
+            input: vec![f32_vi("x", &[D::S("K"), D::N(3), D::N(5)])],
+            // No value_info, and the output undeclared: its shape is inferred.
+            output: vec![vi("y", ElemType::F32, None)],
+            ..Default::default()
+        };
+        let w = count(graph.clone(), &[("x", &[4, 3, 5])]);
+        assert_eq!((w.flops, w.matmul_flops), (2 * 4 * 3 * 7 * 5, 840));
+        assert_eq!(w.bytes, (4 * 3 * 5 + 5 * 7 + 4 * 3 * 7) * 4);
+        assert_eq!((w.nodes, w.flop_nodes), (1, 1));
+        assert!(w.unknown.is_empty(), "{:?}", w.unknown);
+        assert_eq!(w.intensity(), Some(840.0 / 716.0));
+        // K scales the count linearly.
+        assert_eq!(count(graph, &[("x", &[1, 3, 5])]).flops, 2 * 3 * 7 * 5);
+    }
+
+    #[test]
+    fn gemm_transposes_and_convolution_windows_count_from_first_principles() {
+        // Aᵀ·Bᵀ + c with A [5, 3], B [7, 5]: M = 3, N = 7, inner 5.
+        let gemm = OpsGraphProto {
+            node: vec![op(
+                "Gemm",
+                "g",
+                &["a", "b", "c"],
+                &["y"],
+                vec![int_attr("transA", 1), int_attr("transB", 1)],
+            )],
+            initializer: vec![weight("b", &[7, 5]), weight("c", &[7])],
+            input: vec![f32_vi("a", &[D::N(5), D::N(3)])],
+            ..Default::default()
+        };
+        let w = count(gemm, &[]);
+        assert_eq!(w.matmul_flops, 2 * 3 * 7 * 5);
+        assert_eq!(w.bytes, (15 + 35 + 7 + 3 * 7) * 4);
+        // 3×3 kernel, stride 2, pad 1 on 9×9: (9 + 2 - 3) / 2 + 1 = 5 per side; each output
+        // reduces 3 channels × 9 taps. Then a depthwise 3×3 (group 4) on the 5×5 result.
+        let conv = OpsGraphProto {
+            node: vec![
+                op(
+                    "Conv",
+                    "c1",
+                    &["x", "w1"],
+                    &["h"],
+                    vec![
+                        ints_attr("strides", &[2, 2]),
+                        ints_attr("pads", &[1, 1, 1, 1]),
+                    ],
+                ),
+                op(
+                    "Conv",
+                    "c2",
+                    &["h", "w2"],
+                    &["y"],
+                    vec![int_attr("group", 4)],
+                ),
+            ],
+            initializer: vec![weight("w1", &[4, 3, 3, 3]), weight("w2", &[4, 1, 3, 3])],
+            input: vec![f32_vi("x", &[D::N(1), D::N(3), D::N(9), D::N(9)])],
+            ..Default::default()
+        };
+        let w = count(conv, &[]);
+        assert_eq!(w.conv_flops, 2 * (4 * 5 * 5) * 27 + 2 * (4 * 3 * 3) * 9);
+        assert_eq!(w.flops, w.conv_flops);
+        let first = (3 * 81 + 4 * 27 + 4 * 25) * 4;
+        let second = (4 * 25 + 4 * 9 + 4 * 9) * 4;
+        assert_eq!(w.bytes, first + second);
+        assert!(w.unknown.is_empty(), "{:?}", w.unknown);
+    }
+
+    #[test]
+    fn shapes_computed_in_the_graph_are_followed_without_value_info() {
+        // The dynamo pattern: K read back with Shape → Gather → Unsqueeze → Concat, then a
+        // Reshape by that computed shape, a Transpose and a MatMul: [K, 6] → [K, 2, 3] →
+        // [K, 3, 2] · [2, 4] = [K, 3, 4], 2·K·3·4·2 FLOPs.
+        let graph = OpsGraphProto {
+            node: vec![
+                op("Shape", "shape", &["x"], &["s"], vec![]),
+                op(
+                    "Gather",
+                    "k",
+                    &["s", "zero"],
+                    &["k0"],
+                    vec![int_attr("axis", 0)],
+                ),
+                op("Unsqueeze", "k1", &["k0", "axis0"], &["k1"], vec![]),
+                op(
+                    "Concat",
+                    "cat",
+                    &["k1", "two_three"],
+                    &["target"],
+                    vec![int_attr("axis", 0)],
+                ),
+                op("Reshape", "r", &["x", "target"], &["r"], vec![]),
+                op(
+                    "Transpose",
+                    "t",
+                    &["r"],
+                    &["t"],
+                    vec![ints_attr("perm", &[0, 2, 1])],
+                ),
+                op("MatMul", "mm", &["t", "w"], &["y"], vec![]),
+            ],
+            initializer: vec![
+                int64s("zero", &[], &[0]),
+                int64s("axis0", &[1], &[0]),
+                int64s("two_three", &[2], &[2, 3]),
+                weight("w", &[2, 4]),
+            ],
+            input: vec![f32_vi("x", &[D::S("K"), D::N(6)])],
+            ..Default::default()
+        };
+        let w = count(graph, &[("x", &[5, 6])]);
+        assert!(w.unknown.is_empty(), "{:?}", w.unknown);
+        assert_eq!(w.matmul_flops, 2 * 5 * 3 * 4 * 2);
+        // Shape, Unsqueeze and Reshape are views; Gather and Concat move int64 scalars and
+        // vectors; Transpose moves [5, 2, 3] twice; MatMul reads t and w, writes y.
+        let gather = 2 * 8 + 8 + 8;
+        let concat = 8 + 2 * 8 + 3 * 8;
+        let transpose = 2 * 30 * 4;
+        let matmul = (30 + 8 + 60) * 4;
+        assert_eq!(w.bytes, gather + concat + transpose + matmul);
+    }
+
+    #[test]
+    fn the_committed_graphs_count_the_same_without_their_value_info() {
+        // The exporter writes value_info for every intermediate; with it deleted, shape
+        // inference alone must reach the same numbers (tests/profile_flops.rs has where the
+        // expected ones come from: ONNX's own shape inference).
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models");
+        let k4: [(&str, &[u64]); 3] = [
+            ("x_action", &[4, 32, 7]),
+            ("x_motion", &[4, 32, 1, 10]),
+            ("t", &[4]),
+        ];
+        let motion: [(&str, &[u64]); 1] = [("motion", &[4, 32, 1, 10])];
+        // (bundle, graph, input shapes, FLOPs, bytes)
+        type Case<'a> = (&'a str, &'a str, &'a [(&'a str, &'a [u64])], u64, u64);
+        let cases: [Case; 6] = [
+            (
+                "mowam-tiny",
+                "encoder",
+                &[],
+                107_139_072 + 6_291_456,
+                24_239_208,
+            ),
+            ("mowam-tiny", "denoiser", &k4, 231_880_704, 57_092_395),
+            ("mowam-tiny", "verifier", &motion, 99_607_552, 21_813_991),
+            (
+                "mowam-mini",
+                "encoder",
+                &[],
+                28_450_816 + 30_801_920,
+                19_858_948,
+            ),
+            ("mowam-mini", "denoiser", &k4, 206_587_904, 47_485_995),
+            ("mowam-mini", "verifier", &motion, 26_833_408, 10_503_655),
+        ];
+        for (bundle, graph, feeds, flops, bytes) in cases {
+            let file = root.join(bundle).join(format!("{graph}.onnx"));
+            let mut m = OpsModelProto::decode(std::fs::read(&file).unwrap().as_slice()).unwrap();
+            let g = m.graph.as_mut().unwrap();
+            assert!(!g.value_info.is_empty(), "{}", file.display());
+            g.value_info.clear();
+            let w = count_model(graph, &m.encode_to_vec(), feeds).unwrap();
+            assert!(w.unknown.is_empty(), "{bundle} {graph}: {:?}", w.unknown);
+            assert_eq!((w.flops, w.bytes), (flops, bytes), "{bundle} {graph}");
+        }
+    }
+
+    #[test]
+    fn what_cannot_be_counted_is_listed_never_zero() {
+        let graph = OpsGraphProto {
+            node: vec![
+                // No FLOP rule: listed, its bytes still counted from the declared shapes.
+                op("Einsum", "ein", &["a", "a"], &["e"], vec![]),
+                // An input nothing describes: neither FLOPs nor bytes.
+                op("MatMul", "blind", &["u", "w"], &["v"], vec![]),
+                op("Add", "add", &["e", "e"], &["sum"], vec![]),
+            ],
+            initializer: vec![weight("w", &[4, 4])],
+            input: vec![
+                f32_vi("a", &[D::N(2), D::N(4)]),
+                vi("u", ElemType::F32, None),
+            ],
+            value_info: vec![f32_vi("e", &[D::N(2), D::N(4)])],
+            ..Default::default()
+        };
+        let w = count(graph, &[]);
+        assert_eq!(w.flops, 0);
+        let listed: Vec<(&str, &str, &str)> = w
+            .unknown
+            .iter()
+            .map(|u| (u.node.as_str(), u.op.as_str(), u.missing))
+            .collect();
+        assert_eq!(
+            listed,
+            [
+                ("ein", "Einsum", "flops"),
+                ("blind", "MatMul", "flops"),
+                ("blind", "MatMul", "bytes")
+            ]
+        );
+        assert!(w.unknown[0].why.contains("no FLOP rule"), "{:?}", w.unknown);
+        assert!(
+            w.unknown[1].why.contains("shape of input u"),
+            "{:?}",
+            w.unknown
+        );
+        // Einsum: a twice and e; Add: e twice and sum.
+        assert_eq!(w.bytes, 3 * 8 * 4 + 3 * 8 * 4);
+        // The peak benchmark's product has its size fed at run time: not countable offline.
+        let peak = count_model("peak", &GraphSignature::gemm_peak_model_bytes(), &[]).unwrap();
+        assert!(peak
+            .unknown
+            .iter()
+            .any(|u| u.op == "MatMul" && u.missing == "flops"));
+    }
+
+    #[test]
+    fn a_call_of_a_model_local_function_is_not_counted_as_zero() {
+        let graph = OpsGraphProto {
+            node: vec![OpsNodeProto {
+                domain: "custom".into(),
+                ..op("Block", "b0", &["x"], &["y"], vec![])
+            }],
+            input: vec![f32_vi("x", &[D::N(2)])],
+            output: vec![f32_vi("y", &[D::N(2)])],
+            ..Default::default()
+        };
+        let bytes = OpsModelProto {
+            graph: Some(graph),
+            functions: vec![OpsFunctionProto {
+                name: "Block".into(),
+                domain: "custom".into(),
+            }],
+        }
+        .encode_to_vec();
+        let w = count_model("f.onnx", &bytes, &[]).unwrap();
+        assert_eq!(w.unknown.len(), 1, "{:?}", w.unknown);
+        assert_eq!(w.unknown[0].op, "custom:Block");
+        assert!(w.unknown[0].why.contains("model-local function"));
+    }
+
+    #[test]
+    fn malformed_nodes_are_typed_errors_naming_file_and_node() {
+        // x [2, 3] against a [4, 5] weight, or a reshape of its 6 elements to [4, -1].
+        let cases = [
+            (
+                op("MatMul", "mm", &["x", "w"], &["y"], vec![]),
+                "inner dimensions differ",
+            ),
+            (
+                op(
+                    "Transpose",
+                    "t",
+                    &["x"],
+                    &["y"],
+                    vec![ints_attr("perm", &[0, 0])],
+                ),
+                "not a permutation",
+            ),
+            (
+                op("Gemm", "g", &["x", "w"], &["y"], vec![]),
+                "inner dimensions differ",
+            ),
+            (
+                op("Add", "add", &["x", "w"], &["y"], vec![]),
+                "cannot broadcast",
+            ),
+            (
+                op("Reshape", "r", &["x", "shape"], &["y"], vec![]),
+                "cannot reshape",
+            ),
+        ];
+        for (node, want) in cases {
+            let name = node.name.clone();
+            let graph = OpsGraphProto {
+                node: vec![node],
+                initializer: vec![weight("w", &[4, 5]), int64s("shape", &[2], &[4, -1])],
+                input: vec![f32_vi("x", &[D::N(2), D::N(3)])],
+                ..Default::default()
+            };
+            let err = count_model("bad.onnx", &model(graph), &[]).unwrap_err();
+            let msg = err.to_string();
+            assert!(
+                matches!(&err, FlopsError::Node { file, node, .. } if file == "bad.onnx" && *node == name),
+                "{msg}"
+            );
+            assert!(msg.contains(want), "{msg}");
+        }
+        // Input shapes that disagree with the declaration, and bytes that are no model.
+        let graph = OpsGraphProto {
+            node: vec![],
+            input: vec![
+                f32_vi("p", &[D::S("K"), D::N(3)]),
+                f32_vi("q", &[D::S("K")]),
+            ],
+            ..Default::default()
+        };
+        let err =
+            count_model("in.onnx", &model(graph), &[("p", &[2, 3]), ("q", &[5])]).unwrap_err();
+        assert!(
+            matches!(&err, FlopsError::Input { tensor, .. } if tensor == "q"),
+            "{err}"
+        );
+        assert!(err.to_string().contains("binds K to 2"), "{err}");
+        assert!(matches!(
+            count_model("junk", &[0xff, 0xff, 0xff, 0x01], &[]),
+            Err(FlopsError::Decode { .. })
+        ));
     }
 
     #[test]

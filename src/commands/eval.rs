@@ -12,7 +12,10 @@ use std::{
     },
 };
 
-use super::eval_select::{selection, Diagnostics, Oracle, Select, SnapshotArm};
+use super::{
+    eval_dump::{self, DumpEntry, Recorder},
+    eval_select::{selection, Diagnostics, Oracle, Select, SnapshotArm},
+};
 use crate::{
     bundle::{Bundle, Language},
     engine::{Engine, EngineConfig, Provider},
@@ -125,6 +128,9 @@ pub struct EvalRequest {
     pub select: Vec<Select>,
     /// Write the results as JSON here.
     pub json: Option<PathBuf>,
+    /// Write every chunk the oracle scored (K > 1) as a verifier training record into this
+    /// new or empty directory ([`eval_dump`]; needs `delay_steps` 0).
+    pub dump_candidates: Option<PathBuf>,
     /// Where chunks come from (the same scenes and noise either way).
     pub policy: crate::plan::PolicySpec,
 }
@@ -300,6 +306,8 @@ struct EpisodeResult {
     /// (motion ADE, Action-Proj. ADE) of each probe with both finite, in probe order.
     probes: Vec<(f64, f64)>,
     diag: Diagnostics,
+    /// The episode's `--dump-candidates` file, when it wrote one.
+    dump: Option<DumpEntry>,
 }
 
 /// A job's end.
@@ -411,6 +419,9 @@ pub fn run(req: &EvalRequest, mut engine_config: EngineConfig) -> Result<String,
         spec.timing.horizon,
     )
     .map_err(|e| crate::Error::from(PipelineError::Config(e)))?;
+    if let Some(dir) = &req.dump_candidates {
+        eval_dump::prepare(dir, &req.candidates, req.delay_steps)?;
+    }
     let scene = crate::plan::sim_config(&bundle, rate, 0, &crate::config::Config::default())?;
     let sets: Vec<(&'static str, Perturbation)> = if req.ood {
         vec![("id", Perturbation::default()), ("ood", OOD)]
@@ -526,9 +537,22 @@ pub fn run(req: &EvalRequest, mut engine_config: EngineConfig) -> Result<String,
             Some(Slot::Failed(e)) => return Err(e),
             // Only a prefix in seed order counts, so the rows of a task stay paired.
             Some(Slot::Ran(e)) if !cut[r] => per_row[r].push(e),
+            Some(Slot::Ran(e)) => {
+                // Ran on another worker past the cut: its dump is not counted either, so the
+                // directory holds what a sequential run would have written.
+                if let (Some(dir), Some(d)) = (&req.dump_candidates, &e.dump) {
+                    let _ = std::fs::remove_file(d.path(dir));
+                }
+                cut[r] = true;
+            }
             _ => cut[r] = true,
         }
     }
+    let dumped: Vec<DumpEntry> = per_row
+        .iter()
+        .flatten()
+        .filter_map(|e| e.dump.clone())
+        .collect();
     let mut rows: Vec<EvalRow> = rows
         .iter()
         .zip(&per_row)
@@ -556,6 +580,18 @@ pub fn run(req: &EvalRequest, mut engine_config: EngineConfig) -> Result<String,
         req.delay_steps,
         spec.config.transition
     );
+    if let Some(dir) = &req.dump_candidates {
+        let expected = rows.iter().filter(|r| r.candidates > 1).count() * req.episodes as usize;
+        let header = dump_header(req, &bundle, &spec);
+        eval_dump::write_index(dir, header, &dumped, dumped.len() == expected)?;
+        let _ = writeln!(
+            out,
+            "dumped     {} chunks of {} episodes to {}",
+            dumped.iter().map(|d| d.chunks).sum::<usize>(),
+            dumped.len(),
+            dir.display()
+        );
+    }
     if let Some(path) = &req.json {
         let doc = serde_json::json!({
             "model": m.name,
@@ -691,6 +727,12 @@ fn episode(
     // A fresh producer per episode: no inpainting from the previous episode's chunk,
     // and the same noise for episode i whatever ran before it.
     let policy = sh.source.open(task.text())?;
+    // The dump takes each chunk's observation where the policy gets it.
+    let recorder = (k > 1 && req.dump_candidates.is_some()).then(|| Recorder::new(&spec.dims, k));
+    let policy = match &recorder {
+        Some(r) => Box::new(r.capture(policy)),
+        None => policy,
+    };
     let mut producer = Producer::new(policy, lang.clone(), k, spec.config.transition, seed)?;
     let (io, mut cameras) = sim_pair(row.config.clone(), seed).map_err(TaskError::from)?;
 
@@ -729,7 +771,14 @@ fn episode(
             delay: req.delay_steps as usize,
             execute: spec.timing.execute,
         };
-        producer = producer.with_selection(selection(row.select, task, oracle, seed, diag.clone()));
+        producer = producer.with_selection(selection(
+            row.select,
+            task,
+            oracle,
+            seed,
+            diag.clone(),
+            recorder.clone(),
+        ));
     }
     // The episode ends at success: the rest would not change the result.
     let result = pipeline::run_fast(
@@ -753,11 +802,30 @@ fn episode(
     })?;
     drop(producer);
     let diag = std::mem::take(&mut *diag.lock().unwrap_or_else(|p| p.into_inner()));
+    let dump = match (&recorder, &req.dump_candidates) {
+        (Some(r), Some(dir)) => {
+            let file = eval_dump::file_name(task, row.set, k, row.select.as_str(), seed);
+            let chunks = r.write(&dir.join(&file), task.text(), seed)?;
+            Some(DumpEntry {
+                file,
+                task: task.text().to_string(),
+                set: row.set,
+                candidates: k,
+                select: row.select.as_str(),
+                seed,
+                chunks,
+                success: done.done_tick().is_some(),
+                success_tick: done.done_tick(),
+            })
+        }
+        _ => None,
+    };
     Ok(Some(EpisodeResult {
         done_tick: done.done_tick(),
         best_progress: done.best_progress(),
         probes,
         diag,
+        dump,
     }))
 }
 
@@ -810,6 +878,48 @@ fn reduce(task: Task, plan: &RowPlan, eps: &[EpisodeResult]) -> EvalRow {
         motion_ade_px: if probes > 0 { motion_ade / n } else { f64::NAN },
         action_proj_ade_px: if probes > 0 { proj_ade / n } else { f64::NAN },
         probes,
+    }
+}
+
+/// What `index.json` says about the whole dump: the bundle, its dims and units, and the
+/// evaluation's settings.
+fn dump_header(
+    req: &EvalRequest,
+    bundle: &Bundle,
+    spec: &PipelineSpec,
+) -> serde_json::Map<String, serde_json::Value> {
+    let m = &bundle.manifest;
+    let d = &spec.dims;
+    let affine: Vec<serde_json::Value> = m.motion.as_ref().map_or(Vec::new(), |mo| {
+        (0..d.motion_views)
+            .map(|v| {
+                let (offset, scale) = mo.affine(v);
+                serde_json::json!({ "offset": offset, "scale": scale })
+            })
+            .collect()
+    });
+    let doc = serde_json::json!({
+        "model": m.name,
+        "model_dir": req.model.display().to_string(),
+        "views": m.observation.views,
+        "height": d.height,
+        "width": d.width,
+        "state_dim": d.state_dim,
+        "action_dim": d.action_dim,
+        "horizon": d.horizon,
+        "motion_views": m.motion_views(),
+        "motion_affine": affine,
+        "execute": spec.timing.execute,
+        "rate_hz": 1.0 / spec.timing.period.as_secs_f64(),
+        "seed": req.seed,
+        "episodes_per_row": req.episodes,
+        "delay_steps": req.delay_steps,
+        "transition": spec.config.transition.to_string(),
+        "outcome": "per candidate: task progress after its rows 0..execute played open loop on a copy of the simulator at the observed state (reach: minus the distance to the reach point; push: the block's displacement toward +y; pick: its lift; metres), plus 1000 when the task's success test held during them",
+    });
+    match doc {
+        serde_json::Value::Object(map) => map,
+        _ => serde_json::Map::new(),
     }
 }
 

@@ -18,6 +18,7 @@ use std::{
 
 use rand::{Rng, SeedableRng};
 
+use super::eval_dump::Recorder;
 use crate::{
     pipeline::Selection,
     policy::Chunk,
@@ -175,6 +176,14 @@ pub struct Oracle {
 }
 
 impl Oracle {
+    /// The state vector of the simulator state the oracle scores the next chunk from (for
+    /// `--dump-candidates` to check that it is the observation's).
+    pub fn scored_from(&mut self) -> Option<[f32; crate::sim::STATE_DIM]> {
+        let snapshot = self.latest.lock().map(|s| *s).ok()?;
+        self.scratch.restore(&snapshot).ok()?;
+        Some(self.scratch.state())
+    }
+
     /// Each candidate's outcome (higher is better): its progress after its rows, or above
     /// any progress when the task's success test held during them.
     fn outcomes(&mut self, chunk: &Chunk, task: Task) -> Vec<f64> {
@@ -217,14 +226,16 @@ impl Oracle {
     }
 }
 
-/// The producer's selection for `select`, scoring every chunk with `oracle` and adding the
-/// verifier's diagnostics to `diag`.
+/// The producer's selection for `select`, scoring every chunk with `oracle`, adding the
+/// verifier's diagnostics to `diag` and, with `dump`, each scored chunk to the episode's
+/// records.
 pub fn selection(
     select: Select,
     task: Task,
     mut oracle: Oracle,
     seed: u64,
     diag: Arc<Mutex<Diagnostics>>,
+    dump: Option<Recorder>,
 ) -> Selection {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x5e1e_c7ed);
     Selection::Pick(Box::new(move |chunk: &Chunk| {
@@ -251,7 +262,7 @@ pub fn selection(
                 }
             }
         }
-        match select {
+        let pick = match select {
             Select::Verifier => chunk.chosen,
             Select::First => 0,
             Select::Random => rng.random_range(0..k),
@@ -264,7 +275,11 @@ pub fn selection(
                     outcomes.iter().position(|&o| o == best).unwrap_or(0)
                 }
             }
+        };
+        if let Some(dump) = &dump {
+            dump.record(chunk, &outcomes, pick, oracle.scored_from());
         }
+        pick
     }))
 }
 

@@ -7,6 +7,7 @@ pub mod doctor;
 pub mod emulate;
 pub mod engines;
 pub mod eval;
+pub mod eval_dump;
 pub mod eval_select;
 pub mod infer;
 pub mod inspect;

@@ -11,8 +11,12 @@ use crate::{
     plan::{PolicySource, PolicySpec},
     policy::{ChunkPolicy, Policy, PolicyError},
     profiling::{
-        ort_profile, plot,
-        sweep::{self, SweepReport},
+        flops::BundleCounter,
+        ort_profile,
+        peak::{self, Peak},
+        plot,
+        roofline::{self, WorkReport},
+        sweep::{self, KResult, SweepReport},
         write_chrome_trace, Profiler, ProfilingError,
     },
     robot::{sim::sim_pair, Arm},
@@ -111,11 +115,20 @@ pub fn run(
 
     let mut out = String::new();
     let mut reports = Vec::new();
+    // The GEMM peak, measured once (by the first local bundle) for every bundle of the run.
+    let mut peak = None;
     for (i, (path, bundle)) in bundles.into_iter().enumerate() {
         if i > 0 && crate::record::interrupted() {
             break;
         }
-        let measured = measure(req, &path, bundle, engine_config.clone(), profiler)?;
+        let measured = measure(
+            req,
+            &path,
+            bundle,
+            engine_config.clone(),
+            profiler,
+            &mut peak,
+        )?;
         if i > 0 {
             out.push('\n');
         }
@@ -185,12 +198,14 @@ struct Measured {
 }
 
 /// Loads `bundle` (from `path`), sweeps the request's K values and renders the report.
+/// `peak` is the run's GEMM peak, measured here if no earlier bundle did.
 fn measure(
     req: &ProfileRequest,
     path: &std::path::Path,
     bundle: Bundle,
     mut engine_config: EngineConfig,
     profiler: &Profiler,
+    peak: &mut Option<Result<Peak, String>>,
 ) -> Result<Measured, crate::Error> {
     let (language, text) = super::instruction_language(&bundle, req.instruction.as_deref())?;
     let m = bundle.manifest.clone();
@@ -315,7 +330,20 @@ fn measure(
         unverified: unverified_note,
         results,
         budget: None,
+        work: None,
     };
+    if let Some((engine, policy)) = &local {
+        if req.progress {
+            let _ = std::io::Write::write_fmt(
+                &mut std::io::stderr(),
+                format_args!(
+                    "profile: {}: counting FLOPs, measuring the GEMM peak\n",
+                    m.name
+                ),
+            );
+        }
+        report.work = Some(work_report(&bundle, engine, policy, &report.results, peak));
+    }
     if let Some(b) = req.latency_budget {
         // A budget nothing fits is reported, not an error: the measurements are still wanted.
         if let Err(e) = report.choose(b) {
@@ -358,6 +386,62 @@ fn measure(
         text: out,
         samples,
     })
+}
+
+/// The work section: every graph counted at each measured K, over the measured latencies and
+/// the GEMM peak. Neither a graph that cannot be counted nor a failed peak stops the profile:
+/// the latencies are still reported, with the reason in place of the figures.
+fn work_report(
+    bundle: &Bundle,
+    engine: &Engine,
+    policy: &Policy,
+    results: &[KResult],
+    peak: &mut Option<Result<Peak, String>>,
+) -> WorkReport {
+    if peak.is_none() {
+        // The denoiser's provider (second of encoder, denoiser, verifier): it runs most often.
+        let provider = policy
+            .providers()
+            .into_iter()
+            .nth(1)
+            .map_or(engine.config().provider, |(_, p, _)| p);
+        // Without --ort-profile's operator profiling, which would slow the product and add a
+        // file to the user's profile folder.
+        let measured = if engine.config().ort_profile_dir.is_some() {
+            let config = EngineConfig {
+                ort_profile_dir: None,
+                ..engine.config().clone()
+            };
+            Engine::load(config)
+                .map_err(|e| e.to_string())
+                .and_then(|e| peak::measure(&e, provider).map_err(|e| e.to_string()))
+        } else {
+            peak::measure(engine, provider).map_err(|e| e.to_string())
+        };
+        *peak = Some(measured);
+    }
+    let (peak, peak_problem) = match peak {
+        Some(Ok(p)) => (Some(p.clone()), None),
+        Some(Err(e)) => (None, Some(e.clone())),
+        None => (None, None),
+    };
+    let counted = BundleCounter::open(bundle).and_then(|c| {
+        results
+            .iter()
+            .map(|r| c.at(r.k))
+            .collect::<Result<Vec<_>, _>>()
+    });
+    let (results, count_problem) = match counted {
+        Ok(works) => (roofline::rates(&works, results, peak.as_ref()), None),
+        Err(e) => (Vec::new(), Some(e.to_string())),
+    };
+    WorkReport {
+        method: roofline::METHOD,
+        peak,
+        peak_problem,
+        count_problem,
+        results,
+    }
 }
 
 /// Bundles side by side per K: p50 chunk latency and peak memory, and the latency as a

@@ -28,6 +28,9 @@ pub enum ProfilingError {
     /// The request cannot be served (bad candidate list, unknown plot format, …).
     #[error("{0}")]
     Request(String),
+    /// The GEMM peak benchmark could not run or computed a wrong result.
+    #[error("GEMM peak benchmark: {0}")]
+    Peak(String),
     /// No candidate count fits the latency budget.
     #[error("no candidate count fits the latency budget of {budget_ms} ms: the smallest measured, K = {k}, has p99 {p99_ms:.2} ms; raise --latency-budget, use a faster provider or a smaller bundle")]
     NothingFits {

@@ -6,13 +6,18 @@
 //!                                                            ├─► Chrome/Perfetto trace (--trace)
 //!  ONNX Runtime's per-operator profile (--ort-profile) ─────────► top operators per graph
 //!  profile sweep over K ─► latency, overhead, peak memory per K ─► JSON, SVG plot, K for a budget
+//!  ONNX graphs ─► FLOPs, bytes per call (flops) ─┬─► GFLOP/s, GB/s, share of peak (roofline)
+//!  one large MatMul through ONNX Runtime (peak) ─┘
 //! ```
 
 mod budget;
 mod error;
+pub mod flops;
 pub mod memory;
 pub mod ort_profile;
+pub mod peak;
 pub mod plot;
+pub mod roofline;
 mod sink;
 mod stage;
 mod summary;

@@ -70,6 +70,9 @@ pub struct SweepReport {
     /// K > 1 was timed without a verifier (`--unverified`): K candidates sampled, the
     /// first kept.
     pub unverified: bool,
+    /// FLOPs and bytes per graph and chunk, the rates reached and the share of the GEMM
+    /// peak; `None` for a remote policy.
+    pub work: Option<super::roofline::WorkReport>,
 }
 
 /// The outcome of `--latency-budget`.
@@ -153,6 +156,9 @@ impl SweepReport {
             s,
             "  (overhead = chunk wall time minus time inside ONNX Runtime's run calls, p50 per chunk)"
         );
+        if let Some(w) = &self.work {
+            s.push_str(&w.render());
+        }
         for r in &self.results {
             let _ = writeln!(s, "\nK = {}\n{}", r.k, super::format_table(&r.stages));
         }
