@@ -4,7 +4,10 @@ use mowam::{
     commands::collect::{random_start, record_episode, sim_config},
     robot_model::kinematics::{self, IkOptions},
     sim::{motion, SimArm},
-    tasks::{reach_point, Expert, Task, TaskMonitor, LIFT_HEIGHT, PUSH_DISTANCE, REACH_TOLERANCE},
+    tasks::{
+        reach_point, Expert, Task, TaskMonitor, GRASP_HEIGHT, HELD_BONUS, LIFT_HEIGHT,
+        PUSH_DISTANCE, PUSH_HEIGHT, REACH_TOLERANCE,
+    },
 };
 use nalgebra::{Isometry3, Translation3};
 
@@ -254,4 +257,60 @@ fn the_pick_counts_only_a_held_cube_lifted_5_cm() {
         .unwrap();
     assert_eq!(s.held(), None);
     assert!(!m.is_done_now(&s) && m.update(&s));
+}
+
+#[test]
+fn the_staged_value_ranks_the_approach_before_contact() {
+    // Pick: closer to the grasp point is better while the cube is not held; any held scene
+    // ranks above every unheld one, and a higher lift above a lower one.
+    let task = Task::PickUpRedCube;
+    let mut s = sim(9);
+    let i = task.object_index(&s).unwrap();
+    let tcp = s.tcp_pose().translation.vector;
+    s.place_object(i, tcp.x, tcp.y, 0.0).unwrap();
+    let m = TaskMonitor::new(task, &s).unwrap();
+    put_tcp(&mut s, [tcp.x, tcp.y, 0.12]);
+    let far = m.staged_value(&s);
+    put_tcp(&mut s, [tcp.x, tcp.y, 0.05]);
+    let near = m.staged_value(&s);
+    put_tcp(&mut s, [tcp.x, tcp.y, GRASP_HEIGHT]);
+    let there = m.staged_value(&s);
+    assert!(far < near && near < there, "{far} {near} {there}");
+    assert!(there.abs() < 1e-3, "at the grasp point: {there}");
+    assert_eq!(
+        m.progress(&s),
+        0.0,
+        "progress alone cannot tell these apart"
+    );
+    for _ in 0..20 {
+        s.apply_action(&[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])
+            .unwrap();
+    }
+    assert_eq!(s.held(), Some(i));
+    let held = m.staged_value(&s);
+    assert!(held >= HELD_BONUS - 1e-3 && held > there, "{held}");
+    put_tcp(&mut s, [tcp.x, tcp.y, GRASP_HEIGHT + 0.03]);
+    assert!(m.staged_value(&s) > held + 0.02);
+
+    // Push: nearer the block's push side is better before it moves, and moving it toward
+    // +y is better still; reaches are minus the distance, as their progress.
+    let task = Task::PushBlueBlockLeft;
+    let mut s = sim(5);
+    let i = task.object_index(&s).unwrap();
+    let m = TaskMonitor::new(task, &s).unwrap();
+    let b = s.objects()[i].pose.translation.vector;
+    put_tcp(&mut s, [b.x, b.y - 0.15, 0.12]);
+    let far = m.staged_value(&s);
+    put_tcp(&mut s, [b.x, b.y - 0.08, PUSH_HEIGHT + 0.01]);
+    let near = m.staged_value(&s);
+    assert!(far < near, "{far} {near}");
+    s.place_object(i, b.x, b.y + 0.03, 0.0).unwrap();
+    put_tcp(&mut s, [b.x, b.y - 0.05, PUSH_HEIGHT + 0.01]);
+    let moved = m.staged_value(&s);
+    assert!(moved > near, "{near} {moved}");
+    for task in [Task::ReachRedCube, Task::ReachGreenBall] {
+        let s = sim(3);
+        let m = TaskMonitor::new(task, &s).unwrap();
+        assert_eq!(m.staged_value(&s), -m.progress(&s));
+    }
 }

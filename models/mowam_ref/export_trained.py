@@ -71,14 +71,15 @@ def clear_bundle(out: Path) -> None:
     out.mkdir(parents=True, exist_ok=True)
 
 
-def manifest_text(name: str, checkpoint: Path, cfg: ModelConfig, model: MoWAM, ckpt: dict, instructions: list[dict], resize: str = DEFAULT_RESIZE) -> str:
+def manifest_text(name: str, checkpoint: Path, cfg: ModelConfig, model: MoWAM, ckpt: dict, instructions: list[dict], resize: str = DEFAULT_RESIZE,
+                  config: str | None = None) -> str:
     v = toml_value
     n = ckpt["normalisers"]
     d = ckpt["data"]
     sampler = ckpt["config"]["sampler"]
     r = lambda xs: [float(f"{x:.6g}") for x in xs]  # noqa: E731
     # The motion model's lines are unchanged, so re-exporting mowam-mini gives the same manifest.
-    config = "configs/mini.toml" if model.has_motion else "configs/mini-nomotion.toml"
+    config = config or ("configs/mini.toml" if model.has_motion else "configs/mini-nomotion.toml")
     verifier = f", verifier hidden {cfg.verifier_hidden}" if model.has_motion else ", action-only"
     lines = [
         f"# MoWAM model bundle, format 1. Written by `python -m mowam_ref.export_trained` from {checkpoint.name}",
@@ -104,13 +105,14 @@ def manifest_text(name: str, checkpoint: Path, cfg: ModelConfig, model: MoWAM, c
     return "\n".join(lines)
 
 
-def export_checkpoint(checkpoint: Path, out: Path, name: str | None = None, log=print, resize: str = DEFAULT_RESIZE) -> None:
+def export_checkpoint(checkpoint: Path, out: Path, name: str | None = None, log=print, resize: str = DEFAULT_RESIZE,
+                      config: str | None = None) -> None:
     model, cfg, ckpt = load(checkpoint)
     name = name or ("mowam-mini" if model.has_motion else "mowam-mini-nomotion")
     clear_bundle(out)
     export_graphs(model, cfg, out, 0, f"MoWAM {{graph}} ({name}, trained {ckpt['steps']} steps)", log)
     entries = write_trained_instructions(out, cfg, ckpt["instructions"])
-    write_manifest(out, manifest_text(name, checkpoint, cfg, model, ckpt, entries, resize))
+    write_manifest(out, manifest_text(name, checkpoint, cfg, model, ckpt, entries, resize, config))
     log(f"wrote {out}")
 
 
@@ -122,9 +124,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--name", help="manifest name (default mowam-mini, or mowam-mini-nomotion for an action-only checkpoint)")
     # The built-in simulator renders at the bundle's size, so its training data needs no fitting.
     parser.add_argument("--resize", choices=RESIZE_MODES, default=DEFAULT_RESIZE, help="observation.resize: how the training images were fitted to the image size (default stretch)")
+    # The checkpoint holds the config's contents, not its file name: the header names the file.
+    parser.add_argument("--config", help="the training config file, for the manifest's header (default configs/mini.toml, or configs/mini-nomotion.toml)")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
-    export_checkpoint(args.checkpoint, args.out, args.name, resize=args.resize)
+    export_checkpoint(args.checkpoint, args.out, args.name, resize=args.resize, config=args.config)
     return 0
 
 

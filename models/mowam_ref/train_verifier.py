@@ -586,7 +586,9 @@ class Trainer:
         mot = bundle.section("motion")
         # 10 numbers shared by every view, or (where the manifest has them) one row per view,
         # [Vm, 10], which broadcasts over [N, H, Vm, 10] the same way.
-        offset, scale = (rs._f32(mot[k]).reshape(-1, 10).squeeze(0) for k in ("offset", "scale"))
+        offset, scale = (rs._f32(mot[k]).reshape(-1, 10) for k in ("offset", "scale"))
+        if offset.shape[0] == 1:
+            offset, scale = offset[0], scale[0]
         self.model = scored_verifier_class()(cfg, args.features, offset, scale)
         if args.step_embed_std > 0:
             with torch.no_grad():

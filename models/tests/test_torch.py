@@ -482,6 +482,11 @@ class MotionViewsTest(unittest.TestCase):
         self.assertEqual(len(got["scale"]), 10)
         self.assertNotIn("# per view", text)
         self.assertNotIn("# shared", text)
+        # The header names the training config: the default, or the file given.
+        self.assertIn("--config configs/mini.toml`", text)
+        named = manifest_text("one", Path("c.pt"), cfg, MoWAM(cfg), ckpt, [], config="configs/ablation/no-mdyn.toml")
+        self.assertIn("--config configs/ablation/no-mdyn.toml`", named)
+        self.assertEqual(named.split("\n", 3)[3], text.split("\n", 3)[3])
 
     def test_export_cli_refuses_bad_motion_views(self):
         from mowam_ref.export import main

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from _common import HAS_TORCH, TINY
+from _common import HAS_TORCH, MODELS, TINY
 from test_verifier_eval import MOWAM_RUN
 
 if HAS_TORCH:
@@ -179,6 +179,22 @@ class TrainerTest(unittest.TestCase):
         stats = tv.candidate_stats(t.score_all(val), val["ade"], val["path_px"])
         self.assertGreater(stats["auc_mean"], 0.8, (before, stats["auc_mean"]))
         self.assertLess(stats["ade_chosen_px"], stats["ade_mean_px"])
+
+    def test_a_bundle_with_two_motion_views(self):
+        # [motion] offset/scale with one row per view ([2, 10]); the trainer must keep the rows
+        # (each view its own affine) and score [N, K, H, 2, 10] motion.
+        two = rs.load_bundle(MODELS / "ablation" / "full", 1)
+        self.assertEqual(len(two.section("motion")["views"]), 2)
+        cfg = tv.verifier_config(two, {"obs_pooled": np.zeros((1, 128), np.float32)}, **self.small)
+        self.assertEqual(cfg.motion_views, 2)
+        t = tv.Trainer(cfg, two, tv.TrainSettings(features="track"), log=None)
+        off = np.asarray(two.section("motion")["offset"], np.float32).reshape(2, 10)
+        np.testing.assert_array_equal(t.model.offset.numpy(), off)
+        cache = synthetic_cache(3, 4, 5)
+        cache["candidates"] = np.concatenate([cache["candidates"], 0.5 * cache["candidates"]], axis=3)
+        scores = t.scores(cache, np.arange(3))
+        self.assertEqual(tuple(scores.shape), (3, 4))
+        self.assertTrue(bool(torch.isfinite(scores).all()))
 
     def test_consensus_features_are_per_group(self):
         t = self.trainer(features="consensus")

@@ -118,12 +118,22 @@ impl MonotonicMap {
     /// Samples both clocks now.
     pub fn sample(clock: &dyn Clock) -> MonotonicMap {
         // Pipeline time read between two monotonic reads: the midpoint bounds the error by half
-        // the gap, a microsecond or so.
-        let a = monotonic_ns();
-        let p = clock.now().as_nanos() as i128;
-        let b = monotonic_ns();
+        // the gap, a microsecond or so, unless the thread was preempted in between (a loaded
+        // machine): the tightest of a few samples.
+        let mut best: Option<(i128, i128)> = None;
+        for _ in 0..8 {
+            let a = monotonic_ns();
+            let p = clock.now().as_nanos() as i128;
+            let b = monotonic_ns();
+            if best.is_none_or(|(gap, _)| b - a < gap) {
+                best = Some((b - a, (a + b) / 2 - p));
+            }
+            if b - a < 20_000 {
+                break;
+            }
+        }
         MonotonicMap {
-            zero_ns: (a + b) / 2 - p,
+            zero_ns: best.map_or(0, |(_, zero)| zero),
         }
     }
 
@@ -172,15 +182,15 @@ mod tests {
         let clock = RealClock::new();
         std::thread::sleep(Duration::from_millis(3));
         let map = MonotonicMap::sample(&clock);
+        // Bracketed by pipeline reads, so a preemption between them widens the bracket
+        // instead of failing the test on a loaded machine.
+        let before = clock.now();
         let mapped = map.to_pipeline(monotonic_ns());
-        let now = clock.now();
+        let after = clock.now();
+        let slack = Duration::from_micros(50);
         assert!(
-            mapped <= now + Duration::from_micros(50),
-            "{mapped:?} {now:?}"
-        );
-        assert!(
-            now - mapped < Duration::from_millis(2),
-            "{mapped:?} {now:?}"
+            mapped + slack >= before && mapped <= after + slack,
+            "{before:?} <= {mapped:?} <= {after:?}"
         );
         // Before the clock's zero is zero, not a wrap.
         assert_eq!(map.to_pipeline(0), Duration::ZERO);

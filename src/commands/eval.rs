@@ -773,7 +773,6 @@ fn episode(
         };
         producer = producer.with_selection(selection(
             row.select,
-            task,
             oracle,
             seed,
             diag.clone(),
@@ -915,7 +914,7 @@ fn dump_header(
         "episodes_per_row": req.episodes,
         "delay_steps": req.delay_steps,
         "transition": spec.config.transition.to_string(),
-        "outcome": "per candidate: task progress after its rows 0..execute played open loop on a copy of the simulator at the observed state (reach: minus the distance to the reach point; push: the block's displacement toward +y; pick: its lift; metres), plus 1000 when the task's success test held during them",
+        "outcome": "per candidate: the task's staged value after its rows 0..execute played open loop on a copy of the simulator at the observed state (metres; reach: minus the TCP's distance to the reach point; push: the block's displacement toward +y minus half the TCP's distance to its push side; pick: minus the TCP's distance to the grasp point while the cube is not held, 1 + its lift while it is), plus 1000 when the task's success test held during them",
     });
     match doc {
         serde_json::Value::Object(map) => map,

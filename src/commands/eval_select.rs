@@ -3,13 +3,13 @@
 //!
 //! Every chunk with K > 1 is scored by an oracle: each candidate's actions (the rows the
 //! executor would play, `delay .. delay + execute`) run open loop on a copy of the simulator
-//! at the observation's state, and the task's progress after them is the candidate's
-//! outcome (a success counts above any progress). `oracle` runs the best, and keeps the
-//! verifier's choice when it is among the best (a push chunk that does not reach the block yet
-//! moves it by nothing, whichever candidate runs). `oracle` runs the best; the others are
-//! compared with it: Spearman's rank correlation between the verifier's scores and the
-//! outcomes per chunk, and the pairwise AUC (the share of candidate pairs with different
-//! outcomes the verifier orders right).
+//! at the observation's state, and the task's staged value after them
+//! ([`TaskMonitor::staged_value`]: progress, with the approach before contact for push and
+//! pick) is the candidate's outcome (a success counts above any value). `oracle` runs the
+//! best, and keeps the verifier's choice when it is among the best. The others are compared
+//! with it: Spearman's rank correlation between the verifier's scores and the outcomes per
+//! chunk, and the pairwise AUC (the share of candidate pairs with different outcomes the
+//! verifier orders right).
 
 use std::{
     str::FromStr,
@@ -24,7 +24,7 @@ use crate::{
     policy::Chunk,
     robot::{Arm, ArmState, Command, RobotError},
     sim::{SimArm, SimSnapshot},
-    tasks::{Task, TaskMonitor, WatchedArm},
+    tasks::{TaskMonitor, WatchedArm},
 };
 
 /// How a chunk's candidate is chosen.
@@ -184,9 +184,10 @@ impl Oracle {
         Some(self.scratch.state())
     }
 
-    /// Each candidate's outcome (higher is better): its progress after its rows, or above
-    /// any progress when the task's success test held during them.
-    fn outcomes(&mut self, chunk: &Chunk, task: Task) -> Vec<f64> {
+    /// Each candidate's outcome (higher is better): the task's staged value after its rows
+    /// ([`TaskMonitor::staged_value`]), plus 1000 when the task's success test held during
+    /// them.
+    fn outcomes(&mut self, chunk: &Chunk) -> Vec<f64> {
         let Ok(snapshot) = self.latest.lock().map(|s| *s) else {
             return Vec::new();
         };
@@ -209,13 +210,8 @@ impl Oracle {
                     }
                     done |= self.monitor.is_done_now(&self.scratch);
                 }
-                let p = self.monitor.progress(&self.scratch);
-                // Reach progress is a distance (smaller is better), push and lift a
-                // displacement (larger is better).
-                let value = match task {
-                    Task::PushBlueBlockLeft | Task::PickUpRedCube => p,
-                    Task::ReachRedCube | Task::ReachGreenBall => -p,
-                };
+                // Staged: before contact a push or pick chunk still has a better candidate.
+                let value = self.monitor.staged_value(&self.scratch);
                 if done {
                     1e3 + value
                 } else {
@@ -231,7 +227,6 @@ impl Oracle {
 /// records.
 pub fn selection(
     select: Select,
-    task: Task,
     mut oracle: Oracle,
     seed: u64,
     diag: Arc<Mutex<Diagnostics>>,
@@ -243,7 +238,7 @@ pub fn selection(
         if k <= 1 {
             return 0;
         }
-        let outcomes = oracle.outcomes(chunk, task);
+        let outcomes = oracle.outcomes(chunk);
         if let (Some(scores), Ok(mut d)) = (&chunk.scores, diag.lock()) {
             let s: Vec<f64> = scores.iter().map(|&x| f64::from(x)).collect();
             if let Some(rho) = spearman(&s, &outcomes) {

@@ -30,6 +30,17 @@ pub const PUSH_DISTANCE: f64 = 0.06;
 /// How far (m) above its height at reset the held cube's centre must be for the pick task:
 /// its own height, so the cube's bottom is well clear of the table, not just closed on.
 pub const LIFT_HEIGHT: f64 = 0.05;
+/// Height (m) of the TCP when pushing in [`TaskMonitor::staged_value`]: the closed fingers
+/// overlap the block's side (as the scripted expert pushes).
+pub const PUSH_HEIGHT: f64 = 0.02;
+/// Gap (m) between the block's −y face and the push point of [`TaskMonitor::staged_value`].
+pub const PUSH_SIDE_GAP: f64 = 0.01;
+/// Height (m) of the TCP (the fingertips) at the grasp point of [`TaskMonitor::staged_value`]
+/// (where the scripted expert closes on the cube).
+pub const GRASP_HEIGHT: f64 = 0.015;
+/// What holding the cube adds in [`TaskMonitor::staged_value`] (m): more than any distance
+/// in the workspace, so every held scene ranks above every unheld one.
+pub const HELD_BONUS: f64 = 1.0;
 
 /// A task and its instruction.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -234,6 +245,37 @@ impl TaskMonitor {
             self.done_at = Some(sim.tick());
         }
         self.done_at.is_some()
+    }
+
+    /// The scene's value for comparing candidate chunks (higher is better), in metres: the
+    /// [`progress`](Self::progress) of a one-stage task, with the stage before it made visible
+    /// for the two whose progress stays zero until contact.
+    ///
+    /// - reach: minus the TCP's distance to the reach point;
+    /// - push: the block's displacement toward +y minus half the TCP's distance to the
+    ///   block's push side (the point [`PUSH_SIDE_GAP`] behind its −y face, at
+    ///   [`PUSH_HEIGHT`]), so that before the block moves, closer to pushing is better;
+    /// - pick: while the cube is not held, minus the TCP's distance to the grasp point (the
+    ///   cube's centre at [`GRASP_HEIGHT`]); held, [`HELD_BONUS`] plus the lift, above any
+    ///   unheld scene.
+    ///
+    /// Without the approach terms every candidate of a chunk before contact has the same
+    /// value, which leaves a greedy one-chunk oracle nothing to choose by and a verifier
+    /// trained on its outcomes nothing to learn from in most pick and push chunks.
+    pub fn staged_value(&self, sim: &SimArm) -> f64 {
+        let tcp = sim.tcp_pose().translation.vector;
+        let o = &sim.objects()[self.object];
+        let c = o.pose.translation.vector;
+        match self.task {
+            Task::ReachRedCube | Task::ReachGreenBall => -self.progress(sim),
+            Task::PushBlueBlockLeft => {
+                let half_y = o.shape.support(&o.pose.rotation, &nalgebra::Vector3::y());
+                let side = nalgebra::Vector3::new(c.x, c.y - half_y - PUSH_SIDE_GAP, PUSH_HEIGHT);
+                self.progress(sim) - 0.5 * (tcp - side).norm()
+            }
+            Task::PickUpRedCube if o.grasped => HELD_BONUS + self.progress(sim),
+            Task::PickUpRedCube => -(tcp - nalgebra::Vector3::new(c.x, c.y, GRASP_HEIGHT)).norm(),
+        }
     }
 
     /// The best [`progress`](Self::progress) seen by [`update`](Self::update): the
