@@ -560,10 +560,20 @@ mod tests {
         r
     }
 
-    /// Pretends the thread was away for `d`: the ticks due meanwhile are now overdue.
+    /// Pretends the thread was away for `d` since its next tick fell due: exactly the ticks
+    /// of `d` are overdue now, however long the test took to get here (on a loaded machine
+    /// that alone can pass the catch-up limit).
     fn stall(r: &mut Runner, d: Duration) {
-        r.boot -= d;
-        r.start -= d;
+        let boot = Instant::now() - Duration::from_micros(r.next_tick_us) - d;
+        if boot < r.boot {
+            let back = r.boot - boot;
+            r.boot -= back;
+            r.start -= back;
+        } else {
+            let ahead = boot - r.boot;
+            r.boot += ahead;
+            r.start += ahead;
+        }
     }
 
     /// Runs every tick due now, one per call as the loop does; returns their times.
