@@ -354,21 +354,7 @@ fn analyse(
     let bound = bind(graph, file, feeds)?;
     let mut values: HashMap<String, Value> = HashMap::new();
     for (name, t) in &graph.initializers {
-        values.insert(
-            name.clone(),
-            Value {
-                dtype: Some(t.dtype),
-                shape: t
-                    .dims
-                    .iter()
-                    .map(|&d| u64::try_from(d).ok().map(Some))
-                    .collect(),
-                ints: t
-                    .ints
-                    .as_ref()
-                    .map(|v| v.iter().map(|&i| Some(i)).collect()),
-            },
-        );
+        values.insert(name.clone(), Value::of_tensor(t));
     }
     for name in &graph.inputs {
         let declared = declared_value(graph, name, &bound).unwrap_or_default();

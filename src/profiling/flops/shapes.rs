@@ -4,7 +4,7 @@
 //! `Reshape` by a computed shape resolve too. Anything not covered stays unknown: the
 //! counter reports it rather than guessing.
 
-use super::graph::{Attr, OpNode};
+use super::graph::{Attr, ConstTensor, OpNode};
 use crate::bundle::ElemType;
 
 /// Dimensions; `None` where unknown.
@@ -26,6 +26,23 @@ impl Value {
             dtype,
             shape,
             ints: None,
+        }
+    }
+
+    /// A constant tensor (initializer or `Constant` value): its dtype, shape and, for a small
+    /// integer one, its elements.
+    pub(super) fn of_tensor(t: &ConstTensor) -> Self {
+        Self {
+            dtype: Some(t.dtype),
+            shape: t
+                .dims
+                .iter()
+                .map(|&d| u64::try_from(d).ok().map(Some))
+                .collect(),
+            ints: t
+                .ints
+                .as_ref()
+                .map(|v| v.iter().map(|&i| Some(i)).collect()),
         }
     }
 
@@ -981,18 +998,7 @@ fn constant(node: &OpNode) -> Value {
         ints,
     };
     if let Some(Attr::Tensor(t)) = node.attr("value") {
-        return Value {
-            dtype: Some(t.dtype),
-            shape: t
-                .dims
-                .iter()
-                .map(|&d| u64::try_from(d).ok().map(Some))
-                .collect(),
-            ints: t
-                .ints
-                .as_ref()
-                .map(|v| v.iter().map(|&i| Some(i)).collect()),
-        };
+        return Value::of_tensor(t);
     }
     match (
         node.attr("value_int"),
