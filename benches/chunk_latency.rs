@@ -1,19 +1,23 @@
 //! Per-chunk latency of the MoWAM sampler through ONNX Runtime, K = 1..32, on the committed
-//! tiny bundle and on a medium bundle (hidden 512, 8 layers per branch) exported at bench time.
+//! tiny bundle, the committed mini bundle (mowam-mini-v3) and a medium bundle (hidden 512, 8
+//! layers per branch) exported at bench time.
 //!
 //! Besides criterion's own report, the same run times the same chunks — same bundle,
 //! observation, instruction and noise file — through the Python reference sampler
 //! (onnxruntime + numpy) and, where the exporter env with torch exists, the PyTorch eager
-//! reference model (K in MOWAM_BENCH_TORCH_K, default 1 and 8), and prints mowam / each as a
-//! ratio, with the runtime overhead (chunk wall time minus time inside ONNX Runtime's `run`)
-//! and the machine.
+//! reference model (K in MOWAM_BENCH_TORCH_K, default 1 and 8; not for the trained mini bundle,
+//! which no preset rebuilds), and prints mowam / each as a ratio, with the runtime overhead
+//! (chunk wall time minus time inside ONNX Runtime's `run`) and the machine. With the exporter
+//! env it also writes each bundle's optimised variants (`MOWAM_BENCH_VARIANTS`, default
+//! `int8,ort-cpu`; models/mowam_ref/optimize_bundle.py) and times mowam on them against the
+//! same references on the plain export.
 //!
 //!     cargo bench --bench chunk_latency                 # everything
 //!     MOWAM_BENCH_K=1,8 cargo bench --bench chunk_latency
-//!     MOWAM_BENCH_BUNDLES=tiny cargo bench --bench chunk_latency
+//!     MOWAM_BENCH_BUNDLES=tiny,mini MOWAM_BENCH_VARIANTS=int8 cargo bench --bench chunk_latency
 //!
-//! The medium bundle needs the exporter env (`scripts/setup.sh --export`); without it the bench
-//! says so and measures the tiny bundle only.
+//! The medium bundle and the variants need the exporter env (`scripts/setup.sh --export`);
+//! without it the bench says so and measures the committed bundles only.
 
 use std::{
     path::{Path, PathBuf},
@@ -76,6 +80,59 @@ fn medium_bundle() -> Option<PathBuf> {
 struct Case {
     name: &'static str,
     dir: PathBuf,
+}
+
+/// Writes the optimised variant `variant` of `case` (models/mowam_ref/optimize_bundle.py)
+/// into target/bench-bundles; `None` without the exporter env.
+fn variant_bundle(case: &Case, variant: &str) -> Option<PathBuf> {
+    let py = repo().join(".venv-export/bin/python");
+    if !py.exists() {
+        return None;
+    }
+    let out = repo().join(format!("target/bench-bundles/{}-{variant}", case.name));
+    let status = Command::new(py)
+        .current_dir(repo().join("models"))
+        .args(["-m", "mowam_ref.optimize_bundle", "--bundle"])
+        .arg(&case.dir)
+        .arg("--out")
+        .arg(&out)
+        .args(["--variant", variant, "--force"])
+        .stdout(std::process::Stdio::null())
+        .status()
+        .expect("run optimize_bundle");
+    assert!(
+        status.success(),
+        "{variant} variant of {} failed",
+        case.name
+    );
+    Some(out)
+}
+
+/// Times `iters` chunks of `policy`: ((p50, min) ms, p50 overhead ms).
+fn time_chunks(
+    policy: &mut Policy,
+    obs: &mowam::policy::Observation,
+    lang: &mowam::bundle::Language,
+    k: usize,
+    noise: &Noise,
+    iters: usize,
+) -> ((f64, f64), f64) {
+    for _ in 0..2 {
+        let _ = policy.infer(obs, lang, k, noise).unwrap();
+    }
+    let mut total = vec![];
+    let mut overhead = vec![];
+    for _ in 0..iters {
+        let chunk = policy.infer(obs, lang, k, noise).unwrap();
+        total.push(chunk.timing.total.as_secs_f64() * 1e3);
+        overhead.push(chunk.timing.overhead().as_secs_f64() * 1e3);
+    }
+    total.sort_by(f64::total_cmp);
+    overhead.sort_by(f64::total_cmp);
+    (
+        (percentile(&total, 0.5), total[0]),
+        percentile(&overhead, 0.5),
+    )
 }
 
 fn percentile(sorted: &[f64], p: f64) -> f64 {
@@ -183,13 +240,23 @@ fn main() {
     let torch_ks: Vec<usize> = list_env("MOWAM_BENCH_TORCH_K", &[1, 8]);
     let which: Vec<String> = list_env(
         "MOWAM_BENCH_BUNDLES",
-        &["tiny".to_string(), "medium".to_string()],
+        &["tiny".to_string(), "mini".to_string(), "medium".to_string()],
+    );
+    let variants: Vec<String> = list_env(
+        "MOWAM_BENCH_VARIANTS",
+        &["int8".to_string(), "ort-cpu".to_string()],
     );
     let mut cases = vec![];
     if which.iter().any(|w| w == "tiny") {
         cases.push(Case {
             name: "tiny",
             dir: repo().join("models/mowam-tiny"),
+        });
+    }
+    if which.iter().any(|w| w == "mini") {
+        cases.push(Case {
+            name: "mini",
+            dir: repo().join("models/mowam-mini-v3"),
         });
     }
     if full && which.iter().any(|w| w == "medium") {
@@ -214,6 +281,19 @@ fn main() {
             .clone();
         let dims = bundle.dims;
         let mut policy = Policy::load(bundle, &engine).unwrap();
+        // The optimised variants of the same bundle, timed on the same chunks.
+        let mut variant_policies: Vec<(String, Policy)> = Vec::new();
+        if full {
+            for v in &variants {
+                if let Some(dir) = variant_bundle(case, v) {
+                    let b = Bundle::open(&dir).unwrap();
+                    variant_policies.push((
+                        format!("{}+{v}", case.name),
+                        Policy::load(b, &engine).unwrap(),
+                    ));
+                }
+            }
+        }
         let mut group = criterion.benchmark_group(format!("chunk/{}", case.name));
         for &k in &ks {
             group.bench_with_input(BenchmarkId::from_parameter(k), &k, |b, &k| {
@@ -231,27 +311,20 @@ fn main() {
             let noise_path = tempfile_path(&format!("noise-{}-k{k}.npz", case.name));
             write_noise(&noise_path, &action, &motion);
             let noise = Noise::Given { action, motion };
-            for _ in 0..2 {
-                let _ = policy.infer(&obs, &lang, k, &noise).unwrap();
-            }
-            let mut total = vec![];
-            let mut overhead = vec![];
-            for _ in 0..iters {
-                let chunk = policy.infer(&obs, &lang, k, &noise).unwrap();
-                total.push(chunk.timing.total.as_secs_f64() * 1e3);
-                overhead.push(chunk.timing.overhead().as_secs_f64() * 1e3);
-            }
-            total.sort_by(f64::total_cmp);
-            overhead.sort_by(f64::total_cmp);
-            let ours = (percentile(&total, 0.5), total[0]);
-            let ovh = percentile(&overhead, 0.5);
+            let (ours, ovh) = time_chunks(&mut policy, &obs, &lang, k, &noise, iters);
             let theirs = python_times(&case.dir, iters, &obs_path, &noise_path);
-            let eager = if torch_ks.contains(&k) {
+            // Eager torch rebuilds the exporter's model from its preset; a trained bundle has none.
+            let eager = if torch_ks.contains(&k) && case.name != "mini" {
                 torch_times(&case.dir, case.name, iters, &obs_path, &noise_path)
             } else {
                 None
             };
-            table.push((case.name, k, ours, ovh, theirs, eager));
+            table.push((case.name.to_string(), k, ours, ovh, theirs, eager));
+            // Variants against the same references on the plain export (the target's terms).
+            for (name, vp) in &mut variant_policies {
+                let (v, vovh) = time_chunks(vp, &obs, &lang, k, &noise, iters);
+                table.push((name.clone(), k, v, vovh, theirs, eager));
+            }
         }
     }
     criterion.final_summary();
@@ -261,7 +334,7 @@ fn main() {
             machine()
         );
         println!(
-            "{:<7} {:>3} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10} {:>8} {:>8} {:>8} {:>8} {:>16}",
+            "{:<14} {:>3} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10} {:>8} {:>8} {:>8} {:>8} {:>16}",
             "bundle",
             "K",
             "mowam p50",
@@ -280,7 +353,7 @@ fn main() {
             let (pp50, pmin) = theirs.unwrap_or((f64::NAN, f64::NAN));
             let (tp50, tmin) = eager.unwrap_or((f64::NAN, f64::NAN));
             println!(
-                "{name:<7} {k:>3} {p50:>10.2} {pp50:>10.2} {tp50:>10.2} {min:>10.2} {pmin:>10.2} {tmin:>10.2} {:>8.3} {:>8.3} {:>8.3} {:>8.3} {:>9.3} ({:.2}%)",
+                "{name:<14} {k:>3} {p50:>10.2} {pp50:>10.2} {tp50:>10.2} {min:>10.2} {pmin:>10.2} {tmin:>10.2} {:>8.3} {:>8.3} {:>8.3} {:>8.3} {:>9.3} ({:.2}%)",
                 p50 / pp50,
                 min / pmin,
                 p50 / tp50,
@@ -290,5 +363,6 @@ fn main() {
             );
         }
         println!("/py = mowam / Python onnxruntime reference sampler, /pt = mowam / PyTorch eager reference model (below 1: mowam is faster; NaN: not run); overhead = chunk time outside ONNX Runtime's run calls");
+        println!("BUNDLE+VARIANT rows: mowam on the optimised variant (mowam_ref.optimize_bundle), against the references on the plain export");
     }
 }

@@ -160,7 +160,10 @@ fn profile_reports_work_rates_and_the_peak() {
         assert_eq!(names, want, "K = {k}");
         let mut chunk_flops = 0;
         for g in graphs {
-            let calls = g["calls_per_chunk"].as_u64().unwrap();
+            // Every chunk runs its encoder here (no reuse): whole calls.
+            let calls = g["calls_per_chunk"].as_f64().unwrap();
+            assert_eq!(calls.fract(), 0.0, "{g}");
+            let calls = calls as u64;
             let flops = g["work"]["flops"].as_u64().unwrap();
             let rate = &g["rate"];
             assert_eq!(rate["flops"].as_u64().unwrap(), flops);
@@ -171,7 +174,7 @@ fn profile_reports_work_rates_and_the_peak() {
             assert!((share - gflops / peak).abs() < 1e-12, "{g}");
             chunk_flops += calls * flops;
         }
-        assert_eq!(graphs[1]["calls_per_chunk"].as_u64().unwrap(), steps);
+        assert_eq!(graphs[1]["calls_per_chunk"].as_f64().unwrap(), steps as f64);
         // Tiny at K = 1: one encoder call and `steps` denoiser steps, numbers as above.
         if k == 1 {
             assert_eq!(chunk_flops, 107_139_072 + 6_291_456 + steps * 60_232_704);

@@ -11,7 +11,7 @@ use mowam::{
         inspect,
     },
     config::Config,
-    engine::{EngineConfig, Fallback, IoBindingMode, Provider},
+    engine::{EngineConfig, Fallback, IoBindingMode, Provider, ThreadPoolMode},
     profiling::Profiler,
 };
 
@@ -55,6 +55,17 @@ struct RuntimeArgs {
     /// Threads across operators.
     #[arg(long, global = true, value_name = "N")]
     inter_threads: Option<usize>,
+    /// One ONNX Runtime thread pool for the process (default) or one per session.
+    #[arg(long, global = true, value_enum)]
+    thread_pool: Option<ThreadPoolMode>,
+    /// Whether idle pool threads spin before sleeping (default: ONNX Runtime's, on).
+    #[arg(long, global = true, value_name = "BOOL", value_parser = clap::builder::BoolishValueParser::new())]
+    spin: Option<bool>,
+    /// Skip the encoder on some chunks and reuse the previous keys/values: `off` (default),
+    /// `every:N` (it runs on one chunk in N), `change:T[,max-age=N]` (it runs when the images'
+    /// mean absolute difference exceeds T of 255, or after N reusing chunks).
+    #[arg(long, global = true, value_name = "POLICY", value_parser = parse_encoder_reuse)]
+    encoder_reuse: Option<mowam::policy::EncoderReuse>,
     /// GPU index for cuda / tensorrt.
     #[arg(long, global = true, value_name = "N")]
     device_id: Option<i32>,
@@ -792,6 +803,10 @@ fn default_bundle() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("models/mowam-mini")
 }
 
+fn parse_encoder_reuse(s: &str) -> Result<mowam::policy::EncoderReuse, String> {
+    s.parse()
+}
+
 fn engine_config(flags: &RuntimeArgs, mut from_file: EngineConfig) -> EngineConfig {
     if let Some(p) = flags.provider {
         from_file.provider = p;
@@ -807,6 +822,15 @@ fn engine_config(flags: &RuntimeArgs, mut from_file: EngineConfig) -> EngineConf
     }
     if flags.inter_threads.is_some() {
         from_file.inter_threads = flags.inter_threads;
+    }
+    if let Some(m) = flags.thread_pool {
+        from_file.thread_pool = m;
+    }
+    if flags.spin.is_some() {
+        from_file.spin = flags.spin;
+    }
+    if let Some(r) = flags.encoder_reuse {
+        from_file.encoder_reuse = r;
     }
     if let Some(d) = flags.device_id {
         from_file.device_id = d;

@@ -324,6 +324,9 @@ fn measure(
             || "on the server".into(),
             |(e, _)| e.library().version.clone(),
         ),
+        runtime: local
+            .as_ref()
+            .map_or_else(String::new, |(e, _)| e.describe_threads()),
         iters: req.iters,
         warmup: req.warmup,
         interrupted: results.len() < req.candidates.len(),

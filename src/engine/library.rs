@@ -151,6 +151,8 @@ pub struct ThreadPools {
     pub intra: usize,
     /// Inter-op threads (only used by parallel execution).
     pub inter: Option<usize>,
+    /// Whether idle pool threads spin before they sleep; `None` is ONNX Runtime's default (on).
+    pub spin: Option<bool>,
     /// Where the pool's threads may run.
     pub plan: crate::rt::CorePlan,
 }
@@ -161,11 +163,13 @@ impl ThreadPools {
     pub fn new(
         intra_threads: Option<usize>,
         inter: Option<usize>,
+        spin: Option<bool>,
         plan: &crate::rt::CorePlan,
     ) -> Self {
         Self {
             intra: intra_threads.unwrap_or(plan.others.len()).max(1),
             inter,
+            spin,
             plan: plan.clone(),
         }
     }
@@ -289,6 +293,9 @@ fn load_from(
     }
     if let Some(n) = pools.inter {
         options = options.with_inter_threads(n).map_err(init)?;
+    }
+    if let Some(spin) = pools.spin {
+        options = options.with_spin_control(spin).map_err(init)?;
     }
     let env = builder
         .with_name("mowam")

@@ -24,6 +24,18 @@ pub use library::{
 pub use provider::{Fallback, IoBindingMode, Provider};
 pub use tensorrt::{EnginePlan, TensorrtConfig};
 
+/// Whose threads run a session's operators (`[runtime] thread_pool`, `--thread-pool`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum ThreadPoolMode {
+    /// One pool for the whole process, its threads started by mowam on the non-control cores.
+    #[default]
+    Global,
+    /// Each session its own pool of `intra_threads`, started by ONNX Runtime (affinity set
+    /// to the non-control cores; scheduling class inherited from the thread that loads).
+    PerSession,
+}
+
 /// How sessions are built. Also the `[runtime]` table of the config file.
 #[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
@@ -37,6 +49,15 @@ pub struct EngineConfig {
     pub intra_threads: Option<usize>,
     /// Threads across independent operators; `None` is ONNX Runtime's default.
     pub inter_threads: Option<usize>,
+    /// One pool for the process (`global`, the default: real time needs the pool's threads on
+    /// known cores and classes) or one per session (`per-session`, ONNX Runtime's own default;
+    /// for comparison — each graph then has `intra_threads` threads of its own).
+    pub thread_pool: ThreadPoolMode,
+    /// Whether idle pool threads spin before they sleep (`None`: ONNX Runtime's default, on).
+    pub spin: Option<bool>,
+    /// When a chunk may skip the encoder and reuse the previous chunk's keys/values
+    /// (default: never).
+    pub encoder_reuse: crate::policy::EncoderReuse,
     /// GPU index for CUDA and TensorRT.
     pub device_id: i32,
     /// Explicit ONNX Runtime library (`--ort-lib`).
@@ -64,6 +85,9 @@ impl Default for EngineConfig {
             fallback: None,
             intra_threads: None,
             inter_threads: None,
+            thread_pool: ThreadPoolMode::Global,
+            spin: None,
+            encoder_reuse: crate::policy::EncoderReuse::Off,
             device_id: 0,
             ort_lib: None,
             io_binding: IoBindingMode::Auto,
@@ -107,6 +131,8 @@ pub struct Engine {
     env: ort::environment::Environment,
     library: LoadedLibrary,
     config: EngineConfig,
+    /// The threads sessions run on (the process's pool, or the size of each session's own).
+    pools: ThreadPools,
 }
 
 impl std::fmt::Debug for Engine {
@@ -153,6 +179,7 @@ impl Engine {
         let pools = ThreadPools::new(
             config.intra_threads,
             config.inter_threads,
+            config.spin,
             crate::rt::CorePlan::of_process(),
         );
         let (env, library) = library::load(config.ort_lib.as_deref(), &pools)?;
@@ -160,6 +187,7 @@ impl Engine {
             env,
             library,
             config,
+            pools,
         })
     }
 
@@ -171,6 +199,26 @@ impl Engine {
     /// The configuration sessions are built with.
     pub fn config(&self) -> &EngineConfig {
         &self.config
+    }
+
+    /// Thread pool, threads, spinning and encoder reuse in words, for reports.
+    pub fn describe_threads(&self) -> String {
+        let p = &self.pools;
+        format!(
+            "{} thread pool, {} intra-op thread(s) on cores {:?}, spinning {}, encoder reuse {}",
+            match self.config.thread_pool {
+                ThreadPoolMode::Global => "one (global)",
+                ThreadPoolMode::PerSession => "per-session",
+            },
+            p.intra,
+            p.plan.others,
+            match p.spin {
+                Some(true) => "on",
+                Some(false) => "off",
+                None => "on (ONNX Runtime's default)",
+            },
+            self.config.encoder_reuse
+        )
     }
 
     /// Builds a session for the graph at `path` on the configured provider.
@@ -310,7 +358,29 @@ impl Engine {
             .map_err(|e| setup(&e))?
             .with_optimization_level(GraphOptimizationLevel::Level3)
             .map_err(|e| setup(&e))?;
-        // Thread counts live in the environment's one pool (set at load); sessions use it.
+        // Thread counts live in the environment's one pool (set at load); sessions use it,
+        // unless each is to have its own (then pinned the same way, to the non-control cores).
+        if self.config.thread_pool == ThreadPoolMode::PerSession {
+            let pools = &self.pools;
+            builder = builder
+                .with_independent_thread_pool()
+                .map_err(|e| setup(&e))?
+                .with_intra_threads(pools.intra)
+                .map_err(|e| setup(&e))?;
+            if pools.intra > 1 {
+                builder = builder
+                    .with_config_entry(
+                        "session.intra_op_thread_affinities",
+                        pools.plan.ort_affinity(pools.intra - 1),
+                    )
+                    .map_err(|e| setup(&e))?;
+            }
+            if let Some(spin) = pools.spin {
+                builder = builder
+                    .with_intra_op_spinning(spin)
+                    .map_err(|e| setup(&e))?;
+            }
+        }
         let profile_prefix = options.profile_prefix.clone().or_else(|| {
             self.config
                 .ort_profile_dir

@@ -163,6 +163,25 @@ impl<'p> Binding<'p> {
             verifying: None,
         }
     }
+
+    /// Starts from a previous chunk's encoder outputs instead of running the encoder.
+    pub(super) fn reuse(&mut self, cache: HashMap<String, DynValue>) {
+        self.graphs.cache = cache;
+    }
+
+    /// The encoder outputs this chunk used, for the next chunk to reuse.
+    pub(super) fn into_cache(self) -> HashMap<String, DynValue> {
+        let Self {
+            graphs,
+            steps,
+            euler,
+            verifying,
+            ..
+        } = self;
+        // Bindings referring to the outputs go first.
+        drop((steps, euler, verifying));
+        graphs.cache
+    }
 }
 
 /// Candidates on the graphs' device between steps, as ONNX Runtime values.

@@ -17,6 +17,7 @@ mod error;
 mod guidance;
 mod host;
 mod inputs;
+pub mod reuse;
 mod sampler;
 pub mod schedule;
 
@@ -31,6 +32,7 @@ use ort::value::{DynValue, Tensor};
 pub use error::PolicyError;
 pub use guidance::Guidance;
 pub use inputs::{Noise, Observation};
+pub use reuse::EncoderReuse;
 pub use schedule::Step;
 
 use crate::{
@@ -101,8 +103,10 @@ struct Stage {
 /// Wall time of each stage of one chunk.
 #[derive(Debug, Clone, Default)]
 pub struct ChunkTiming {
-    /// Encoder `run`.
+    /// Encoder `run` (zero when the chunk reused the previous chunk's encoder outputs).
     pub encoder: Duration,
+    /// The chunk reused the previous encoder pass ([`EncoderReuse`]) instead of running it.
+    pub encoder_reused: bool,
     /// Each denoiser `run`.
     pub steps: Vec<Duration>,
     /// Verifier `run`, if it ran.
@@ -231,6 +235,10 @@ pub struct Policy {
     /// Timing only (`profile --unverified`): K > 1 without a verifier samples K candidates
     /// and keeps the first, the cost of sampling with nothing to choose among them.
     unverified: bool,
+    /// When a chunk may skip the encoder (`[runtime] encoder_reuse`).
+    reuse: EncoderReuse,
+    /// The last encoder pass, kept while reuse is on.
+    encoding: Option<reuse::Encoding>,
 }
 
 /// How [`Policy::load_with`] builds its sessions.
@@ -363,6 +371,8 @@ impl Policy {
             binding,
             engine_k_max,
             unverified: false,
+            reuse: engine.config().encoder_reuse,
+            encoding: None,
         })
     }
 
@@ -521,6 +531,14 @@ impl Policy {
         };
         drop(preprocess);
 
+        // The previous pass is taken out either way: reused, it comes back after the chunk;
+        // otherwise (or on an error) this chunk's pass replaces it.
+        let reuse = self.reuse;
+        let reused = self.encoding.take().and_then(|mut e| {
+            e.admit(reuse, &obs.images, &lang.lang, &lang.mask)
+                .then_some(e)
+        });
+        timing.encoder_reused = reused.is_some();
         let graphs = Graphs {
             encoder: &mut self.encoder,
             denoiser: &mut self.denoiser,
@@ -530,16 +548,35 @@ impl Policy {
             cache: HashMap::new(),
         };
         let (steps, sigmas) = (&self.steps, &self.sigmas);
-        let (x_action, x_motion, scores) = match &mut self.binding {
+        let mut reused = reused;
+        let (sampled, cache) = match &mut self.binding {
             Some(bound) => {
                 let mut backend = bound::Binding::new(graphs, bound);
-                sampler::sample(&mut backend, steps, sigmas, noise, guidance, &mut timing)?
+                if let Some(e) = reused.as_mut() {
+                    backend.reuse(std::mem::take(&mut e.cache));
+                }
+                let r = sampler::sample(&mut backend, steps, sigmas, noise, guidance, &mut timing);
+                (r, backend.into_cache())
             }
             None => {
                 let mut backend = host::Host(graphs);
-                sampler::sample(&mut backend, steps, sigmas, noise, guidance, &mut timing)?
+                if let Some(e) = reused.as_mut() {
+                    backend.0.cache = std::mem::take(&mut e.cache);
+                }
+                let r = sampler::sample(&mut backend, steps, sigmas, noise, guidance, &mut timing);
+                (r, backend.0.cache)
             }
         };
+        let (x_action, x_motion, scores) = sampled?;
+        if self.reuse != EncoderReuse::Off {
+            self.encoding = Some(match reused {
+                Some(mut e) => {
+                    e.cache = cache;
+                    e
+                }
+                None => reuse::Encoding::new(cache, &obs.images, &lang.lang, &lang.mask),
+            });
+        }
         Ok(self.decode(x_action, x_motion, scores, timing, started))
     }
 

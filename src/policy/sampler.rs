@@ -108,11 +108,14 @@ pub(super) fn sample<B: Backend>(
         (g, x_action.clone(), motion_noise)
     });
 
-    let encoder_span = crate::stage_span!("encoder").entered();
-    let t0 = Instant::now();
-    backend.encode()?;
-    timing.encoder = t0.elapsed();
-    drop(encoder_span);
+    // A reused encoding (`timing.encoder_reused`) is already in the backend.
+    if !timing.encoder_reused {
+        let encoder_span = crate::stage_span!("encoder").entered();
+        let t0 = Instant::now();
+        backend.encode()?;
+        timing.encoder = t0.elapsed();
+        drop(encoder_span);
+    }
 
     backend.start_steps()?;
     let mut x = match guidance {

@@ -48,8 +48,8 @@ pub struct KWork {
 pub struct GraphRate {
     /// Stage name: `encoder`, `denoise_step` or `verifier`.
     pub graph: &'static str,
-    /// Calls per chunk (measured).
-    pub calls_per_chunk: u64,
+    /// Calls per chunk (measured; below 1 for the encoder when chunks reuse its outputs).
+    pub calls_per_chunk: f64,
     /// Counted work of one call.
     pub work: GraphWork,
     /// Rate of one call.
@@ -112,9 +112,10 @@ pub fn rates(works: &[BundleWork], results: &[KResult], peak: Option<&Peak>) -> 
             else {
                 continue;
             };
-            let calls = (s.count as u64 + chunks / 2) / chunks;
-            flops = flops.saturating_add(work.flops.saturating_mul(calls));
-            bytes = bytes.saturating_add(work.bytes.saturating_mul(calls));
+            let calls = s.count as f64 / chunks as f64;
+            let times = |n: u64| (n as f64 * calls).round() as u64;
+            flops = flops.saturating_add(times(work.flops));
+            bytes = bytes.saturating_add(times(work.bytes));
             graphs.push(GraphRate {
                 graph: stage.name(),
                 calls_per_chunk: calls,
@@ -177,7 +178,11 @@ impl WorkReport {
                     "  {:>4}  {:<13} {:>5} {:>10.1} {:>9.2} {:>7} {:>9.2} {:>9.2} {:>8.2} {:>7}",
                     k.k,
                     name,
-                    calls.map_or_else(String::new, |c| c.to_string()),
+                    calls.map_or_else(String::new, |c: f64| if c.fract() == 0.0 {
+                        format!("{c:.0}")
+                    } else {
+                        format!("{c:.2}")
+                    }),
                     r.flops as f64 / 1e6,
                     r.bytes as f64 / 1e6,
                     r.flop_per_byte
@@ -287,14 +292,14 @@ mod tests {
         let [k] = rates(&works, std::slice::from_ref(&result), Some(&peak))
             .try_into()
             .unwrap();
-        let calls: Vec<(&str, u64)> = k
+        let calls: Vec<(&str, f64)> = k
             .graphs
             .iter()
             .map(|g| (g.graph, g.calls_per_chunk))
             .collect();
         assert_eq!(
             calls,
-            [("encoder", 1), ("denoise_step", 4), ("verifier", 1)]
+            [("encoder", 1.0), ("denoise_step", 4.0), ("verifier", 1.0)]
         );
         // 4 MFLOP in 2 ms = 2 GFLOP/s = half the peak; 1 MB in 2 ms = 0.5 GB/s.
         let enc = &k.graphs[0].rate;
@@ -332,7 +337,7 @@ mod tests {
                 k: 1,
                 graphs: vec![GraphRate {
                     graph: "denoise_step",
-                    calls_per_chunk: 10,
+                    calls_per_chunk: 10.0,
                     work: g,
                     rate: rate.clone(),
                 }],

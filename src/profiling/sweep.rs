@@ -57,6 +57,9 @@ pub struct SweepReport {
     pub machine: String,
     /// ONNX Runtime version.
     pub onnxruntime: String,
+    /// Thread pool, intra-op threads, spinning and encoder reuse, in words (empty for a
+    /// remote policy).
+    pub runtime: String,
     /// Measured chunks per K.
     pub iters: usize,
     /// Warm-up chunks per K.
@@ -109,6 +112,9 @@ impl SweepReport {
         let mut s = String::new();
         let _ = writeln!(s, "profile    {} on {}", self.bundle, self.machine);
         let _ = writeln!(s, "onnxruntime {}", self.onnxruntime);
+        if !self.runtime.is_empty() {
+            let _ = writeln!(s, "runtime    {}", self.runtime);
+        }
         for (g, p, fb) in &self.providers {
             let _ = writeln!(
                 s,

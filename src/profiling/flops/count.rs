@@ -90,6 +90,7 @@ const NO_FLOPS: &[&str] = &[
     "CumSum",
     "Dropout",
     "LayerNormalization",
+    "DynamicQuantizeLinear",
     "SimplifiedLayerNormalization",
     "SkipLayerNormalization",
     "SkipSimplifiedLayerNormalization",

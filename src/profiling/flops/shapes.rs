@@ -189,6 +189,17 @@ pub(super) fn infer(node: &OpNode, ins: &[Option<&Value>]) -> Result<Vec<Value>,
         "Flatten" => Value::of_shape(dtype0, flatten(node, in0)),
         "Concat" => concat(node, ins)?,
         "Split" => return split(node, in0, input(1), outs.len()),
+        // Quantised graphs (int8 variants): y uint8 like x, then the scalar scale and zero point.
+        "DynamicQuantizeLinear" => {
+            outs[0] = Value::of_shape(Some(ElemType::U8), in0.and_then(|v| v.shape.clone()));
+            if let Some(o) = outs.get_mut(1) {
+                *o = Value::of_shape(Some(ElemType::F32), Some(Vec::new()));
+            }
+            if let Some(o) = outs.get_mut(2) {
+                *o = Value::of_shape(Some(ElemType::U8), Some(Vec::new()));
+            }
+            return Ok(outs);
+        }
         "Slice" => slice(node, ins)?,
         "Gather" => gather(node, in0, input(1))?,
         "Tile" => Value::of_shape(dtype0, tile(in0, input(1))?),
