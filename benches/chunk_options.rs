@@ -5,7 +5,9 @@
 //! process (this binary again, `MOWAM_BENCH_CHILD` set). The parent runs every configuration
 //! once per round, rounds interleaved, so drift on a shared machine hits all of them alike,
 //! and prints each one's mean and p50 chunk latency and CPU time per chunk (every thread of
-//! the process: what spinning costs) as ratios to the first configuration.
+//! the process: what spinning costs) as ratios to the first configuration. As in a run, the
+//! chunks are produced on a worker thread on the non-control cores (all cores but the last),
+//! so on a 2-core machine every configuration has one core for inference.
 //!
 //!     cargo bench --bench chunk_options
 //!     MOWAM_BENCH_BUNDLES=models/mowam-tiny MOWAM_BENCH_K=1 cargo bench --bench chunk_options
@@ -56,7 +58,13 @@ fn setups() -> Vec<Setup> {
     vec![
         s("global pool (default)", Global, None, None, "off"),
         s("pool per session", PerSession, None, None, "off"),
-        s("global, 2 intra threads", Global, Some(2), None, "off"),
+        s(
+            "global, 2 threads, spinning",
+            Global,
+            Some(2),
+            Some(true),
+            "off",
+        ),
         s(
             "global, 2 threads, no spin",
             Global,
@@ -64,7 +72,13 @@ fn setups() -> Vec<Setup> {
             Some(false),
             "off",
         ),
-        s("per session, 2 threads", PerSession, Some(2), None, "off"),
+        s(
+            "per session, 2 threads",
+            PerSession,
+            Some(2),
+            Some(true),
+            "off",
+        ),
         s("encoder reuse every:2", Global, None, None, "every:2"),
     ]
 }
@@ -159,7 +173,17 @@ fn ks() -> Vec<usize> {
 
 fn main() {
     if let Ok(spec) = std::env::var("MOWAM_BENCH_CHILD") {
-        return child(&spec);
+        // As in a run: inference on a worker thread, on the cores the control core leaves.
+        let plan = mowam::rt::CorePlan::of_process();
+        return mowam::rt::threads::spawn(
+            "mowam-infer",
+            mowam::rt::ThreadRole::Worker,
+            plan,
+            move || child(&spec),
+        )
+        .expect("inference thread")
+        .join()
+        .expect("child bench");
     }
     // `cargo bench` passes --bench; `cargo test --benches` runs this once as a smoke test.
     let quick = !std::env::args().any(|a| a == "--bench");

@@ -100,6 +100,17 @@ fn pipeline(
     (p, clock, timing, recorder, tmp)
 }
 
+/// Holds virtual time still until inference has delivered what the last tick asked for,
+/// however slow this machine is: a chunk that took longer than its horizon of ticks would
+/// arrive too late to start, and the warm-up would never end. Reads atomics only: the
+/// control thread (this one) allocates nothing while it waits.
+fn let_inference_deliver(progress: &mowam::pipeline::Progress) {
+    let delivered = wait_until(Duration::from_secs(120), || {
+        progress.chunks_waiting() > 0 || !progress.inference_pending()
+    });
+    assert!(delivered, "inference never delivered");
+}
+
 fn steady_state_allocations(transition: Transition) -> (u64, u64) {
     let (mut p, clock, timing, recorder, _tmp) = pipeline(transition);
     let mut step = timing.step_at(clock.now()) + 1;
@@ -108,6 +119,7 @@ fn steady_state_allocations(transition: Transition) -> (u64, u64) {
         clock.set(timing.deadline(step));
         p.control.tick(step);
         std::thread::sleep(Duration::from_millis(5));
+        let_inference_deliver(&p.progress);
         step += 1;
         assert!(step < 100_000, "no chunk arrived");
     }
@@ -120,6 +132,7 @@ fn steady_state_allocations(transition: Transition) -> (u64, u64) {
         clock.set(timing.deadline(step));
         p.control.tick(step);
         std::thread::sleep(Duration::from_millis(5));
+        let_inference_deliver(&p.progress);
         step += 1;
         ticks += 1;
     }

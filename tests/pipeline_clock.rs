@@ -153,17 +153,31 @@ impl Rig {
             std::thread::sleep(real);
         }
     }
+
+    /// Runs the tick of `step` and gives the other threads `real` (the camera its frame), then
+    /// holds virtual time still until inference has delivered what was asked of it, however
+    /// slow this machine is, so a chunk never arrives past its horizon because the test raced
+    /// on; a tick that asked for nothing moves on at once.
+    fn tick_and_let_inference_deliver(&mut self, step: u64, real: Duration) {
+        self.tick(step, real);
+        let progress = self.pipeline.progress.clone();
+        let delivered = wait_until(Duration::from_secs(120), || {
+            progress.chunks_waiting() > 0 || !progress.inference_pending()
+        });
+        assert!(delivered, "step {step}: inference never delivered");
+    }
 }
 
 #[test]
 fn a_stalled_camera_makes_the_arm_hold_on_stale_observations_then_recovers() {
     let mut r = rig(Duration::from_millis(200));
     let mut step = 1;
-    // Steady state: virtual time moves one period per ~15 ms of real time.
+    // Steady state: virtual time moves one period per ~15 ms of real time, or slower while
+    // inference has not delivered.
     while r.pipeline.progress.read().1 < 3 {
-        r.tick(step, Duration::from_millis(15));
+        r.tick_and_let_inference_deliver(step, Duration::from_millis(15));
         step += 1;
-        assert!(step < 2000, "no chunk arrived");
+        assert!(step < 500, "no chunk arrived");
     }
     // The camera stalls. Its last frame ages while virtual time runs 3 s (60 steps) on.
     r.open.store(false, Ordering::SeqCst);
@@ -186,7 +200,7 @@ fn a_stalled_camera_makes_the_arm_hold_on_stale_observations_then_recovers() {
     let resumed_from = r.pipeline.progress.read().1;
     let deadline = step + 400;
     while r.pipeline.progress.read().1 < resumed_from + 2 {
-        r.tick(step, Duration::from_millis(15));
+        r.tick_and_let_inference_deliver(step, Duration::from_millis(15));
         step += 1;
         assert!(
             step < deadline,
@@ -206,16 +220,17 @@ fn a_stalled_camera_makes_the_arm_hold_on_stale_observations_then_recovers() {
 fn when_inference_falls_behind_the_arm_holds_and_never_plays_past_a_horizon() {
     // Observations may be old here (virtual time races); this test is about the horizon.
     let mut r = rig(Duration::from_secs(3600));
-    // Three times: wait (in real time) until a chunk starts, then race 100 steps of virtual
-    // time ahead in well under a millisecond, far faster than any inference: the chunk runs
-    // out at its horizon and the arm must hold for the rest.
+    // Three times: let a chunk start, then race 100 steps of virtual time ahead in well under
+    // a millisecond, far faster than any inference: the chunk runs out at its horizon and the
+    // arm must hold for the rest.
     let mut step = 1;
     for round in 0..3 {
         let started = r.pipeline.progress.read().1;
+        let first = step;
         while r.pipeline.progress.read().1 == started {
-            r.tick(step, Duration::from_millis(5));
+            r.tick_and_let_inference_deliver(step, Duration::ZERO);
             step += 1;
-            assert!(step < 5000, "round {round}: no chunk started");
+            assert!(step < first + 500, "round {round}: no chunk started");
         }
         for _ in 0..100 {
             r.tick(step, Duration::ZERO);

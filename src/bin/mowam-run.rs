@@ -58,7 +58,8 @@ struct RuntimeArgs {
     /// One ONNX Runtime thread pool for the process (default) or one per session.
     #[arg(long, global = true, value_enum)]
     thread_pool: Option<ThreadPoolMode>,
-    /// Whether idle pool threads spin before sleeping (default: ONNX Runtime's, on).
+    /// Whether idle pool threads spin before sleeping (default: on, off when --intra-threads
+    /// exceeds the non-control cores).
     #[arg(long, global = true, value_name = "BOOL", value_parser = clap::builder::BoolishValueParser::new())]
     spin: Option<bool>,
     /// Skip the encoder on some chunks and reuse the previous keys/values: `off` (default),

@@ -178,6 +178,9 @@ pub struct EvalRow {
     pub action_proj_ade_px: f64,
     /// Motion probes averaged (two per episode).
     pub probes: u32,
+    /// Share of chunks that reused the previous chunk's encoder pass (`--encoder-reuse`);
+    /// `None` when reuse is off.
+    pub encoder_reused_share: Option<f64>,
 }
 
 /// The selection label of a K = 1 row (every rule picks the only candidate).
@@ -308,6 +311,36 @@ struct EpisodeResult {
     diag: Diagnostics,
     /// The episode's `--dump-candidates` file, when it wrote one.
     dump: Option<DumpEntry>,
+    /// Chunks produced, and how many of them reused an encoder pass.
+    chunks: (u32, u32),
+}
+
+/// Counts the chunks a policy produces and those that reused an encoder pass.
+struct CountChunks {
+    inner: Box<dyn ChunkPolicy>,
+    counts: Arc<Mutex<(u32, u32)>>,
+}
+
+impl ChunkPolicy for CountChunks {
+    fn check_candidates(&self, k: usize) -> Result<(), PolicyError> {
+        self.inner.check_candidates(k)
+    }
+    fn chunk(&mut self, req: &ChunkRequest<'_>) -> Result<crate::policy::Chunk, PolicyError> {
+        let chunk = self.inner.chunk(req)?;
+        let mut c = self.counts.lock().unwrap_or_else(|p| p.into_inner());
+        c.0 += 1;
+        c.1 += u32::from(chunk.timing.encoder_reused);
+        Ok(chunk)
+    }
+    fn actions_to_model(&self, raw: ndarray::ArrayView2<'_, f32>) -> ndarray::Array2<f32> {
+        self.inner.actions_to_model(raw)
+    }
+    fn motion_to_model(
+        &self,
+        pixels: ndarray::ArrayView3<'_, f32>,
+    ) -> Option<ndarray::Array3<f32>> {
+        self.inner.motion_to_model(pixels)
+    }
 }
 
 /// A job's end.
@@ -343,6 +376,9 @@ fn default_jobs(req: &EvalRequest, engine_config: &EngineConfig) -> usize {
 
 /// Runs the evaluation; returns the table (and writes the JSON when asked).
 pub fn run(req: &EvalRequest, mut engine_config: EngineConfig) -> Result<String, crate::Error> {
+    // A remote policy's encoder is the server's business.
+    let reuse = engine_config.encoder_reuse != crate::policy::EncoderReuse::Off
+        && matches!(req.policy, PolicySpec::Local);
     let bad = |m: String| crate::Error::from(TaskError::Request(m));
     if matches!(&req.tasks, EvalTasks::Named(t) if t.is_empty())
         || req.episodes == 0
@@ -557,7 +593,7 @@ pub fn run(req: &EvalRequest, mut engine_config: EngineConfig) -> Result<String,
         .iter()
         .zip(&per_row)
         .filter(|(_, eps)| !eps.is_empty())
-        .map(|(plan, eps)| reduce(tasks[plan.task], plan, eps))
+        .map(|(plan, eps)| reduce(tasks[plan.task], plan, eps, reuse))
         .collect();
     if let Some(&k_ref) = req.candidates.first() {
         pair_rows(&mut rows, k_ref);
@@ -733,6 +769,11 @@ fn episode(
         Some(r) => Box::new(r.capture(policy)),
         None => policy,
     };
+    let counts = Arc::new(Mutex::new((0u32, 0u32)));
+    let policy: Box<dyn ChunkPolicy> = Box::new(CountChunks {
+        inner: policy,
+        counts: counts.clone(),
+    });
     let mut producer = Producer::new(policy, lang.clone(), k, spec.config.transition, seed)?;
     let (io, mut cameras) = sim_pair(row.config.clone(), seed).map_err(TaskError::from)?;
 
@@ -819,18 +860,20 @@ fn episode(
         }
         _ => None,
     };
+    let chunks = *counts.lock().unwrap_or_else(|p| p.into_inner());
     Ok(Some(EpisodeResult {
         done_tick: done.done_tick(),
         best_progress: done.best_progress(),
         probes,
         diag,
         dump,
+        chunks,
     }))
 }
 
 /// A row from its episodes, in seed order: every sum runs in that order, so the row is the
 /// same whichever worker ran which episode.
-fn reduce(task: Task, plan: &RowPlan, eps: &[EpisodeResult]) -> EvalRow {
+fn reduce(task: Task, plan: &RowPlan, eps: &[EpisodeResult], reuse: bool) -> EvalRow {
     let ran = eps.len() as u32;
     let outcomes: Vec<bool> = eps.iter().map(|e| e.done_tick.is_some()).collect();
     let successes = outcomes.iter().filter(|&&o| o).count() as u32;
@@ -877,6 +920,12 @@ fn reduce(task: Task, plan: &RowPlan, eps: &[EpisodeResult]) -> EvalRow {
         motion_ade_px: if probes > 0 { motion_ade / n } else { f64::NAN },
         action_proj_ade_px: if probes > 0 { proj_ade / n } else { f64::NAN },
         probes,
+        encoder_reused_share: reuse.then(|| {
+            let (all, reused) = eps.iter().fold((0u64, 0u64), |(a, r), e| {
+                (a + u64::from(e.chunks.0), r + u64::from(e.chunks.1))
+            });
+            reused as f64 / all.max(1) as f64
+        }),
     }
 }
 
@@ -970,6 +1019,20 @@ fn render(req: &EvalRequest, name: &str, rows: &[EvalRow]) -> String {
             r.median_best_progress_m,
             px(r.motion_ade_px),
             px(r.action_proj_ade_px)
+        );
+    }
+    let reused: Vec<String> = rows
+        .iter()
+        .filter_map(|r| {
+            r.encoder_reused_share
+                .map(|x| format!("{} {}: {:.0} %", r.task, r.set.to_uppercase(), 100.0 * x))
+        })
+        .collect();
+    if !reused.is_empty() {
+        let _ = writeln!(
+            s,
+            "\nchunks that reused the previous encoder pass: {}",
+            reused.join("; ")
         );
     }
     s

@@ -159,17 +159,22 @@ pub struct ThreadPools {
 
 impl ThreadPools {
     /// Pools for `intra_threads` (default: one per non-control core), on the non-control
-    /// cores of `plan` whatever the count: more threads than cores share them.
+    /// cores of `plan` whatever the count: more threads than cores share them, and then do
+    /// not spin unless `spin` says so.
     pub fn new(
         intra_threads: Option<usize>,
         inter: Option<usize>,
         spin: Option<bool>,
         plan: &crate::rt::CorePlan,
     ) -> Self {
+        let intra = intra_threads.unwrap_or(plan.others.len()).max(1);
         Self {
-            intra: intra_threads.unwrap_or(plan.others.len()).max(1),
+            intra,
             inter,
-            spin,
+            // More threads than cores: a spinning thread holds the core the thread with work
+            // needs (measured 2–3.5× slower chunks, Performance), so idle threads sleep unless
+            // asked otherwise.
+            spin: spin.or_else(|| (intra > plan.others.len().max(1)).then_some(false)),
             plan: plan.clone(),
         }
     }
@@ -408,6 +413,25 @@ fn available_providers() -> Result<Vec<String>, String> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn oversubscribed_pools_do_not_spin_unless_asked() {
+        let plan = crate::rt::CorePlan::split(&[0, 1, 2]); // control core 2, others 0 and 1
+        assert_eq!(ThreadPools::new(None, None, None, &plan).spin, None);
+        assert_eq!(ThreadPools::new(Some(2), None, None, &plan).spin, None);
+        assert_eq!(
+            ThreadPools::new(Some(3), None, None, &plan).spin,
+            Some(false)
+        );
+        assert_eq!(
+            ThreadPools::new(Some(3), None, Some(true), &plan).spin,
+            Some(true)
+        );
+        assert_eq!(
+            ThreadPools::new(Some(1), None, Some(false), &plan).spin,
+            Some(false)
+        );
+    }
 
     #[test]
     fn versions_are_compared_by_minor_within_major_one() {

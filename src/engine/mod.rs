@@ -53,7 +53,8 @@ pub struct EngineConfig {
     /// known cores and classes) or one per session (`per-session`, ONNX Runtime's own default;
     /// for comparison — each graph then has `intra_threads` threads of its own).
     pub thread_pool: ThreadPoolMode,
-    /// Whether idle pool threads spin before they sleep (`None`: ONNX Runtime's default, on).
+    /// Whether idle pool threads spin before they sleep (`None`: on, as ONNX Runtime does,
+    /// unless there are more intra-op threads than non-control cores: then off).
     pub spin: Option<bool>,
     /// When a chunk may skip the encoder and reuse the previous chunk's keys/values
     /// (default: never).
@@ -215,7 +216,7 @@ impl Engine {
             match p.spin {
                 Some(true) => "on",
                 Some(false) => "off",
-                None => "on (ONNX Runtime's default)",
+                None => "on",
             },
             self.config.encoder_reuse
         )

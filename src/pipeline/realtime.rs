@@ -67,6 +67,9 @@ struct Shared {
     done: AtomicU64,
     chunks_started: AtomicU64,
     holds: AtomicU64,
+    /// The worker holds a request (set before it looks for one, cleared after its chunk is
+    /// queued), so "no request pending and not busy" means nothing is coming.
+    busy: AtomicBool,
 }
 
 impl Shared {
@@ -91,6 +94,16 @@ impl Progress {
             self.0.chunks_started.load(Ordering::Relaxed),
             self.0.holds.load(Ordering::Relaxed),
         )
+    }
+
+    /// Finished chunks waiting for the control thread to take them at its next tick.
+    pub fn chunks_waiting(&self) -> usize {
+        self.0.chunks.len()
+    }
+
+    /// Whether a chunk is being produced or has been asked for and not yet delivered.
+    pub fn inference_pending(&self) -> bool {
+        self.0.busy.load(Ordering::SeqCst) || !self.0.requests.is_empty()
     }
 }
 
@@ -222,6 +235,7 @@ impl Pipeline {
             commands_dropped: AtomicU64::new(0),
             done: AtomicU64::new(0),
             chunks_started: AtomicU64::new(0),
+            busy: AtomicBool::new(false),
             holds: AtomicU64::new(0),
         });
         // Before any thread starts: a camera that cannot take the clock leaves nothing running.
@@ -387,7 +401,9 @@ impl Pipeline {
                 // again with a fresh observation; the arm holds when the chunk runs out.
                 let mut retry: Option<(u64, u32)> = None;
                 while !s.stop.load(Ordering::Relaxed) {
+                    s.busy.store(true, Ordering::SeqCst);
                     let Some((step, d95)) = retry.take().or_else(|| s.requests.pop()) else {
+                        s.busy.store(false, Ordering::SeqCst);
                         std::thread::park_timeout(Duration::from_millis(20));
                         continue;
                     };
@@ -433,6 +449,7 @@ impl Pipeline {
                                     "chunk queue overflow (more chunks than requests)".into(),
                                 ));
                             }
+                            s.busy.store(false, Ordering::SeqCst);
                         }
                         // Ctrl-C abandoned the chunk in progress: a stop, not a failure.
                         Err(PolicyError::Interrupted) => return latencies,
