@@ -109,3 +109,38 @@ fn per_session_pools_give_the_global_pools_chunk() {
     }
     assert!(same(&chunks[0], &chunks[1]));
 }
+
+#[test]
+fn the_command_line_refuses_a_bad_policy_and_serving_with_reuse() {
+    let (code, _, err) = run(mowam_run().args(["inspect", "--encoder-reuse", "every:1"]));
+    assert_ne!(code, 0);
+    assert!(err.contains("every:1") && err.contains("every:N"), "{err}");
+    // One served policy answers every client: reuse would mix their observations.
+    let (code, _, err) = run(mowam_run().args(["serve", "--model"]).arg(tiny()).args([
+        "--listen",
+        "127.0.0.1:0",
+        "--encoder-reuse",
+        "every:2",
+    ]));
+    assert_ne!(code, 0);
+    assert!(
+        err.contains("--encoder-reuse every:2 cannot be served"),
+        "{err}"
+    );
+    // A remote policy's encoder is the server's: refused, not ignored, before connecting.
+    for cmd in ["run", "eval", "profile"] {
+        let mut c = mowam_run();
+        c.args([cmd, "--model"]).arg(tiny()).args([
+            "--policy",
+            "remote:ws://127.0.0.1:9",
+            "--encoder-reuse",
+            "change:0.02",
+        ]);
+        if cmd == "eval" {
+            c.args(["--task", "all", "--episodes", "1"]);
+        }
+        let (code, _, err) = run(&mut c);
+        assert_ne!(code, 0, "{cmd}");
+        assert!(err.contains("needs the local policy"), "{cmd}: {err}");
+    }
+}

@@ -376,9 +376,8 @@ fn default_jobs(req: &EvalRequest, engine_config: &EngineConfig) -> usize {
 
 /// Runs the evaluation; returns the table (and writes the JSON when asked).
 pub fn run(req: &EvalRequest, mut engine_config: EngineConfig) -> Result<String, crate::Error> {
-    // A remote policy's encoder is the server's business.
-    let reuse = engine_config.encoder_reuse != crate::policy::EncoderReuse::Off
-        && matches!(req.policy, PolicySpec::Local);
+    req.policy.check_engine(&engine_config)?;
+    let reuse = engine_config.encoder_reuse != crate::policy::EncoderReuse::Off;
     let bad = |m: String| crate::Error::from(TaskError::Request(m));
     if matches!(&req.tasks, EvalTasks::Named(t) if t.is_empty())
         || req.episodes == 0

@@ -207,6 +207,7 @@ fn measure(
     profiler: &Profiler,
     peak: &mut Option<Result<Peak, String>>,
 ) -> Result<Measured, crate::Error> {
+    req.policy.check_engine(&engine_config)?;
     let (language, text) = super::instruction_language(&bundle, req.instruction.as_deref())?;
     let m = bundle.manifest.clone();
     let rate = crate::plan::control_rate(&m, None)?;

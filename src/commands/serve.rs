@@ -46,6 +46,13 @@ pub fn run(
     mut announce: impl FnMut(&str) -> std::io::Result<()>,
 ) -> Result<String, crate::Error> {
     // Flags first: a typo must not cost a bundle check or a session build.
+    if engine_config.encoder_reuse != crate::policy::EncoderReuse::Off {
+        return Err(RemoteError::Config(format!(
+            "--encoder-reuse {} cannot be served: one policy answers every client, so a chunk could be denoised against another client's observation; serve with it off",
+            engine_config.encoder_reuse
+        ))
+        .into());
+    }
     if req.max_clients == 0 || req.max_clients > 1024 {
         return Err(RemoteError::Config(format!(
             "--max-clients {}: give 1 to 1024",

@@ -37,6 +37,22 @@ impl std::str::FromStr for PolicySpec {
 }
 
 impl PolicySpec {
+    /// Refuses, for a remote policy, settings only a local one uses (rather than ignoring them).
+    pub fn check_engine(
+        &self,
+        engine: &crate::engine::EngineConfig,
+    ) -> Result<(), crate::remote::RemoteError> {
+        if matches!(self, PolicySpec::Remote(_))
+            && engine.encoder_reuse != crate::policy::EncoderReuse::Off
+        {
+            return Err(crate::remote::RemoteError::Config(format!(
+                "--encoder-reuse {} needs the local policy: with --policy remote: the server runs the encoder",
+                engine.encoder_reuse
+            )));
+        }
+        Ok(())
+    }
+
     /// For the run line: nothing for the local graphs, ` via URL` for a server.
     pub fn describe(&self) -> String {
         match self {

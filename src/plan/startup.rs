@@ -37,6 +37,7 @@ pub fn start_up(
     mut engine_config: EngineConfig,
 ) -> Result<Started, crate::Error> {
     let started_at = SystemTime::now();
+    plan.policy.check_engine(&engine_config)?;
     // Cameras first: a missing device is named before ONNX Runtime or a server is touched.
     let cameras = plan.cameras.open(
         &plan.bundle,
