@@ -227,8 +227,8 @@ pub(crate) fn load(
                 }
                 if &l.pools != pools {
                     return Err(EngineError::Config(format!(
-                        "ONNX Runtime's thread pool was set up for {} intra-op threads on cores {:?} when it was loaded; it cannot change in the same process (asked: {} on {:?})",
-                        l.pools.intra, l.pools.plan.others, pools.intra, pools.plan.others
+                        "ONNX Runtime's thread pool was set up for {} intra-op threads on cores {:?} (spinning {:?}) when it was loaded; it cannot change in the same process (asked: {} on {:?}, spinning {:?})",
+                        l.pools.intra, l.pools.plan.others, l.pools.spin, pools.intra, pools.plan.others, pools.spin
                     )));
                 }
                 Ok((l.env.clone(), l.info.clone()))

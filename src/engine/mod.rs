@@ -213,11 +213,7 @@ impl Engine {
             },
             p.intra,
             p.plan.others,
-            match p.spin {
-                Some(true) => "on",
-                Some(false) => "off",
-                None => "on",
-            },
+            if p.spin == Some(false) { "off" } else { "on" },
             self.config.encoder_reuse
         )
     }

@@ -164,11 +164,6 @@ impl<'p> Binding<'p> {
         }
     }
 
-    /// Starts from a previous chunk's encoder outputs instead of running the encoder.
-    pub(super) fn reuse(&mut self, cache: HashMap<String, DynValue>) {
-        self.graphs.cache = cache;
-    }
-
     /// The encoder outputs this chunk used, for the next chunk to reuse.
     pub(super) fn into_cache(self) -> HashMap<String, DynValue> {
         let Self {

@@ -533,8 +533,9 @@ impl Policy {
 
         // The previous pass is taken out either way: reused, it comes back after the chunk;
         // otherwise (or on an error) this chunk's pass replaces it.
+        // A reused pass's outputs start in the backend, which the sampler then does not encode.
         let reuse = self.reuse;
-        let reused = self.encoding.take().and_then(|mut e| {
+        let mut reused = self.encoding.take().and_then(|mut e| {
             e.admit(reuse, &obs.images, &lang.lang, &lang.mask)
                 .then_some(e)
         });
@@ -545,24 +546,20 @@ impl Policy {
             verifier: self.verifier.as_mut(),
             kept_outputs: &self.kept_outputs,
             obs: &obs_values,
-            cache: HashMap::new(),
+            cache: reused
+                .as_mut()
+                .map(|e| std::mem::take(&mut e.cache))
+                .unwrap_or_default(),
         };
         let (steps, sigmas) = (&self.steps, &self.sigmas);
-        let mut reused = reused;
         let (sampled, cache) = match &mut self.binding {
             Some(bound) => {
                 let mut backend = bound::Binding::new(graphs, bound);
-                if let Some(e) = reused.as_mut() {
-                    backend.reuse(std::mem::take(&mut e.cache));
-                }
                 let r = sampler::sample(&mut backend, steps, sigmas, noise, guidance, &mut timing);
                 (r, backend.into_cache())
             }
             None => {
                 let mut backend = host::Host(graphs);
-                if let Some(e) = reused.as_mut() {
-                    backend.0.cache = std::mem::take(&mut e.cache);
-                }
                 let r = sampler::sample(&mut backend, steps, sigmas, noise, guidance, &mut timing);
                 (r, backend.0.cache)
             }
