@@ -9,3 +9,8 @@ scripts/setup.sh
 cargo test --workspace --all-targets --features mowam/gstreamer
 cargo test --workspace --doc --features mowam/gstreamer
 (cd models && ../.venv/bin/python -m unittest discover -s tests)
+# The LeRobot export through LeRobot's own reader needs torch: it runs where the export env
+# exists (scripts/setup.sh --export; CI's setup makes only .venv, so there it is skipped above).
+if [ -x .venv-export/bin/python ] && .venv-export/bin/python -c 'import ledataset' 2>/dev/null; then
+  (cd models && ../.venv-export/bin/python -m unittest discover -s tests -p test_lerobot_export.py)
+fi

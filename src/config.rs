@@ -133,6 +133,8 @@ pub struct RecordConfig {
     pub path: Option<PathBuf>,
     /// Record images with every Nth observation (0 = never; default 10).
     pub image_every: Option<u32>,
+    /// Serve the run live to Foxglove on this `HOST:PORT` (as `--live`).
+    pub live: Option<String>,
 }
 
 /// `[model]`.

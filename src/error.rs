@@ -34,6 +34,12 @@ pub enum Error {
     /// A policy served elsewhere, or serving one, failed.
     #[error(transparent)]
     Remote(#[from] crate::remote::RemoteError),
+    /// A dataset export's input, output or video encoder (`export-lerobot`).
+    #[error(transparent)]
+    Dataset(#[from] crate::dataset::DatasetError),
+    /// A recording cannot be read, or replayed with the bundle given (`replay`).
+    #[error(transparent)]
+    Replay(#[from] crate::commands::replay::ReplayError),
     /// A request the command line cannot make as given (no bundle or language named, a log
     /// filter that does not parse); the message says what to pass.
     #[error("{0}")]
@@ -89,6 +95,8 @@ impl Error {
             | Error::Task(_)
             | Error::Emulator(_)
             | Error::Usage(_)
+            | Error::Dataset(_)
+            | Error::Replay(_)
             | Error::Output(_) => 2,
             Error::Bundle(_) => 3,
             Error::Engine(e) => e.exit_code(),
@@ -138,6 +146,11 @@ mod tests {
             }
             .into(),
             session().into(),
+            crate::commands::replay::ReplayError::Recording {
+                path: "r.mcap".into(),
+                problem: "format 1".into(),
+            }
+            .into(),
             EngineError::Config("intra_threads is 0".into()).into(),
             EngineError::LibraryNotFound {
                 tried: vec![],
@@ -192,6 +205,7 @@ mod tests {
             Error::Usage("no bundle given".into()),
             Error::Output(io()),
             crate::remote::RemoteError::Config("--max-clients 0".into()).into(),
+            crate::dataset::DatasetError::Request("--task".into()).into(),
             crate::remote::RemoteError::Lost {
                 url: "ws://a:1/".into(),
                 away_ms: 5000,
@@ -223,13 +237,15 @@ mod tests {
             Error::Usage(_) => 9,
             Error::Output(_) => 10,
             Error::Remote(_) => 11,
+            Error::Dataset(_) => 12,
+            Error::Replay(_) => 13,
         }
     }
 
     #[test]
     fn every_exit_code_is_in_the_table_and_every_error_code_of_the_table_is_returned() {
         let samples = samples();
-        let mut seen = [false; 12];
+        let mut seen = [false; 14];
         for e in &samples {
             seen[variant(e)] = true;
         }

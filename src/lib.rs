@@ -19,6 +19,7 @@
 //!  rt/       leaf: injected clock, histograms, thread roles and core plan (used by all)
 //!  commands/ run, infer, inspect, doctor, eval, profile (the `mowam-run` binary is a thin
 //!            shell over these)
+//!  dataset/  LeRobot v3.0 export of collect directories and recordings (docs/lerobot.md)
 //! ```
 //!
 //! The bundle contract is documented in `docs/bundle-format.md`.
@@ -29,6 +30,7 @@ pub mod bundle;
 pub mod camera;
 pub mod commands;
 pub mod config;
+pub mod dataset;
 pub mod engine;
 mod error;
 pub mod npz;

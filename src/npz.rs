@@ -390,14 +390,14 @@ pub fn read_npy<T: Element>(
 }
 
 /// One readable `.npz` archive.
-struct Npz<'p> {
+pub(crate) struct Npz<'p> {
     path: &'p Path,
     zip: zip::ZipArchive<File>,
     file_len: u64,
 }
 
 impl<'p> Npz<'p> {
-    fn open(path: &'p Path) -> Result<Self, NpzError> {
+    pub(crate) fn open(path: &'p Path) -> Result<Self, NpzError> {
         let file = File::open(path).map_err(|e| err(path, format!("cannot open: {e}")))?;
         let file_len = file
             .metadata()
@@ -420,7 +420,7 @@ impl<'p> Npz<'p> {
     }
 
     /// Reads the array `name` (member `name` or `name.npy`) as `T`, `what` describing it.
-    fn array<T: Element>(
+    pub(crate) fn array<T: Element>(
         &mut self,
         name: &str,
         what: &str,

@@ -47,7 +47,11 @@ fn record(dir: &Path, name: &str, seconds: &str, fast: bool) -> std::path::PathB
 fn frames(path: &Path) -> BTreeMap<String, Vec<(u64, String)>> {
     let mut out: BTreeMap<String, Vec<(u64, String)>> = BTreeMap::new();
     for (topic, _, body) in read_back(path).unwrap() {
-        if let Some(view) = topic.strip_prefix(topics::CAMERA_PREFIX) {
+        // `/mowam/camera/<view>`, not its `/annotations`.
+        if let Some(view) = topic
+            .strip_prefix(topics::CAMERA_PREFIX)
+            .filter(|v| !v.contains('/'))
+        {
             let t = &body["timestamp"];
             let ns = t["sec"].as_u64().unwrap() * 1_000_000_000 + t["nsec"].as_u64().unwrap();
             let data = body["data"].as_str().unwrap().to_string();

@@ -1,7 +1,8 @@
 //! The control thread must not allocate in steady state: a counting global allocator counts
 //! allocations made on this test's thread while it runs the real pipeline's control ticks
 //! (inference worker, observation and robot threads running, recording on, the stage
-//! profiler installed as `mowam-run` installs it).
+//! profiler installed as `mowam-run` installs it), and the same with the live view on (`run
+//! --live`), without a viewer and with `models/tests/live_client.py` subscribed to everything.
 
 mod common;
 
@@ -17,7 +18,7 @@ use mowam::{
     },
     policy::Policy,
     profiling::{self, Profiler, Stage},
-    record::{RecordOptions, Recorder},
+    record::{topics, RecordOptions, Recorder},
     robot::sim::sim_pair,
     rt::{Clock, ManualClock},
     sim::SimConfig,
@@ -26,6 +27,21 @@ use mowam::{
 #[path = "support/counting_alloc.rs"]
 mod counting_alloc;
 use counting_alloc::{allocations, frees};
+
+#[path = "support/live_client.rs"]
+mod live_client;
+use live_client::LiveClient;
+
+/// Whether the recorder also serves the live view, and who watches it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Live {
+    /// File only (`--record`).
+    Off,
+    /// `--live 127.0.0.1:0` as well, nobody connected.
+    NoViewer,
+    /// `--live`, with `live_client.py` connected and subscribed to every channel.
+    Viewer,
+}
 
 /// The process's profiler and its `tracing` layer, as the binary sets them up.
 fn profiler() -> &'static Profiler {
@@ -42,6 +58,7 @@ fn profiler() -> &'static Profiler {
 
 fn pipeline(
     transition: Transition,
+    live: Live,
 ) -> (Pipeline, ManualClock, Timing, Recorder, tempfile::TempDir) {
     profiler();
     let engine = Engine::load(EngineConfig::default()).expect("ONNX Runtime (scripts/setup.sh)");
@@ -67,8 +84,11 @@ fn pipeline(
         horizon: m.action.horizon,
     };
     let tmp = tempfile::tempdir().unwrap();
-    let recorder =
-        Recorder::create(&tmp.path().join("alloc.mcap"), RecordOptions::default()).unwrap();
+    let options = RecordOptions {
+        live: (live != Live::Off).then(|| "127.0.0.1:0".to_string()),
+        ..RecordOptions::default()
+    };
+    let recorder = Recorder::create(&tmp.path().join("alloc.mcap"), options).unwrap();
     let clock = ManualClock::new();
     let p = Pipeline::start(
         PipelineSpec {
@@ -111,17 +131,43 @@ fn let_inference_deliver(progress: &mowam::pipeline::Progress) {
     assert!(delivered, "inference never delivered");
 }
 
-fn steady_state_allocations(transition: Transition) -> (u64, u64) {
-    let (mut p, clock, timing, recorder, _tmp) = pipeline(transition);
+fn steady_state_allocations(transition: Transition, live: Live) -> (u64, u64) {
+    let (mut p, clock, timing, recorder, _tmp) = pipeline(transition, live);
+    let mut viewer = (live == Live::Viewer).then(|| {
+        let addr = recorder.live_addr().expect("the live view is on");
+        let mut c = LiveClient::spawn(&python(), &repo(), addr, &["--interval", "0.2"]);
+        c.wait_for("connection", Duration::from_secs(120), |v| {
+            v["event"] == "connected"
+        });
+        c
+    });
     let mut step = timing.step_at(clock.now()) + 1;
-    // Warm up until a few chunks have taken over (buffers exist, queues have cycled).
-    while p.progress.read().1 < 3 {
+    // Warm up until a few chunks have taken over (buffers exist, queues have cycled) and, with
+    // a viewer, until it has subscribed to the channels (advertised as their first messages
+    // arrive) and receives the control thread's actions.
+    let mut subscribed = viewer.is_none();
+    while p.progress.read().1 < 3 || !subscribed {
         clock.set(timing.deadline(step));
         p.control.tick(step);
         std::thread::sleep(Duration::from_millis(5));
         let_inference_deliver(&p.progress);
         step += 1;
-        assert!(step < 100_000, "no chunk arrived");
+        assert!(
+            step < 100_000,
+            "no chunk arrived, or the viewer never subscribed"
+        );
+        if let Some(v) = viewer.as_mut() {
+            v.drain();
+            subscribed = [topics::ACTION, topics::OBSERVATION_STATE, topics::CHUNK]
+                .iter()
+                .all(|t| {
+                    v.seen
+                        .iter()
+                        .any(|e| e["event"] == "subscribed" && e["topic"] == *t)
+                })
+                && v.last_counts()
+                    .is_some_and(|c| c.get(topics::ACTION).and_then(|n| n.as_u64()) > Some(0));
+        }
     }
     let chunks_before = p.progress.read().1;
     profiler().take();
@@ -148,24 +194,50 @@ fn steady_state_allocations(transition: Transition) -> (u64, u64) {
     }
     let chunks = p.progress.read().1 - chunks_before;
     let report = p.finish(ticks, Duration::ZERO).unwrap();
-    recorder.finish().unwrap();
+    let stats = recorder.finish().unwrap();
     assert!(report.executor.ticks > 250);
+    if let Some(mut v) = viewer {
+        assert!(v.is_running(), "the viewer failed:\n{}", v.stderr());
+        v.drain();
+        let errors = v.events("error");
+        assert!(errors.is_empty(), "the viewer could not decode: {errors:?}");
+        assert!(stats.live_clients >= 1, "{stats:?}");
+    }
     (made, chunks)
+}
+
+fn assert_no_allocations(live: Live) {
+    // One pipeline at a time: they share the global profiler (each takes its samples) and the
+    // cores.
+    static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    for transition in [Transition::Inpaint, Transition::Blend] {
+        let (allocations, chunks) = steady_state_allocations(transition, live);
+        assert!(
+            chunks >= 10,
+            "{transition}, live {live:?}: the window must cover many hand-overs, saw {chunks}"
+        );
+        assert_eq!(
+            allocations, 0,
+            "{transition}, live {live:?}: {allocations} allocations on the control thread in \
+             steady state"
+        );
+    }
 }
 
 #[test]
 fn control_ticks_do_not_allocate_in_steady_state() {
-    for transition in [Transition::Inpaint, Transition::Blend] {
-        let (allocations, chunks) = steady_state_allocations(transition);
-        assert!(
-            chunks >= 10,
-            "{transition}: the window must cover many hand-overs, saw {chunks}"
-        );
-        assert_eq!(
-            allocations, 0,
-            "{transition}: {allocations} allocations on the control thread in steady state"
-        );
-    }
+    assert_no_allocations(Live::Off);
+}
+
+#[test]
+fn control_ticks_do_not_allocate_with_the_live_view_on() {
+    assert_no_allocations(Live::NoViewer);
+}
+
+#[test]
+fn control_ticks_do_not_allocate_with_a_viewer_subscribed() {
+    assert_no_allocations(Live::Viewer);
 }
 
 #[test]

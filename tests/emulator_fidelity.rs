@@ -234,7 +234,11 @@ fn under_load_feedback_keeps_its_rate_and_speeds_stay_within_the_limits_in_force
         if t >= start.controller_time_us + SPAN_US {
             break;
         }
-        let side = if (t / 500_000) % 2 == 0 { 0.3 } else { -0.3 };
+        let side = if (t / 500_000).is_multiple_of(2) {
+            0.3
+        } else {
+            -0.3
+        };
         seq += 1;
         host.send(&HostMessage::Setpoint(Setpoint {
             seq,
@@ -310,7 +314,7 @@ fn under_load_feedback_keeps_its_rate_and_speeds_stay_within_the_limits_in_force
 /// A CRC-valid frame the controller must refuse with a Nak: the next protocol version (even
 /// `i`) or a type byte no host message has (odd `i`).
 fn garbage(i: usize, out: &mut Vec<u8>) {
-    let payload: &[u8] = if i % 2 == 0 {
+    let payload: &[u8] = if i.is_multiple_of(2) {
         &[PROTOCOL_VERSION.wrapping_add(1), 0x01, 0, 0, 0, 0]
     } else {
         &[PROTOCOL_VERSION, 0x7E]

@@ -308,6 +308,7 @@ fn the_recording_reader_survives_arbitrary_and_cut_files() {
             step * 1000,
             &[0.5; 8],
             vec![(step * 1000, step)],
+            vec![],
             || {
                 Some(Images {
                     views: vec!["agentview".into()],

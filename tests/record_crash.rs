@@ -44,7 +44,7 @@ fn record_before(recorder: &Recorder) {
     for step in 0..BEFORE {
         sender.try_record(action(step)).unwrap();
         sender
-            .record_observation(step, step * 1_000, &[1.0; 8], vec![], || {
+            .record_observation(step, step * 1_000, &[1.0; 8], vec![], vec![], || {
                 Some(Images {
                     views: vec!["front".into()],
                     height: 16,

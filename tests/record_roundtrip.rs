@@ -3,8 +3,8 @@
 use std::{collections::BTreeMap, path::Path, time::Duration};
 
 use mowam::record::{
-    read_back, read_recording, topics, ActionSource, Images, LinkEvent, LogLevel, Record,
-    RecordError, RecordOptions, Recorder, SafetyKind,
+    read_back, read_recording, topics, ActionSource, ChunkInput, Images, LinkEvent, LogLevel,
+    Record, RecordError, RecordOptions, Recorder, SafetyKind,
 };
 use serde_json::{json, Value};
 
@@ -40,6 +40,15 @@ fn chunk(chunk_id: u64, time_ns: u64) -> Record {
         action_dim: 4,
         motion_views: vec!["front".into(), "wrist".into()],
         latency_ms: 31.5,
+        candidates_action: (0..24).map(|i| i as f32 * 0.5).collect(),
+        candidates_motion: vec![0.25; 3 * 2 * 2 * 10],
+        noise_seed: 42,
+        delay_steps: 2,
+        input: Some(ChunkInput {
+            state: vec![0.5, 0.25],
+            frames: vec![(2_900, 21), (2_950, 22)],
+            images: images(&["front", "wrist"], 2, 2),
+        }),
     }
 }
 
@@ -57,6 +66,7 @@ fn one_of_each() -> Vec<Record> {
             state: vec![0.1, -0.2, f32::NAN],
             frames: vec![(1_900, 11), (1_950, 12)],
             images: Some(images(&["front", "wrist"], 3, 4)),
+            keypoints: vec![],
         },
         Record::Observation {
             step: 5,
@@ -64,6 +74,7 @@ fn one_of_each() -> Vec<Record> {
             state: vec![0.3],
             frames: vec![],
             images: None,
+            keypoints: vec![("front".into(), [1.0, 2.0, 3.0, 4.0, 5.0, 6.0])],
         },
         chunk(7, 3_000),
         Record::action(
@@ -123,22 +134,31 @@ fn every_record_kind_round_trips() {
         (topics::OBSERVATION_STATE, 2),
         ("/mowam/camera/front", 1),
         ("/mowam/camera/wrist", 1),
+        ("/mowam/camera/front/annotations", 1),
+        ("/mowam/camera/wrist/annotations", 1),
+        ("/mowam/chunk/input/front", 1),
+        ("/mowam/chunk/input/wrist", 1),
+        (topics::TCP, 0),
         (topics::CHUNK, 1),
         (topics::ACTION, 2),
         (topics::SAFETY, 1),
+        (topics::EVENTS, 3),
         (topics::LOG, 1),
         (topics::SUMMARY, 1),
     ]
     .into_iter()
+    .filter(|(_, n)| *n > 0)
     .map(|(t, n)| (t.to_string(), n))
     .collect();
     assert_eq!(stats.messages_per_topic, expected_counts);
+    assert!(stats.writer_cpu_ns > 0);
+    assert_eq!(recording_format(&path), 2);
 
     let recording = read_recording(&path).unwrap();
     assert!(recording.complete);
     assert_eq!(recording.stopped_early, None);
     let msgs = read_back(&path).unwrap();
-    assert_eq!(msgs.len(), 12);
+    assert_eq!(msgs.len(), 19);
     let times: Vec<u64> = msgs.iter().map(|m| m.1).collect();
     assert!(
         times.windows(2).all(|w| w[0] <= w[1]),
@@ -149,7 +169,7 @@ fn every_record_kind_round_trips() {
     assert_eq!(state[0].1, 2_000);
     assert_eq!(
         state[0].2,
-        json!({"step": 4, "state": [0.1, -0.2, null], "frames": [
+        json!({"step": 4, "state": [0.1f32 as f64, -0.2f32 as f64, null], "frames": [
             {"exposure_ns": 1_900, "sequence": 11},
             {"exposure_ns": 1_950, "sequence": 12},
         ]})
@@ -182,6 +202,39 @@ fn every_record_kind_round_trips() {
     );
     assert_eq!(chunk["motion"][1][1].as_array().unwrap().len(), 10);
     assert_eq!(chunk["latency_ms"], 31.5);
+    // Every candidate, nested [K][H][A] and [K][H][Vm][D], and what replay needs.
+    assert_eq!(
+        chunk["candidates_action"][2][1],
+        json!([10.0, 10.5, 11.0, 11.5])
+    );
+    assert_eq!(
+        chunk["candidates_motion"][2][1][1]
+            .as_array()
+            .unwrap()
+            .len(),
+        10
+    );
+    assert_eq!(chunk["noise_seed"], 42);
+    assert_eq!(chunk["delay_steps"], 2);
+    assert_eq!(chunk["input_state"], json!([0.5, 0.25]));
+    assert_eq!(
+        chunk["input_frames"][1],
+        json!({"exposure_ns": 2_950, "sequence": 22})
+    );
+    let input = messages_on(&msgs, "/mowam/chunk/input/wrist")[0];
+    assert_eq!(input.1, 3_000, "an input image has its chunk's log time");
+    assert_eq!(input.2["timestamp"], json!({"sec": 0, "nsec": 2_950}));
+    assert_eq!(input.2["width"], 2);
+    // The keypoints of step 5, and the TCP pose only for a state with six values or more.
+    assert_eq!(
+        state[1].2["keypoints"],
+        json!([{"view": "front", "xy": [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]}])
+    );
+    let events = messages_on(&msgs, topics::EVENTS);
+    assert!(events[1].2["message"]
+        .as_str()
+        .unwrap()
+        .contains("delta_clipped"));
 
     let actions = messages_on(&msgs, topics::ACTION);
     assert_eq!(
@@ -208,49 +261,12 @@ fn every_record_kind_round_trips() {
     );
 }
 
-/// Checks `value` against the parts of JSON Schema the recorder's schemas use.
-fn conforms(value: &Value, schema: &Value) -> Result<(), String> {
-    if let Some(t) = schema.get("type") {
-        let types: Vec<&str> = match t {
-            Value::String(s) => vec![s.as_str()],
-            Value::Array(a) => a.iter().filter_map(Value::as_str).collect(),
-            _ => return Err(format!("bad type {t}")),
-        };
-        let ok = types.iter().any(|t| match *t {
-            "object" => value.is_object(),
-            "array" => value.is_array(),
-            "string" => value.is_string(),
-            "integer" => value.is_u64() || value.is_i64(),
-            "number" => value.is_number(),
-            "null" => value.is_null(),
-            _ => false,
-        });
-        if !ok {
-            return Err(format!("{value} is not {types:?}"));
-        }
-    }
-    if let (Some(obj), Some(props)) = (value.as_object(), schema.get("properties")) {
-        for key in schema["required"].as_array().into_iter().flatten() {
-            let key = key.as_str().unwrap_or_default();
-            if !obj.contains_key(key) {
-                return Err(format!("required {key} missing"));
-            }
-        }
-        for (k, v) in obj {
-            let sub = props.get(k).ok_or(format!("{k} is not in the schema"))?;
-            conforms(v, sub).map_err(|e| format!("{k}: {e}"))?;
-        }
-    }
-    if let (Some(items), Some(arr)) = (schema.get("items"), value.as_array()) {
-        for (i, v) in arr.iter().enumerate() {
-            conforms(v, items).map_err(|e| format!("[{i}]: {e}"))?;
-        }
-    }
-    Ok(())
+fn recording_format(path: &Path) -> u32 {
+    read_recording(path).unwrap().format()
 }
 
 #[test]
-fn every_channel_has_a_json_schema_its_messages_follow() {
+fn every_channel_is_protobuf_with_a_descriptor_and_its_messages_decode() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("schemas.mcap");
     let recorder = Recorder::create(&path, options()).unwrap();
@@ -259,26 +275,43 @@ fn every_channel_has_a_json_schema_its_messages_follow() {
     }
     recorder.finish().unwrap();
     let recording = read_recording(&path).unwrap();
-    assert_eq!(recording.channels.len(), 9, "7 fixed topics + 2 cameras");
-    let mut schemas = BTreeMap::new();
+    // 10 fixed topics, 2 cameras, their annotations, 2 chunk-input topics.
+    assert_eq!(
+        recording.channels.len(),
+        16,
+        "{:?}",
+        recording.channels.keys()
+    );
     for (topic, ch) in &recording.channels {
-        assert_eq!(ch.message_encoding, "json", "{topic}");
-        assert_eq!(ch.schema_encoding, "jsonschema", "{topic}");
-        let schema: Value = serde_json::from_slice(&ch.schema)
-            .unwrap_or_else(|e| panic!("{topic}: schema is not JSON: {e}"));
-        assert_eq!(schema["title"], ch.schema_name.as_str(), "{topic}");
-        assert_eq!(schema["type"], "object", "{topic}");
-        schemas.insert(topic.clone(), schema);
+        assert_eq!(ch.message_encoding, "protobuf", "{topic}");
+        assert_eq!(ch.schema_encoding, "protobuf", "{topic}");
+        // A FileDescriptorSet that defines the schema's message.
+        let set = <prost_types::FileDescriptorSet as prost::Message>::decode(ch.schema.as_slice())
+            .unwrap_or_else(|e| panic!("{topic}: schema is not a FileDescriptorSet: {e}"));
+        let (package, name) = ch.schema_name.rsplit_once('.').unwrap();
+        assert!(
+            set.file
+                .iter()
+                .any(|f| f.package() == package && f.message_type.iter().any(|m| m.name() == name)),
+            "{topic}: {} is not in its descriptor",
+            ch.schema_name
+        );
     }
     assert_eq!(
         recording.channels["/mowam/camera/front"].schema_name,
         "foxglove.RawImage"
     );
+    assert_eq!(
+        recording.channels["/mowam/camera/front/annotations"].schema_name,
+        "foxglove.ImageAnnotations"
+    );
+    assert_eq!(
+        recording.channels[topics::TCP].schema_name,
+        "foxglove.FrameTransform"
+    );
     assert_eq!(recording.channels[topics::LOG].schema_name, "foxglove.Log");
-    for m in &recording.messages {
-        conforms(&m.data, &schemas[&m.topic])
-            .unwrap_or_else(|e| panic!("{} message {} breaks its schema: {e}", m.topic, m.data));
-    }
+    assert_eq!(recording.channels[topics::CHUNK].schema_name, "mowam.Chunk");
+    assert_eq!(recording.messages.len(), 19);
 }
 
 #[test]
@@ -336,11 +369,20 @@ fn dropping_the_recorder_on_an_error_path_still_finishes_the_file() {
     ));
     let recording = read_recording(&path).unwrap();
     assert!(recording.complete, "summary and footer written by Drop");
-    assert_eq!(recording.messages.len(), 12);
+    assert_eq!(
+        recording.messages.len(),
+        19,
+        "{:?}",
+        recording
+            .messages
+            .iter()
+            .map(|m| &m.topic)
+            .collect::<Vec<_>>()
+    );
     // A strict reader that needs the footer agrees.
     let buf = std::fs::read(&path).unwrap();
     let summary = mcap::Summary::read(&buf).unwrap().unwrap();
-    assert_eq!(summary.stats.unwrap().message_count, 12);
+    assert_eq!(summary.stats.unwrap().message_count, 19);
 }
 
 #[test]
@@ -406,5 +448,118 @@ fn reading_junk_or_nothing_is_an_error_or_empty_never_a_panic() {
         assert!(!r.complete);
         assert!(r.messages.len() >= last, "prefix {len}");
         last = r.messages.len();
+    }
+}
+
+#[test]
+fn episodes_follow_one_another_on_the_recordings_clock() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("episodes.mcap");
+    let recorder = Recorder::create(&path, options()).unwrap();
+    let sender = recorder.sender();
+    for episode in 0..2u32 {
+        sender
+            .begin_episode(episode, 100 + u64::from(episode))
+            .unwrap();
+        // Each episode's clock starts at 0 again.
+        for step in 0..3u64 {
+            let t = 1_000 + step * 500;
+            sender
+                .record_observation(step, t, &[0.0], vec![(t - 100, step)], vec![], || None)
+                .unwrap();
+        }
+    }
+    recorder.finish().unwrap();
+    let msgs = read_back(&path).unwrap();
+    let times: Vec<u64> = msgs.iter().map(|m| m.1).collect();
+    assert!(times.windows(2).all(|w| w[0] <= w[1]), "{times:?}");
+    let episodes = messages_on(&msgs, topics::EPISODE);
+    assert_eq!(episodes.len(), 2);
+    assert_eq!(episodes[1].2, json!({"index": 1, "seed": 101}));
+    // The second episode starts 1 ms after the first one's last record.
+    assert_eq!(episodes[1].1, 2_000 + 1_000_000);
+    let states = messages_on(&msgs, topics::OBSERVATION_STATE);
+    assert_eq!(states[3].1, 1_001_000 + 2_000);
+    assert_eq!(
+        states[3].2["frames"][0]["exposure_ns"],
+        1_001_000 + 2_000 - 100,
+        "exposures move with the episode"
+    );
+}
+
+/// A recording made before format 2 (`tests/data/record/format1-tiny.mcap`: one second of
+/// the tiny bundle, JSON messages) reads into the same JSON view.
+#[test]
+fn format_1_json_recordings_still_read() {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/record/format1-tiny.mcap");
+    let recording = read_recording(&path).unwrap();
+    assert!(recording.complete);
+    assert_eq!(recording.format(), 1);
+    assert_eq!(recording.channels[topics::CHUNK].message_encoding, "json");
+    let msgs = &recording.messages;
+    let image = msgs
+        .iter()
+        .find(|m| m.topic == "/mowam/camera/agentview")
+        .unwrap();
+    use base64::Engine as _;
+    let pixels = base64::engine::general_purpose::STANDARD
+        .decode(image.data["data"].as_str().unwrap())
+        .unwrap();
+    let (w, h) = (
+        image.data["width"].as_u64().unwrap(),
+        image.data["height"].as_u64().unwrap(),
+    );
+    assert_eq!(pixels.len() as u64, w * h * 3);
+    let chunk = msgs.iter().find(|m| m.topic == topics::CHUNK).unwrap();
+    assert_eq!(chunk.data["chunk_id"], 1);
+    assert!(chunk.data["action"][0].is_array(), "[H][A]");
+    let actions = msgs.iter().filter(|m| m.topic == topics::ACTION).count();
+    assert_eq!(actions, 20);
+}
+
+/// The committed Foxglove layout shows topics and fields recordings have: the MoWAM-mini
+/// bundles' cameras with their annotations, and chunk fields for the plots.
+#[test]
+fn the_foxglove_layout_names_recorded_topics_and_fields() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let layout: Value = serde_json::from_str(
+        &std::fs::read_to_string(root.join("docs/foxglove-layout.json")).unwrap(),
+    )
+    .unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("layout.mcap");
+    let recorder = Recorder::create(&path, options()).unwrap();
+    recorder.sender().try_record(chunk(1, 10)).unwrap();
+    recorder.finish().unwrap();
+    let chunk_view = &read_back(&path).unwrap()[0].2;
+    let manifest = std::fs::read_to_string(root.join("models/mowam-mini-v3/mowam.toml")).unwrap();
+    let mut panels = 0;
+    for (id, panel) in layout["configById"].as_object().unwrap() {
+        if let Some(topic) = panel["imageMode"]["imageTopic"].as_str() {
+            let view = topic.strip_prefix(topics::CAMERA_PREFIX).unwrap();
+            assert!(
+                manifest.contains(&format!("\"{view}\"")),
+                "{id}: {view} is not a view"
+            );
+            let ann = format!("{topic}{}", topics::ANNOTATIONS_SUFFIX);
+            assert_eq!(
+                panel["imageMode"]["annotations"][&ann]["visible"], true,
+                "{id}"
+            );
+            panels += 1;
+        }
+        for p in panel["paths"].as_array().into_iter().flatten() {
+            let value = p["value"].as_str().unwrap();
+            let (topic, field) = value.split_once('.').unwrap();
+            assert_eq!(topic, topics::CHUNK, "{id}");
+            let field = field.split('[').next().unwrap();
+            assert!(chunk_view.get(field).is_some(), "{id}: no field {field}");
+            panels += 1;
+        }
+    }
+    assert!(panels >= 4);
+    let order = layout["layout"].to_string();
+    for id in layout["configById"].as_object().unwrap().keys() {
+        assert!(order.contains(id), "{id} is not placed in the layout");
     }
 }

@@ -56,7 +56,7 @@ fn follows_linear_interpolation_between_bracketing_setpoints_then_holds_the_last
             "t={tick_time}: {q0},{q1} vs {e0},{e1}"
         );
         // Keep the watchdog fed.
-        if tick_time % 40_000 == 0 {
+        if tick_time.is_multiple_of(40_000) {
             rig.send(&heartbeat(1));
         }
     }
@@ -100,7 +100,7 @@ fn setpoints_outside_the_limits_are_clamped_never_applied() {
         let [a, b] = rig.command_q();
         max_seen = max_seen.max(a);
         assert!((-2.0..=2.0).contains(&a) && (-2.0..=2.0).contains(&b));
-        if rig.now % 40_000 == 0 {
+        if rig.now.is_multiple_of(40_000) {
             rig.send(&heartbeat(1));
         }
     }

@@ -99,6 +99,10 @@ enum Command {
     Run(RunArgs),
     /// Produce one action chunk from an observation file.
     Infer(InferArgs),
+    /// Feed a recording's observations back through the policy and compare the chunks with
+    /// the recorded ones: bit-identical with the run's bundle on its machine and provider, or
+    /// how another bundle's chunks differ (action ADE, motion ADE, choice agreement).
+    Replay(ReplayArgs),
     /// Validate a bundle and describe its graphs, dims and instructions (no ONNX Runtime needed).
     Inspect {
         /// Bundle directory.
@@ -117,6 +121,9 @@ enum Command {
     EmulateController(EmulateArgs),
     /// Record scripted-expert demonstrations on the simulated arm (schema: docs/dataset.md).
     Collect(CollectArgs),
+    /// Write a collect directory or a `run --record` MCAP file as a LeRobot v3.0 dataset
+    /// (parquet frames, lossless per-camera videos, metadata; docs/lerobot.md).
+    ExportLerobot(ExportLerobotArgs),
     /// Success rates per task for several K, in and out of distribution, and motion ADE, on
     /// the simulated arm in virtual time.
     Eval(EvalArgs),
@@ -253,6 +260,30 @@ struct CollectArgs {
     /// Fraction of episodes starting from a random arm position instead of home.
     #[arg(long, value_name = "P", default_value_t = 0.0)]
     random_start: f64,
+    /// Dataset layout: `npz` (docs/dataset.md, what models/mowam_ref/train.py reads) or
+    /// `lerobot` (LeRobot v3.0, docs/lerobot.md).
+    #[arg(long, value_enum, default_value_t = mowam::commands::collect::CollectFormat::Npz)]
+    format: mowam::commands::collect::CollectFormat,
+}
+
+#[derive(Args)]
+struct ExportLerobotArgs {
+    /// A `collect --out` directory or a `run --record` .mcap file.
+    #[arg(value_name = "INPUT")]
+    input: PathBuf,
+    /// The dataset directory to write (new, unless --force).
+    #[arg(value_name = "OUT")]
+    out: PathBuf,
+    /// Replace OUT if it exists (only once the new dataset is complete).
+    #[arg(long)]
+    force: bool,
+    /// Frames per second (default: the collect rate_hz, or a recording's control rate over
+    /// its image interval).
+    #[arg(long, value_name = "N")]
+    fps: Option<u32>,
+    /// The instruction of a recorded run (needed when the recording does not hold it).
+    #[arg(long, value_name = "TEXT")]
+    task: Option<String>,
 }
 
 /// Seconds, or `forever`.
@@ -383,6 +414,10 @@ struct RunArgs {
     /// Replace an existing recording file (without it, an existing file is refused).
     #[arg(long)]
     force: bool,
+    /// Serve the run live to Foxglove (Open connection → Foxglove WebSocket) on HOST:PORT
+    /// (default 127.0.0.1:8765): the recording's channels, with or without --record.
+    #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = mowam::record::DEFAULT_LIVE_ADDR)]
+    live: Option<String>,
     /// As fast as possible in virtual time (evaluation), instead of real time.
     #[arg(long)]
     fast: bool,
@@ -493,6 +528,19 @@ struct InferArgs {
     /// Where to write the chunk.
     #[arg(long, value_name = "OUT.npz")]
     out: PathBuf,
+}
+
+#[derive(Args)]
+struct ReplayArgs {
+    /// A `run --record` file (recording format 2).
+    #[arg(value_name = "RUN.mcap")]
+    recording: PathBuf,
+    /// Bundle to replay with (default: the one the run used, as recorded).
+    #[arg(long, value_name = "DIR")]
+    model: Option<PathBuf>,
+    /// Also write the report as JSON.
+    #[arg(long, value_name = "FILE.json")]
+    json: Option<PathBuf>,
 }
 
 /// The exit-code table for `--help`, from the list the README's table is checked against.
@@ -616,6 +664,7 @@ fn run(cli: Cli, profiler: &Profiler) -> anyhow::Result<String> {
                 transition: a.transition,
                 record: a.record,
                 force: a.force,
+                live: a.live,
                 fast: a.fast,
                 delay_steps: a.delay_steps,
                 seed: a.seed.or(config.model.seed).unwrap_or(0),
@@ -742,8 +791,19 @@ fn run(cli: Cli, profiler: &Profiler) -> anyhow::Result<String> {
                 out: a.out,
                 size: a.size,
                 random_start: a.random_start,
+                format: a.format,
             };
             Ok(mowam::commands::collect::run(&req).map_err(mowam::Error::from)?)
+        }
+        Command::ExportLerobot(a) => {
+            let req = mowam::dataset::ExportRequest {
+                input: a.input,
+                out: a.out,
+                force: a.force,
+                fps: a.fps,
+                task: a.task,
+            };
+            Ok(mowam::commands::export_lerobot::run(&req).map_err(mowam::Error::from)?)
         }
         Command::EmulateController(a) => {
             let req = emulate::EmulateRequest {
@@ -766,6 +826,14 @@ fn run(cli: Cli, profiler: &Profiler) -> anyhow::Result<String> {
                 let mut out = std::io::stdout().lock();
                 writeln!(out, "{line}").and_then(|()| out.flush())
             })?)
+        }
+        Command::Replay(a) => {
+            let req = mowam::commands::replay::ReplayRequest {
+                recording: a.recording,
+                model: a.model,
+                json: a.json,
+            };
+            Ok(mowam::commands::replay::run(&req, engine)?)
         }
         Command::Infer(a) => {
             let language = match (a.instruction, a.lang, config.model.instruction.clone()) {

@@ -62,7 +62,8 @@ impl ReplaySource {
         let mut first = u64::MAX;
         let mut views = std::collections::BTreeSet::new();
         for m in &recording.messages {
-            if let Some(v) = m.topic.strip_prefix(prefix) {
+            // `/mowam/camera/<view>` only, not its `/annotations`.
+            if let Some(v) = m.topic.strip_prefix(prefix).filter(|v| !v.contains('/')) {
                 views.insert(v.to_string());
                 if let Some(t) = stamp_ns(&m.data) {
                     first = first.min(t);

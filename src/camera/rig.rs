@@ -82,6 +82,14 @@ pub trait Cameras: Send {
 
     /// One line per view: where its frames come from.
     fn describe(&self) -> Vec<String>;
+
+    /// The projected fingertips and palm in each view as of the last capture, `(view,
+    /// [left_x, left_y, right_x, right_y, palm_x, palm_y])` in pixels, where the source knows
+    /// them (the simulator does; a real camera would need the hand's pose and the camera's
+    /// calibration). Recorded with each observation and used to draw the predicted tracks.
+    fn keypoints(&self) -> Vec<(String, [f32; 6])> {
+        Vec::new()
+    }
 }
 
 /// A frame that has been delivered: its stamp, when the grabber had it, and its pixels.

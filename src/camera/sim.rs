@@ -94,6 +94,22 @@ impl Cameras for SimCameras {
             .collect()
     }
 
+    fn keypoints(&self) -> Vec<(String, [f32; 6])> {
+        self.current
+            .config()
+            .views
+            .iter()
+            .zip(self.current.keypoints())
+            .filter(|(_, k)| k.valid)
+            .map(|(v, k)| {
+                let xy = [
+                    k.left[0], k.left[1], k.right[0], k.right[1], k.palm[0], k.palm[1],
+                ];
+                (v.clone(), xy)
+            })
+            .collect()
+    }
+
     fn describe(&self) -> Vec<String> {
         self.current
             .config()

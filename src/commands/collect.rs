@@ -1,5 +1,6 @@
 //! `mowam-run collect`: scripted-expert demonstrations on the simulated arm, one `.npz` per
-//! episode plus `meta.json` (schema: docs/dataset.md).
+//! episode plus `meta.json` (schema: docs/dataset.md), or with `--format lerobot` a LeRobot
+//! v3.0 dataset (docs/lerobot.md).
 
 use std::{fmt::Write, path::PathBuf};
 
@@ -14,6 +15,16 @@ use crate::{
 
 /// Format version of the dataset written here (meta.json `format`).
 pub const DATASET_FORMAT: u32 = 1;
+
+/// The layout `collect` writes.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, clap::ValueEnum)]
+pub enum CollectFormat {
+    /// `meta.json` + one `.npz` per episode (docs/dataset.md); the trainer reads it.
+    #[default]
+    Npz,
+    /// A LeRobot v3.0 dataset (docs/lerobot.md), written whole when collection ends.
+    Lerobot,
+}
 
 /// What to collect.
 #[derive(Debug, Clone)]
@@ -31,6 +42,8 @@ pub struct CollectRequest {
     pub size: usize,
     /// Fraction of episodes that start from a random TCP position instead of home.
     pub random_start: f64,
+    /// The layout written.
+    pub format: CollectFormat,
 }
 
 /// Box (base frame, m) that random start positions are drawn from: above the objects.
@@ -259,6 +272,9 @@ pub fn run(req: &CollectRequest) -> Result<String, TaskError> {
             req.out.display()
         )));
     }
+    if req.format == CollectFormat::Lerobot {
+        return run_lerobot(req);
+    }
     std::fs::create_dir_all(&req.out).map_err(|e| TaskError::Io {
         path: req.out.clone(),
         message: format!("cannot create: {e}"),
@@ -307,6 +323,82 @@ pub fn run(req: &CollectRequest) -> Result<String, TaskError> {
         let _ = writeln!(
             out,
             "stopped    by interrupt: meta.json lists the {index} episodes written and says \"complete\": false"
+        );
+    }
+    Ok(out)
+}
+
+/// `--format lerobot`: every episode goes straight into a LeRobot v3.0 dataset, built in a
+/// temporary directory beside `--out` and renamed into place when collection ends (after
+/// Ctrl-C, with the episodes finished so far).
+fn run_lerobot(req: &CollectRequest) -> Result<String, TaskError> {
+    use crate::dataset::{DatasetSpec, EpisodeFrames, LeRobotWriter, ACTION_NAMES, STATE_NAMES};
+    let config = sim_config(req.size, req.seed);
+    let fps = config.rate_hz.round();
+    if (config.rate_hz - fps).abs() > 1e-9 || fps < 1.0 {
+        return Err(TaskError::Request(format!(
+            "the simulator's rate {} Hz is not a whole number of frames per second",
+            config.rate_hz
+        )));
+    }
+    let spec = DatasetSpec {
+        fps: fps as u32,
+        views: config.views.clone(),
+        height: config.height,
+        width: config.width,
+        state_names: DatasetSpec::names(&STATE_NAMES, crate::sim::STATE_DIM, "state"),
+        action_names: DatasetSpec::names(&ACTION_NAMES, crate::sim::ACTION_DIM, "action"),
+        robot_type: Some(crate::dataset::COLLECT_ROBOT.into()),
+    };
+    // `--out` is absent or an empty directory (checked by the caller): replacing it is safe.
+    let mut writer = LeRobotWriter::create(&req.out, spec, req.out.exists())?;
+    let _ = crate::record::interrupt_flag();
+    let mut out = String::new();
+    'tasks: for (j, &task) in req.tasks.iter().enumerate() {
+        let mut successes = 0;
+        for i in 0..req.episodes {
+            if crate::record::interrupted() {
+                break 'tasks;
+            }
+            let seed = req.seed + (j as u64) * u64::from(req.episodes) + u64::from(i);
+            let e = record_episode(task, &config, seed, req.random_start)?;
+            successes += u32::from(e.success_tick.is_some());
+            writer.add_episode(&EpisodeFrames {
+                task: task.text().to_string(),
+                state: e.state,
+                action: e.action,
+                images: e.images,
+            })?;
+        }
+        let _ = writeln!(
+            out,
+            "{:<34} {} episodes, expert succeeded in {successes} ({:.0} %)",
+            task.text(),
+            req.episodes,
+            100.0 * f64::from(successes) / f64::from(req.episodes)
+        );
+    }
+    let written = writer.episodes();
+    if written == 0 {
+        let _ = writeln!(
+            out,
+            "stopped    by interrupt before the first episode; nothing written"
+        );
+        return Ok(out);
+    }
+    let summary = writer.finish()?;
+    let _ = writeln!(
+        out,
+        "wrote {} episodes ({} frames) as a LeRobot {} dataset to {}",
+        summary.episodes,
+        summary.frames,
+        crate::dataset::CODEBASE_VERSION,
+        req.out.display()
+    );
+    if written < req.episodes as usize * req.tasks.len() {
+        let _ = writeln!(
+            out,
+            "stopped    by interrupt: the dataset holds the {written} episodes finished"
         );
     }
     Ok(out)

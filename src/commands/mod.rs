@@ -9,10 +9,12 @@ pub mod engines;
 pub mod eval;
 pub mod eval_dump;
 pub mod eval_select;
+pub mod export_lerobot;
 pub mod infer;
 pub mod inspect;
 pub mod placement;
 pub mod profile;
+pub mod replay;
 pub mod run;
 pub mod serve;
 

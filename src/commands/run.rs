@@ -61,6 +61,16 @@ pub fn run_with_reports(
     let sender = started.recording.as_ref().map(|r| r.recorder.sender());
     let mut out = String::new();
     out.push_str(&started.lines);
+    if let Some(addr) = started.recording.as_ref().and_then(|r| r.live_addr()) {
+        let line = format!(
+            "live       ws://{addr} (Foxglove: Open connection → Foxglove WebSocket; layout docs/foxglove-layout.json)"
+        );
+        // Now, not with the summary: the viewer is for while the run goes on.
+        if plan.progress {
+            eprintln!("{line}");
+        }
+        let _ = writeln!(out, "{line}");
+    }
     let _ = writeln!(
         out,
         "run        {}{} on {}, {} candidates, \"{}\", {} transition, {} Hz, {} episode(s) x {}, {}",
@@ -101,6 +111,10 @@ pub fn run_with_reports(
         for episode in 0..plan.episodes {
             if stop.load(Ordering::Relaxed) {
                 break;
+            }
+            if let Some(s) = &sender {
+                // Before anything of the episode: its clock starts at 0 again.
+                let _ = s.begin_episode(episode, plan.seed.wrapping_add(u64::from(episode)));
             }
             // One clock for the pipeline and the link, so link events line up with the rest.
             let clock: Arc<dyn Clock> = Arc::new(RealClock::new());
@@ -180,6 +194,20 @@ pub fn run_with_reports(
         }
         Ok(())
     })();
+    if let Some(s) = &sender {
+        let _ = s.try_record(crate::record::Record::Summary {
+            time_ns: 0,
+            summary: serde_json::json!({
+                "model": plan.bundle.manifest.name,
+                "instruction": plan.instruction,
+                "candidates": plan.candidates,
+                "episodes": episodes,
+                "successes": task_name.map(|_| successes),
+                "chunks_per_episode": reports.iter().map(|r| r.chunks_produced).collect::<Vec<_>>(),
+                "error": ran.as_ref().err().map(ToString::to_string),
+            }),
+        });
+    }
     // The recording is closed whatever happened: nothing recorded is lost on a fault.
     let recorded = started.recording.map(|r| r.finish()).transpose();
     ran?;

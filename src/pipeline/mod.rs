@@ -538,7 +538,15 @@ pub fn run_fast(
                 ));
             }
             if let Some(rec) = recorder {
-                recording::observation(rec, step, time_ns, &obs, &stamps, &spec.views);
+                recording::observation(
+                    rec,
+                    step,
+                    time_ns,
+                    &obs,
+                    &stamps,
+                    &spec.views,
+                    cameras.keypoints(),
+                );
             }
             // Virtual time stands still while a remote policy reconnects: the same
             // observation is asked again until it answers or its reconnect window ends.
@@ -558,11 +566,16 @@ pub fn run_fast(
             };
             if let Some(rec) = recorder {
                 // In virtual time the chunk becomes available when it arrives.
+                let frames = stamps
+                    .iter()
+                    .map(|s| (s.exposure.as_nanos() as u64, s.sequence))
+                    .collect();
                 recording::chunk(
                     rec,
                     &p,
                     timing.deadline(step + delay as u64).as_nanos() as u64,
                     &spec.motion_views,
+                    (&obs, frames, &spec.views),
                 );
             }
             report.chunks_produced += 1;

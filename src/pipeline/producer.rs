@@ -20,6 +20,10 @@ pub struct Produced {
     pub chunk: Chunk,
     /// Wall time of the inference.
     pub latency: Duration,
+    /// Seed of the chunk's initial noise (`Noise::Seeded`).
+    pub noise_seed: u64,
+    /// The inference delay (control steps) the chunk was computed for.
+    pub delay: u32,
 }
 
 /// Which candidate of a chunk runs.
@@ -102,6 +106,12 @@ impl Producer {
         Ok((worst.as_secs_f64() / period.as_secs_f64()).ceil() as u32 + 1)
     }
 
+    /// Numbers the next chunk `id` (its noise seed is the producer's seed + `id`): `replay`
+    /// computes a recorded chunk again under its recorded id.
+    pub fn resume_at(&mut self, id: u64) {
+        self.next_id = id;
+    }
+
     /// Computes the chunk for an observation taken at control step `obs_step`; `delay` is the
     /// expected number of steps until it arrives (the frozen prefix when inpainting).
     /// `reuse` is a retired buffer to fill instead of allocating a new one.
@@ -119,12 +129,13 @@ impl Producer {
             _ => None,
         };
         let id = self.next_id;
+        let noise_seed = self.seed.wrapping_add(id);
         let started = std::time::Instant::now();
         let mut chunk = self.policy.chunk(&ChunkRequest {
             obs,
             lang: &self.language,
             candidates: self.candidates,
-            noise: &Noise::Seeded(self.seed.wrapping_add(id)),
+            noise: &Noise::Seeded(noise_seed),
             guidance: guidance.as_ref(),
             step: obs_step,
         })?;
@@ -170,6 +181,8 @@ impl Producer {
             buf,
             chunk,
             latency,
+            noise_seed,
+            delay,
         })
     }
 

@@ -329,6 +329,7 @@ impl Pipeline {
                                         &obs,
                                         &stamps,
                                         &views,
+                                        cameras.keypoints(),
                                     );
                                 }
                                 if let Some((_, old)) = s.observation.force_push((time, obs)) {
@@ -367,6 +368,7 @@ impl Pipeline {
             let max_age = spec.config.max_observation_age;
             let rec = recorder.clone();
             let motion_views = spec.motion_views.clone();
+            let input_views = spec.views.clone();
             threads::spawn("mowam-infer", ThreadRole::Worker, &spec.cores, move || {
                 let mut latencies = Vec::new();
                 let mut producer = match make_producer() {
@@ -431,18 +433,22 @@ impl Pipeline {
                     };
                     drop(waiting);
                     let produced = producer.produce(&obs, obs_step, d95, s.recycle.pop());
+                    if let (Some(rec), Ok(p)) = (&rec, &produced) {
+                        // The set's exposure (its oldest frame's) for every view: the worker
+                        // gets the set without per-view stamps.
+                        let exposure = timing.deadline(obs_step).as_nanos() as u64;
+                        recording::chunk(
+                            rec,
+                            p,
+                            clock.now().as_nanos() as u64,
+                            &motion_views,
+                            (&obs, vec![(exposure, 0); input_views.len()], &input_views),
+                        );
+                    }
                     let _ = s.observation_free.push(obs);
                     match produced {
                         Ok(mut p) => {
                             latencies.push(p.latency.as_secs_f64() * 1e3);
-                            if let Some(rec) = &rec {
-                                recording::chunk(
-                                    rec,
-                                    &p,
-                                    clock.now().as_nanos() as u64,
-                                    &motion_views,
-                                );
-                            }
                             p.buf.ready_at = Some(Instant::now());
                             if s.chunks.push(p.buf).is_err() {
                                 s.fail(PipelineError::Config(

@@ -2,7 +2,7 @@
 
 use super::{safety::SafetyEvents, Play, Produced, SafetyEvent};
 use crate::{
-    record::{ActionSource, Images, Record, RecordSender, SafetyKind},
+    record::{ActionSource, ChunkInput, Images, Record, RecordSender, SafetyKind},
     robot::Command,
 };
 
@@ -57,9 +57,20 @@ pub(crate) fn tick(
     }
 }
 
-/// Records a produced chunk.
-pub(crate) fn chunk(rec: &RecordSender, p: &Produced, time_ns: u64, motion_views: &[String]) {
+/// Records a produced chunk with every candidate and the observation it was computed from
+/// (its images on `/mowam/chunk/input/<view>`), so that `replay` can compute it again.
+/// `frames` are the input's per-view exposure times and sequence numbers.
+pub(crate) fn chunk(
+    rec: &RecordSender,
+    p: &Produced,
+    time_ns: u64,
+    motion_views: &[String],
+    input: (&crate::policy::Observation, Vec<(u64, u64)>, &[String]),
+) {
     let c = &p.chunk;
+    let (obs, frames, views) = input;
+    let (_, h, w, _) = obs.images.dim();
+    let has_motion = c.motion.shape()[1] != 0;
     let _ = rec.try_record(Record::Chunk {
         chunk_id: p.buf.id,
         obs_step: p.buf.obs_step,
@@ -72,12 +83,30 @@ pub(crate) fn chunk(rec: &RecordSender, p: &Produced, time_ns: u64, motion_views
         horizon: c.action.nrows() as u32,
         action_dim: c.action.ncols() as u32,
         // A policy server that gives actions only predicts no motion.
-        motion_views: if c.motion.shape()[1] == 0 {
-            Vec::new()
-        } else {
+        motion_views: if has_motion {
             motion_views.to_vec()
+        } else {
+            Vec::new()
         },
         latency_ms: (p.latency.as_secs_f64() * 1e3) as f32,
+        candidates_action: c.candidates_action.iter().copied().collect(),
+        candidates_motion: if has_motion && c.candidates_motion.shape()[2] != 0 {
+            c.candidates_motion.iter().copied().collect()
+        } else {
+            Vec::new()
+        },
+        noise_seed: p.noise_seed,
+        delay_steps: p.delay,
+        input: Some(ChunkInput {
+            state: obs.state.iter().copied().collect(),
+            frames,
+            images: Images {
+                views: views.to_vec(),
+                height: h as u32,
+                width: w as u32,
+                data: obs.images.iter().copied().collect(),
+            },
+        }),
     });
 }
 
@@ -90,6 +119,7 @@ pub(crate) fn observation(
     obs: &crate::policy::Observation,
     stamps: &[crate::camera::FrameStamp],
     views: &[String],
+    keypoints: Vec<(String, [f32; 6])>,
 ) {
     let (_, h, w, _) = obs.images.dim();
     let frames = || {
@@ -103,6 +133,7 @@ pub(crate) fn observation(
         time_ns,
         obs.state.as_slice().unwrap_or(&[]),
         frames(),
+        keypoints,
         || {
             Some(Images {
                 views: views.to_vec(),

@@ -61,6 +61,9 @@ pub struct RunRequest {
     pub record: Option<PathBuf>,
     /// Replace an existing recording file (`--force`); without it one is refused.
     pub force: bool,
+    /// Serve the run live to Foxglove on this address (`--live [ADDR]`, overrides
+    /// `[record] live`).
+    pub live: Option<String>,
     /// Virtual time, as fast as possible (evaluation) instead of real time.
     pub fast: bool,
     /// Inference delay in virtual time (overrides `[pipeline] simulated_delay_steps`).
@@ -96,6 +99,7 @@ impl RunRequest {
             transition: None,
             record: None,
             force: false,
+            live: None,
             fast: false,
             delay_steps: None,
             seed: 0,
@@ -181,6 +185,10 @@ pub struct RunPlan {
     pub sim: SimConfig,
     /// MCAP file and how often it stores images.
     pub record: Option<(PathBuf, u32)>,
+    /// Live view address.
+    pub live: Option<String>,
+    /// How often the live view gets images (every Nth observation) when there is no file.
+    pub live_image_every: u32,
     /// Print progress while running.
     pub progress: bool,
     /// `--latency-budget` (ms).
@@ -268,6 +276,8 @@ impl RunPlan {
             mode,
             sim,
             record,
+            live: req.live.clone().or_else(|| c.record.live.clone()),
+            live_image_every: c.record.image_every.unwrap_or(10),
             progress: req.progress,
             latency_budget: req.latency_budget,
             trace: req.trace.clone(),

@@ -54,7 +54,7 @@ pub fn start_up(
     if let PolicySpec::Remote(spec) = plan.policy.clone() {
         // No ONNX Runtime on this side: the server runs the graphs.
         let (source, lines) = remote_start(plan, spec)?;
-        let recording = Recording::open(plan)?;
+        let recording = Recording::open(plan, engine_config.encoder_reuse)?;
         return Ok(Started {
             source,
             lines: camera_lines + &lines,
@@ -64,6 +64,7 @@ pub fn start_up(
         });
     }
     profile_operators_into(&mut engine_config, plan.ort_profile.as_deref())?;
+    let encoder_reuse = engine_config.encoder_reuse;
     let engine = Engine::load(engine_config)?;
     // A K the machine cannot hold is refused before any chunk of it runs (the placement
     // check runs one on a GPU provider).
@@ -84,7 +85,7 @@ pub fn start_up(
     if let Some(line) = apply_budget(plan, &engine)? {
         let _ = writeln!(lines, "{line}");
     }
-    let recording = Recording::open(plan)?;
+    let recording = Recording::open(plan, encoder_reuse)?;
     Ok(Started {
         source: PolicySource::local(plan.bundle.clone(), engine),
         lines: camera_lines + &lines,
@@ -176,25 +177,42 @@ pub struct Recording {
 }
 
 impl Recording {
-    /// Creates the file if the plan asks for one.
-    pub fn open(plan: &RunPlan) -> Result<Option<Self>, crate::Error> {
-        let Some((path, image_every)) = plan.record.clone() else {
-            return Ok(None);
+    /// Creates the file and starts the live view if the plan asks for them.
+    pub fn open(
+        plan: &RunPlan,
+        encoder_reuse: crate::policy::EncoderReuse,
+    ) -> Result<Option<Self>, crate::Error> {
+        let (path, image_every) = match plan.record.clone() {
+            Some((p, every)) => (Some(p), every),
+            None if plan.live.is_some() => (None, plan.live_image_every),
+            None => return Ok(None),
         };
-        let recorder = Recorder::create(
-            &path,
+        let recorder = Recorder::open(
+            path.as_deref(),
             RecordOptions {
                 image_every,
+                live: plan.live.clone(),
+                views: plan.bundle.manifest.observation.views.clone(),
+                metadata: vec![("mowam.policy".into(), policy_metadata(plan, encoder_reuse))],
                 ..RecordOptions::default()
             },
         )
         .map_err(|e| config_err(e.to_string()))?;
-        Ok(Some(Self { path, recorder }))
+        Ok(Some(Self {
+            path: path.unwrap_or_default(),
+            recorder,
+        }))
+    }
+
+    /// The live view's address, when the run serves one.
+    pub fn live_addr(&self) -> Option<std::net::SocketAddr> {
+        self.recorder.live_addr()
     }
 
     /// Flushes and closes the file; returns the report line.
     pub fn finish(self) -> Result<String, crate::Error> {
         let path = self.path.clone();
+        let live_addr = self.recorder.live_addr();
         let stats = self.recorder.finish().map_err(|e| {
             // The MCAP library's error hides the operating system's (disk full) as its source.
             let mut why = e.to_string();
@@ -211,13 +229,59 @@ impl Recording {
                 path.display()
             ))
         })?;
-        Ok(format!(
-            "recorded   {} ({} messages, {} dropped)\n",
-            self.path.display(),
-            stats.messages_per_topic.values().sum::<u64>(),
-            stats.dropped
-        ))
+        let mut line = String::new();
+        if !self.path.as_os_str().is_empty() {
+            line = format!(
+                "recorded   {} ({} messages, {} dropped, {:.1} MB, recorder thread {:.0} ms CPU)\n",
+                self.path.display(),
+                stats.messages_per_topic.values().sum::<u64>(),
+                stats.dropped,
+                stats.bytes as f64 / 1e6,
+                stats.writer_cpu_ns as f64 / 1e6
+            );
+        }
+        if let Some(addr) = live_addr {
+            line += &format!(
+                "live       ws://{addr}: {} viewer(s) connected, {} live messages dropped (a slow viewer loses live messages only)\n",
+                stats.live_clients, stats.live_dropped
+            );
+        }
+        Ok(line)
     }
+}
+
+/// What `replay` needs to compute the run's chunks again: the bundle, the instruction, K, the
+/// noise seed, the hand-over and the encoder reuse (MCAP metadata `mowam.policy`).
+fn policy_metadata(
+    plan: &RunPlan,
+    encoder_reuse: crate::policy::EncoderReuse,
+) -> std::collections::BTreeMap<String, String> {
+    let policy = match &plan.policy {
+        PolicySpec::Local => "local".to_string(),
+        PolicySpec::Remote(spec) => format!("remote:{}", spec.url),
+    };
+    std::collections::BTreeMap::from([
+        ("model".into(), plan.bundle.dir.display().to_string()),
+        ("model_name".into(), plan.bundle.manifest.name.clone()),
+        (
+            "model_digest".into(),
+            crate::commands::replay::manifest_digest(&plan.bundle).unwrap_or_default(),
+        ),
+        ("instruction".into(), plan.instruction.clone()),
+        ("candidates".into(), plan.candidates.to_string()),
+        ("seed".into(), plan.seed.to_string()),
+        ("transition".into(), plan.spec.config.transition.to_string()),
+        ("encoder_reuse".into(), encoder_reuse.to_string()),
+        ("policy".into(), policy),
+        (
+            "horizon".into(),
+            plan.bundle.manifest.action.horizon.to_string(),
+        ),
+        (
+            "action_dim".into(),
+            plan.bundle.manifest.action.dim.to_string(),
+        ),
+    ])
 }
 
 /// With `--latency-budget`, measures K on a simulated observation and sets the plan's K to

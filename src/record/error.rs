@@ -57,9 +57,19 @@ pub enum RecordError {
         /// The decoder's error.
         source: serde_json::Error,
     },
-    /// A message uses an encoding other than JSON, which this reader does not decode.
+    /// A protobuf message could not be decoded (a foreign schema, or damaged bytes).
+    #[error("message on {topic} in {} cannot be read: {reason}", path.display())]
+    BadProtobuf {
+        /// The recording.
+        path: PathBuf,
+        /// The message's topic.
+        topic: String,
+        /// What is wrong.
+        reason: String,
+    },
+    /// A message uses an encoding this reader does not decode.
     #[error(
-        "topic {topic} in {} uses message encoding {encoding:?}; only \"json\" is read back",
+        "topic {topic} in {} uses message encoding {encoding:?}; only \"protobuf\" (mowam's schemas) and \"json\" are read back",
         path.display()
     )]
     UnsupportedEncoding {
@@ -86,6 +96,14 @@ pub enum RecordError {
         len: usize,
         /// [`crate::record::MAX_ACTION_DIM`].
         max: usize,
+    },
+    /// The live view's server could not start.
+    #[error("cannot start the live view on {addr}: {reason}")]
+    Live {
+        /// The address asked for.
+        addr: String,
+        /// What went wrong, and what to do.
+        reason: String,
     },
     /// The SIGINT/SIGTERM handler could not be installed.
     #[error("cannot install the interrupt handler: {0}")]

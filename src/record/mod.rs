@@ -24,15 +24,21 @@
 mod encode;
 mod error;
 mod interrupt;
+mod live;
+mod proto;
 mod read_back;
 mod records;
 mod sender;
+mod view;
 mod writer;
 
 pub use encode::topics;
 pub use error::RecordError;
 pub use interrupt::{install_interrupt_flag, interrupt_flag, interrupted};
+pub use live::DEFAULT_LIVE_ADDR;
 pub use read_back::{read_back, read_recording, ChannelInfo, RecordedMessage, Recording};
-pub use records::{ActionSource, Images, LinkEvent, LogLevel, Record, SafetyKind, MAX_ACTION_DIM};
+pub use records::{
+    ActionSource, ChunkInput, Images, LinkEvent, LogLevel, Record, SafetyKind, MAX_ACTION_DIM,
+};
 pub use sender::RecordSender;
-pub use writer::{RecordOptions, RecordStats, Recorder};
+pub use writer::{RecordOptions, RecordStats, Recorder, RECORDING_FORMAT};

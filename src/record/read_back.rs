@@ -23,6 +23,21 @@ pub struct Recording {
     pub complete: bool,
     /// Why reading stopped early, for a file cut short; `None` when it read to the end.
     pub stopped_early: Option<String>,
+    /// MCAP metadata records by name (`mowam.run`: version, start time, recording format;
+    /// `mowam.policy`: what `replay` needs).
+    pub metadata: BTreeMap<String, BTreeMap<String, String>>,
+}
+
+impl Recording {
+    /// The recording format (`mowam.run` metadata `recording_format`): 2 for protobuf
+    /// messages; 1 for the JSON recordings before it, which do not say.
+    pub fn format(&self) -> u32 {
+        self.metadata
+            .get("mowam.run")
+            .and_then(|m| m.get("recording_format"))
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(1)
+    }
 }
 
 /// One message as read back.
@@ -32,18 +47,18 @@ pub struct RecordedMessage {
     pub topic: String,
     /// MCAP log time: the record's run-clock time, ns.
     pub log_time: u64,
-    /// The decoded JSON body.
+    /// The message as JSON (protobuf messages decoded into it; see the module docs).
     pub data: Value,
 }
 
 /// A channel's encodings and schema.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ChannelInfo {
-    /// Message encoding (`json`).
+    /// Message encoding (`protobuf`; `json` in recordings before format 2).
     pub message_encoding: String,
     /// Schema name, e.g. `foxglove.RawImage`.
     pub schema_name: String,
-    /// Schema encoding (`jsonschema`).
+    /// Schema encoding (`protobuf`: a `FileDescriptorSet`; `jsonschema` before format 2).
     pub schema_encoding: String,
     /// The schema itself.
     pub schema: Vec<u8>,
@@ -59,10 +74,12 @@ pub fn read_back(path: &Path) -> Result<Vec<(String, u64, Value)>, RecordError> 
         .collect())
 }
 
-/// Reads a recording, finished or cut short.
+/// Reads a recording, finished or cut short, giving every message as JSON: protobuf messages
+/// (recording format 2) decoded into the JSON the format 1 (JSON) recordings hold, which are
+/// read as they are.
 ///
 /// Fails only when the file cannot be opened, does not start like an MCAP file, or holds a
-/// message that is not JSON; a file that ends early (or is empty) yields what it holds.
+/// message that cannot be decoded; a file that ends early (or is empty) yields what it holds.
 pub fn read_recording(path: &Path) -> Result<Recording, RecordError> {
     let open_err = |source| RecordError::Open {
         path: path.to_owned(),
@@ -92,6 +109,7 @@ pub fn read_recording(path: &Path) -> Result<Recording, RecordError> {
         channels: BTreeMap::new(),
         complete: false,
         stopped_early: None,
+        metadata: BTreeMap::new(),
     };
     if buf.len() < mcap::MAGIC.len() {
         // Killed before the first flush reached the disk: nothing, but not a foreign file.
@@ -111,7 +129,7 @@ pub fn read_recording(path: &Path) -> Result<Recording, RecordError> {
 
     // Hand the MCAP reader only records whose sizes are sane, and cap every record it
     // buffers: a damaged size field must stop the reading there, not ask for terabytes.
-    let (end, damage) = sane_prefix(&buf);
+    let (end, damage) = sane_prefix(&buf, &mut recording.metadata);
     let mut reader = mcap::sans_io::MessageReader::new_with_options(
         mcap::sans_io::LinearReaderOptions::default()
             .with_skip_end_magic(true)
@@ -147,19 +165,33 @@ pub fn read_recording(path: &Path) -> Result<Recording, RecordError> {
                 .channels
                 .insert(channel.topic.clone(), channel_info(channel));
         }
-        if channel.message_encoding != "json" {
-            return Err(RecordError::UnsupportedEncoding {
-                path: path.to_owned(),
-                topic: channel.topic.clone(),
-                encoding: channel.message_encoding.clone(),
-            });
-        }
-        let data =
-            serde_json::from_slice(&message.data).map_err(|source| RecordError::BadMessage {
-                path: path.to_owned(),
-                topic: channel.topic.clone(),
-                source,
-            })?;
+        let data = match channel.message_encoding.as_str() {
+            "protobuf" => {
+                let schema = channel.schema.as_ref().map_or("", |s| s.name.as_str());
+                super::view::protobuf_to_json(schema, &message.data).map_err(|reason| {
+                    RecordError::BadProtobuf {
+                        path: path.to_owned(),
+                        topic: channel.topic.clone(),
+                        reason,
+                    }
+                })?
+            }
+            // Recordings before format 2.
+            "json" => {
+                serde_json::from_slice(&message.data).map_err(|source| RecordError::BadMessage {
+                    path: path.to_owned(),
+                    topic: channel.topic.clone(),
+                    source,
+                })?
+            }
+            other => {
+                return Err(RecordError::UnsupportedEncoding {
+                    path: path.to_owned(),
+                    topic: channel.topic.clone(),
+                    encoding: other.to_owned(),
+                })
+            }
+        };
         recording.messages.push(RecordedMessage {
             topic: channel.topic.clone(),
             log_time: message.log_time,
@@ -196,7 +228,10 @@ const MAX_RECORD: usize = 256 << 20;
 /// and why the scan stopped short, if it did. Each record is `opcode: u8, length: u64 LE,
 /// body`; a chunk's body starts with its start and end times (u64 each) and its
 /// uncompressed size (u64), which must be at most [`MAX_CHUNK`].
-fn sane_prefix(buf: &[u8]) -> (usize, Option<String>) {
+fn sane_prefix(
+    buf: &[u8],
+    metadata: &mut BTreeMap<String, BTreeMap<String, String>>,
+) -> (usize, Option<String>) {
     let mut at = mcap::MAGIC.len();
     while at < buf.len() {
         let rest = &buf[at..];
@@ -235,6 +270,11 @@ fn sane_prefix(buf: &[u8]) -> (usize, Option<String>) {
         }
         if cut {
             return (buf.len(), None);
+        }
+        if opcode == mcap::records::op::METADATA {
+            if let Ok(mcap::records::Record::Metadata(m)) = mcap::parse_record(opcode, body) {
+                metadata.insert(m.name, m.metadata);
+            }
         }
         at += 9 + body_len;
         if opcode == mcap::records::op::FOOTER {

@@ -28,6 +28,10 @@ pub enum Record {
         frames: Vec<(u64, u64)>,
         /// Camera images, when this observation's images are recorded.
         images: Option<Images>,
+        /// Projected fingertips and palm per view, `(view, [left_x, left_y, right_x, right_y,
+        /// palm_x, palm_y])` in pixels, where the camera source knows them (the simulator);
+        /// empty otherwise.
+        keypoints: Vec<(String, [f32; 6])>,
     },
     /// A policy chunk: the verifier's choice among the candidates and what it predicts.
     Chunk {
@@ -55,6 +59,18 @@ pub enum Record {
         motion_views: Vec<String>,
         /// Policy latency for this chunk, ms.
         latency_ms: f32,
+        /// Every candidate's actions, `[candidates, horizon, action_dim]` row-major.
+        candidates_action: Vec<f32>,
+        /// Every candidate's motion, `[candidates, horizon, motion_views.len(), D]` row-major
+        /// (empty when the policy gave none).
+        candidates_motion: Vec<f32>,
+        /// Seed of the chunk's initial noise (`Noise::Seeded`), so a replay draws the same.
+        noise_seed: u64,
+        /// Inference delay in control steps the producer was given (the frozen prefix when
+        /// inpainting).
+        delay_steps: u32,
+        /// What the policy saw, when recorded (every chunk of a run; [`crate::record`] docs).
+        input: Option<ChunkInput>,
     },
     /// The action the control thread sent to the arm at one step.
     Action {
@@ -88,6 +104,14 @@ pub enum Record {
         kind: LinkEvent,
         /// Kind-specific counter (e.g. frames rejected so far).
         counter: u64,
+    },
+    /// An episode starts: the recorder puts the episode's clock after the last one's (each
+    /// episode's run clock starts at 0), so the file's times keep increasing.
+    Episode {
+        /// Episode index in the run, from 0.
+        index: u32,
+        /// The episode's scene seed.
+        seed: u64,
     },
     /// A line of text for Foxglove's Log panel.
     Log {
@@ -143,6 +167,40 @@ impl Record {
             | Self::Link { time_ns, .. }
             | Self::Log { time_ns, .. }
             | Self::Summary { time_ns, .. } => *time_ns,
+            Self::Episode { .. } => 0,
+        }
+    }
+
+    /// Moves every time in the record (log time, exposures) `offset` ns later: an episode's
+    /// clock onto the recording's.
+    pub(crate) fn shift_time(&mut self, offset: u64) {
+        if offset == 0 {
+            return;
+        }
+        let shift_frames = |frames: &mut Vec<(u64, u64)>| {
+            frames
+                .iter_mut()
+                .for_each(|f| f.0 = f.0.saturating_add(offset));
+        };
+        match self {
+            Self::Observation {
+                time_ns, frames, ..
+            } => {
+                *time_ns = time_ns.saturating_add(offset);
+                shift_frames(frames);
+            }
+            Self::Chunk { time_ns, input, .. } => {
+                *time_ns = time_ns.saturating_add(offset);
+                if let Some(i) = input {
+                    shift_frames(&mut i.frames);
+                }
+            }
+            Self::Action { time_ns, .. }
+            | Self::Safety { time_ns, .. }
+            | Self::Link { time_ns, .. }
+            | Self::Log { time_ns, .. }
+            | Self::Summary { time_ns, .. } => *time_ns = time_ns.saturating_add(offset),
+            Self::Episode { .. } => {}
         }
     }
 
@@ -150,9 +208,20 @@ impl Record {
     pub fn is_fixed_size(&self) -> bool {
         matches!(
             self,
-            Self::Action { .. } | Self::Safety { .. } | Self::Link { .. }
+            Self::Action { .. } | Self::Safety { .. } | Self::Link { .. } | Self::Episode { .. }
         )
     }
+}
+
+/// The observation a chunk was computed from.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ChunkInput {
+    /// Proprioceptive state, raw units.
+    pub state: Vec<f32>,
+    /// Per view: exposure time (run clock, ns) and source sequence number.
+    pub frames: Vec<(u64, u64)>,
+    /// The images, written to `/mowam/chunk/input/<view>`.
+    pub images: Images,
 }
 
 /// Camera images of one observation.

@@ -68,11 +68,12 @@ impl RecordSender {
         time_ns: u64,
         state: &[f32],
         frames: Vec<(u64, u64)>,
+        keypoints: Vec<(String, [f32; 6])>,
         images: impl FnOnce() -> Option<Images>,
     ) -> Result<(), Record> {
         let n = self.shared.observations.fetch_add(1, Ordering::Relaxed);
         let every = u64::from(self.shared.image_every);
-        let images = if every != 0 && n % every == 0 {
+        let images = if every != 0 && n.is_multiple_of(every) {
             images()
         } else {
             None
@@ -83,7 +84,16 @@ impl RecordSender {
             state: state.to_vec(),
             frames,
             images,
+            keypoints,
         })
+    }
+
+    /// Marks the start of episode `index` (scene seed `seed`): its records' times, which
+    /// start at 0 again, are written after the previous episode's. Send it before the
+    /// episode's first record.
+    #[allow(clippy::result_large_err, reason = "as try_record")]
+    pub fn begin_episode(&self, index: u32, seed: u64) -> Result<(), Record> {
+        self.try_record(Record::Episode { index, seed })
     }
 
     /// Records dropped so far because the channel was full or the writer had stopped.
@@ -124,7 +134,7 @@ mod tests {
         let mut asked = Vec::new();
         for step in 0..7u64 {
             clones[step as usize % 2]
-                .record_observation(step, step, &[1.0], vec![], || {
+                .record_observation(step, step, &[1.0], vec![], vec![], || {
                     asked.push(step);
                     Some(Images {
                         views: vec!["front".into()],
@@ -156,7 +166,7 @@ mod tests {
         let (tx, _rx) = crossbeam_channel::bounded(8);
         let s = RecordSender::new(tx, 0);
         for step in 0..4 {
-            s.record_observation(step, 0, &[], vec![], || panic!("asked for images"))
+            s.record_observation(step, 0, &[], vec![], vec![], || panic!("asked for images"))
                 .unwrap();
         }
     }

@@ -12,7 +12,8 @@ use std::{
 use crossbeam_channel::{Receiver, RecvTimeoutError, Sender, TryRecvError};
 
 use super::{
-    encode::{self, OutTopic, Outgoing},
+    encode::{self, Encoder, OutTopic, Outgoing, SchemaKind},
+    live::LiveSink,
     LogLevel, Record, RecordError, RecordSender,
 };
 
@@ -37,6 +38,15 @@ pub struct RecordOptions {
     pub flush_interval: Duration,
     /// Records the channel holds before [`RecordSender::try_record`] starts dropping (at least 1).
     pub channel_capacity: usize,
+    /// Serve the channels live over the Foxglove WebSocket protocol on this address
+    /// (`HOST:PORT`; port 0 picks a free one), as well as (or instead of) the file.
+    pub live: Option<String>,
+    /// Extra MCAP metadata records, `(name, key → value)`, written after `mowam.run` (the
+    /// run's policy settings, which `replay` reads).
+    pub metadata: Vec<(String, BTreeMap<String, String>)>,
+    /// Camera views whose channels the live view advertises from the start (with the fixed
+    /// channels); channels of other views appear with their first image.
+    pub views: Vec<String>,
 }
 
 impl Default for RecordOptions {
@@ -46,6 +56,9 @@ impl Default for RecordOptions {
             flush_interval: Duration::from_secs(1),
             // Several seconds of every record kind at a 1 kHz control rate.
             channel_capacity: 4096,
+            live: None,
+            metadata: Vec::new(),
+            views: Vec::new(),
         }
     }
 }
@@ -59,8 +72,14 @@ pub struct RecordStats {
     pub dropped: u64,
     /// Records skipped because their sizes did not add up (each is noted on `/mowam/log`).
     pub malformed: u64,
-    /// Size of the finished file, bytes.
+    /// Size of the finished file, bytes (0 without a file).
     pub bytes: u64,
+    /// Messages not sent to the live view because it was behind (none are lost from the file).
+    pub live_dropped: u64,
+    /// Live viewers that connected.
+    pub live_clients: u64,
+    /// CPU time the writer thread used, ns (encoding, compression, writing).
+    pub writer_cpu_ns: u64,
 }
 
 /// Records a run to an MCAP file from a writer thread.
@@ -74,21 +93,74 @@ pub struct Recorder {
     sender: RecordSender,
     stop: Option<Sender<()>>,
     thread: Option<JoinHandle<Result<RecordStats, RecordError>>>,
+    live_addr: Option<std::net::SocketAddr>,
 }
 
 impl Recorder {
     /// Creates (or truncates) `path`, writes the MCAP header and channels, makes them durable,
-    /// and starts the writer thread.
+    /// and starts the writer thread (and the live server when `options.live` asks for one).
     pub fn create(path: &Path, options: RecordOptions) -> Result<Self, RecordError> {
-        let create_err = |source| RecordError::Create {
-            path: path.to_owned(),
-            source,
+        Self::open(Some(path), options)
+    }
+
+    /// Starts a recorder that writes to `path` when given and serves `options.live` when set
+    /// (at least one of them should be, or everything sent is only counted).
+    pub fn open(path: Option<&Path>, options: RecordOptions) -> Result<Self, RecordError> {
+        let label = path.map_or_else(
+            || {
+                PathBuf::from(format!(
+                    "live view {}",
+                    options.live.as_deref().unwrap_or("")
+                ))
+            },
+            Path::to_owned,
+        );
+        // The live server first: a port in use must fail before the file is truncated.
+        let declared = encode::fixed_channels()
+            .iter()
+            .map(|(t, _)| OutTopic::Fixed(t))
+            .chain(options.views.iter().flat_map(|v| {
+                [
+                    OutTopic::Camera(v.clone()),
+                    OutTopic::Annotations(v.clone()),
+                    OutTopic::ChunkInput(v.clone()),
+                ]
+            }))
+            .collect::<Vec<_>>();
+        let live = options
+            .live
+            .as_deref()
+            .map(|addr| LiveSink::start(addr, declared))
+            .transpose()?;
+        let file = match path {
+            Some(path) => {
+                let create_err = |source| RecordError::Create {
+                    path: path.to_owned(),
+                    source,
+                };
+                let file = File::create(path).map_err(create_err)?;
+                // A second handle to the same open file, kept to fsync while the writer owns
+                // the first.
+                let sync_handle = file.try_clone().map_err(create_err)?;
+                let mut writer =
+                    FileWriter::new(path.to_owned(), file, sync_handle, &options.metadata)?;
+                writer.flush()?;
+                Some(writer)
+            }
+            None => None,
         };
-        let file = File::create(path).map_err(create_err)?;
-        // A second handle to the same open file, kept to fsync while the writer owns the first.
-        let sync_handle = file.try_clone().map_err(create_err)?;
-        let mut writer = FileWriter::new(path.to_owned(), file, sync_handle)?;
-        writer.flush()?;
+        let live_addr = live.as_ref().map(LiveSink::addr);
+        let writer = Writer {
+            file,
+            live,
+            encoder: Encoder::default(),
+            counts: BTreeMap::new(),
+            malformed: 0,
+            last_time_ns: 0,
+            scratch: Vec::new(),
+            offset: 0,
+            wrote_any: false,
+        };
 
         let (tx, rx) = crossbeam_channel::bounded(options.channel_capacity.max(1));
         let sender = RecordSender::new(tx, options.image_every);
@@ -103,15 +175,21 @@ impl Recorder {
             move || run(writer, rx, stop_rx, flush_interval, thread_sender),
         )
         .map_err(|source| RecordError::Io {
-            path: path.to_owned(),
+            path: label.clone(),
             source,
         })?;
         Ok(Self {
-            path: path.to_owned(),
+            path: label,
             sender,
             stop: Some(stop_tx),
             thread: Some(thread),
+            live_addr,
         })
+    }
+
+    /// The live server's address, when there is one (with the port it chose for port 0).
+    pub fn live_addr(&self) -> Option<std::net::SocketAddr> {
+        self.live_addr
     }
 
     /// A handle to send records with; clone it freely.
@@ -125,7 +203,7 @@ impl Recorder {
         self.thread.as_ref().is_some_and(|t| !t.is_finished())
     }
 
-    /// The file being written.
+    /// The file being written (for a live-only recorder, a description of the live view).
     pub fn path(&self) -> &Path {
         &self.path
     }
@@ -161,7 +239,7 @@ impl Drop for Recorder {
 
 /// The writer thread's loop: write what arrives, flush on schedule, stop when told.
 fn run(
-    mut writer: FileWriter,
+    mut writer: Writer,
     rx: Receiver<Record>,
     stop: Receiver<()>,
     flush_interval: Duration,
@@ -171,7 +249,7 @@ fn run(
     loop {
         // In batches, so that a flood of records cannot keep finish() waiting.
         for record in rx.try_iter().take(BATCH) {
-            writer.write(&record)?;
+            writer.write(record)?;
             schedule.wrote();
             if schedule.due(Instant::now()) {
                 writer.flush()?;
@@ -194,7 +272,7 @@ fn run(
     }
     // Drain only what is queued now, so a sender that keeps going cannot hold finish up.
     for record in rx.try_iter().take(rx.len()) {
-        writer.write(&record)?;
+        writer.write(record)?;
     }
     let dropped = sender.dropped();
     if dropped > 0 {
@@ -235,22 +313,150 @@ impl FlushSchedule {
     }
 }
 
+/// CPU time of the calling thread, ns.
+fn thread_cpu_ns() -> u64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime writes one timespec to the valid pointer given.
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    if rc != 0 {
+        return 0;
+    }
+    (ts.tv_sec as u64)
+        .saturating_mul(1_000_000_000)
+        .saturating_add(ts.tv_nsec as u64)
+}
+
+/// The writer thread's state: one encoder, its messages fanned out to the file and the live
+/// view (the same bytes to both).
+struct Writer {
+    file: Option<FileWriter>,
+    live: Option<LiveSink>,
+    encoder: Encoder,
+    counts: BTreeMap<String, u64>,
+    malformed: u64,
+    last_time_ns: u64,
+    scratch: Vec<Outgoing>,
+    /// Added to every time of the current episode (see [`Record::Episode`]).
+    offset: u64,
+    wrote_any: bool,
+}
+
+impl Writer {
+    fn write(&mut self, record: Record) -> Result<(), RecordError> {
+        let mut record = record;
+        if let Record::Episode { .. } = record {
+            // Each episode's clock starts at 0: put it 1 ms after what is written so far.
+            self.offset = if self.wrote_any {
+                self.last_time_ns.saturating_add(1_000_000)
+            } else {
+                0
+            };
+        }
+        record.shift_time(self.offset);
+        if let Record::Summary { time_ns, .. } = &mut record {
+            // The end of the run: after everything written (its clock is the last episode's).
+            *time_ns = (*time_ns).max(self.last_time_ns);
+        }
+        let time_ns = match record {
+            Record::Episode { .. } => self.offset,
+            _ => record.time_ns(),
+        };
+        self.wrote_any = true;
+        let record = &record;
+        self.last_time_ns = self.last_time_ns.max(time_ns);
+        let mut out = std::mem::take(&mut self.scratch);
+        out.clear();
+        let result = match self.encoder.encode(record, &mut out) {
+            Ok(()) => out
+                .drain(..)
+                .try_for_each(|msg| self.write_message(&msg.topic, time_ns, &msg.body)),
+            Err(reason) => {
+                self.malformed += 1;
+                let text = format!("recorder skipped a malformed record: {reason}");
+                self.write_log(time_ns, LogLevel::Warn, &text)
+            }
+        };
+        self.scratch = out;
+        result
+    }
+
+    fn write_log(&mut self, time_ns: u64, level: LogLevel, text: &str) -> Result<(), RecordError> {
+        let body = encode::log_body(time_ns, level, text);
+        self.write_message(&OutTopic::Fixed(encode::topics::LOG), time_ns, &body)
+    }
+
+    fn write_message(
+        &mut self,
+        topic: &OutTopic,
+        time_ns: u64,
+        body: &[u8],
+    ) -> Result<(), RecordError> {
+        if let Some(live) = &self.live {
+            live.offer(topic, time_ns, body);
+        }
+        let name = match &mut self.file {
+            Some(file) => file.write_message(topic, time_ns, body)?,
+            None => topic.name(),
+        };
+        *self.counts.entry(name).or_insert(0) += 1;
+        Ok(())
+    }
+
+    fn flush(&mut self) -> Result<(), RecordError> {
+        match &mut self.file {
+            Some(f) => f.flush(),
+            None => Ok(()),
+        }
+    }
+
+    fn finish(mut self, dropped: u64) -> Result<RecordStats, RecordError> {
+        let (live_dropped, live_clients) = match &mut self.live {
+            Some(live) => {
+                live.stop();
+                (live.dropped(), live.clients_seen())
+            }
+            None => (0, 0),
+        };
+        let bytes = match self.file.take() {
+            Some(f) => f.finish()?,
+            None => 0,
+        };
+        Ok(RecordStats {
+            messages_per_topic: self.counts,
+            dropped,
+            malformed: self.malformed,
+            bytes,
+            live_dropped,
+            live_clients,
+            writer_cpu_ns: thread_cpu_ns(),
+        })
+    }
+}
+
 /// The MCAP writer and its bookkeeping.
 struct FileWriter {
     path: PathBuf,
     mcap: mcap::Writer<BufWriter<File>>,
     sync_handle: File,
-    channels: HashMap<String, u16>,
+    channels: HashMap<OutTopic, (u16, String)>,
     sequence: HashMap<u16, u32>,
-    raw_image_schema: u16,
-    counts: BTreeMap<String, u64>,
-    malformed: u64,
-    last_time_ns: u64,
-    scratch: Vec<Outgoing>,
+    schemas: HashMap<SchemaKind, u16>,
 }
 
+/// Format of the recordings written here (`mowam.run` metadata `recording_format`): 2 is
+/// protobuf messages; 1 was JSON.
+pub const RECORDING_FORMAT: u32 = 2;
+
 impl FileWriter {
-    fn new(path: PathBuf, file: File, sync_handle: File) -> Result<Self, RecordError> {
+    fn new(
+        path: PathBuf,
+        file: File,
+        sync_handle: File,
+        extra: &[(String, BTreeMap<String, String>)],
+    ) -> Result<Self, RecordError> {
         let options = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Zstd))
             // Compress in this thread: zstd's worker threads would compete with the control loop.
@@ -282,32 +488,32 @@ impl FileWriter {
                     "log_time is ns since the run started (monotonic)".into(),
                 ),
                 ("mowam_version".into(), env!("CARGO_PKG_VERSION").into()),
+                ("recording_format".into(), RECORDING_FORMAT.to_string()),
             ]),
         };
         mcap.write_metadata(&metadata).map_err(mcap_err)?;
-
-        let mut channels = HashMap::new();
-        for spec in encode::fixed_channels() {
-            let id = add_channel(&mut mcap, spec.schema_name, &spec.schema, spec.topic)
-                .map_err(mcap_err)?;
-            channels.insert(spec.topic.to_owned(), id);
-        }
-        let schema = serde_json::to_vec(&encode::raw_image_schema()).unwrap_or_default();
-        let raw_image_schema = mcap
-            .add_schema(encode::RAW_IMAGE_SCHEMA_NAME, "jsonschema", &schema)
+        for (name, metadata) in extra {
+            mcap.write_metadata(&mcap::records::Metadata {
+                name: name.clone(),
+                metadata: metadata.clone(),
+            })
             .map_err(mcap_err)?;
-        Ok(Self {
+        }
+        let mut writer = Self {
             path,
             mcap,
             sync_handle,
-            channels,
+            channels: HashMap::new(),
             sequence: HashMap::new(),
-            raw_image_schema,
-            counts: BTreeMap::new(),
-            malformed: 0,
-            last_time_ns: 0,
-            scratch: Vec::new(),
-        })
+            schemas: HashMap::new(),
+        };
+        for kind in SchemaKind::ALL {
+            writer.schema(kind)?;
+        }
+        for (topic, _) in encode::fixed_channels() {
+            writer.channel(&OutTopic::Fixed(topic))?;
+        }
+        Ok(writer)
     }
 
     fn mcap_err(&self, source: mcap::McapError) -> RecordError {
@@ -324,52 +530,41 @@ impl FileWriter {
         }
     }
 
-    fn write(&mut self, record: &Record) -> Result<(), RecordError> {
-        let time_ns = record.time_ns();
-        self.last_time_ns = self.last_time_ns.max(time_ns);
-        let mut out = std::mem::take(&mut self.scratch);
-        out.clear();
-        let result = match encode::encode(record, &mut out) {
-            Ok(()) => out
-                .drain(..)
-                .try_for_each(|msg| self.write_message(msg.topic, time_ns, &msg.body)),
-            Err(reason) => {
-                self.malformed += 1;
-                let text = format!("recorder skipped a malformed record: {reason}");
-                self.write_log(time_ns, LogLevel::Warn, &text)
-            }
-        };
-        self.scratch = out;
-        result
+    fn schema(&mut self, kind: SchemaKind) -> Result<u16, RecordError> {
+        if let Some(&id) = self.schemas.get(&kind) {
+            return Ok(id);
+        }
+        let spec = kind.spec();
+        let id = self
+            .mcap
+            .add_schema(&spec.name, "protobuf", &spec.data)
+            .map_err(|e| self.mcap_err(e))?;
+        self.schemas.insert(kind, id);
+        Ok(id)
     }
 
-    fn write_log(&mut self, time_ns: u64, level: LogLevel, text: &str) -> Result<(), RecordError> {
-        // A log body is plain strings and numbers: encoding it cannot fail.
-        let body = encode::log_body(time_ns, level, text).unwrap_or_default();
-        self.write_message(OutTopic::Fixed(encode::topics::LOG), time_ns, &body)
+    fn channel(&mut self, topic: &OutTopic) -> Result<(u16, String), RecordError> {
+        if let Some(c) = self.channels.get(topic) {
+            return Ok(c.clone());
+        }
+        let schema = self.schema(topic.schema())?;
+        let name = topic.name();
+        let id = self
+            .mcap
+            .add_channel(schema, &name, "protobuf", &BTreeMap::new())
+            .map_err(|e| self.mcap_err(e))?;
+        self.channels.insert(topic.clone(), (id, name.clone()));
+        Ok((id, name))
     }
 
+    /// Writes one message; returns its topic's name.
     fn write_message(
         &mut self,
-        topic: OutTopic,
+        topic: &OutTopic,
         time_ns: u64,
         body: &[u8],
-    ) -> Result<(), RecordError> {
-        let topic = match topic {
-            OutTopic::Fixed(t) => t.to_owned(),
-            OutTopic::Camera(view) => format!("{}{view}", encode::topics::CAMERA_PREFIX),
-        };
-        let channel_id = match self.channels.get(&topic) {
-            Some(&id) => id,
-            None => {
-                let id = self
-                    .mcap
-                    .add_channel(self.raw_image_schema, &topic, "json", &BTreeMap::new())
-                    .map_err(|e| self.mcap_err(e))?;
-                self.channels.insert(topic.clone(), id);
-                id
-            }
-        };
+    ) -> Result<String, RecordError> {
+        let (channel_id, name) = self.channel(topic)?;
         let sequence = self.sequence.entry(channel_id).or_insert(0);
         let header = mcap::records::MessageHeader {
             channel_id,
@@ -381,8 +576,7 @@ impl FileWriter {
         self.mcap
             .write_to_known_channel(&header, body)
             .map_err(|e| self.mcap_err(e))?;
-        *self.counts.entry(topic).or_insert(0) += 1;
-        Ok(())
+        Ok(name)
     }
 
     /// Ends the current chunk and makes everything so far durable.
@@ -391,15 +585,10 @@ impl FileWriter {
         self.sync_handle.sync_data().map_err(|e| self.io_err(e))
     }
 
-    fn finish(mut self, dropped: u64) -> Result<RecordStats, RecordError> {
+    /// Writes the summary and footer; returns the file's size.
+    fn finish(mut self) -> Result<u64, RecordError> {
         self.mcap.finish().map_err(|e| self.mcap_err(e))?;
-        let Self {
-            path,
-            mcap,
-            counts,
-            malformed,
-            ..
-        } = self;
+        let Self { path, mcap, .. } = self;
         let io_err = |source| RecordError::Io {
             path: path.clone(),
             source,
@@ -409,26 +598,8 @@ impl FileWriter {
             .into_inner()
             .map_err(|e| io_err(e.into_error()))?;
         file.sync_all().map_err(io_err)?;
-        let bytes = file.metadata().map_err(io_err)?.len();
-        Ok(RecordStats {
-            messages_per_topic: counts,
-            dropped,
-            malformed,
-            bytes,
-        })
+        Ok(file.metadata().map_err(io_err)?.len())
     }
-}
-
-fn add_channel(
-    mcap: &mut mcap::Writer<BufWriter<File>>,
-    schema_name: &str,
-    schema: &serde_json::Value,
-    topic: &str,
-) -> Result<u16, mcap::McapError> {
-    // Serializing a Value built from literals cannot fail.
-    let data = serde_json::to_vec(schema).unwrap_or_default();
-    let schema_id = mcap.add_schema(schema_name, "jsonschema", &data)?;
-    mcap.add_channel(schema_id, topic, "json", &BTreeMap::new())
 }
 
 #[cfg(test)]

@@ -90,6 +90,9 @@ pub enum TaskError {
         /// What went wrong.
         message: String,
     },
+    /// The LeRobot dataset (`collect --format lerobot`) could not be written.
+    #[error(transparent)]
+    Dataset(#[from] crate::dataset::DatasetError),
 }
 
 fn known_list() -> String {

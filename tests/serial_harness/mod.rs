@@ -105,7 +105,11 @@ pub fn circle(i: u64) -> Command {
     let mut values = [0.0f32; 16];
     values[0] = CIRCLE_STEP * (w * t).cos();
     values[1] = CIRCLE_STEP * (w * t).sin();
-    values[6] = if (t as u32) % 2 == 0 { -1.0 } else { 1.0 };
+    values[6] = if (t as u32).is_multiple_of(2) {
+        -1.0
+    } else {
+        1.0
+    };
     Command::Action { values, len: 7 }
 }
 

@@ -34,6 +34,7 @@ pub fn frames_mcap(
                     width: side,
                     data: (0..bytes).map(|p| pixel(i, p)).collect(),
                 }),
+                keypoints: vec![],
             })
             .unwrap();
     }

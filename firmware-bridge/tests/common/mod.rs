@@ -189,7 +189,7 @@ impl Rig {
     pub fn run_fed_until(&mut self, t: u64) -> &TickOutput {
         let mut counter = 0;
         while self.now < t {
-            if self.now % 20_000 == 0 {
+            if self.now.is_multiple_of(20_000) {
                 counter += 1;
                 self.send(&heartbeat(counter));
             }

@@ -118,7 +118,7 @@ impl FrameSize {
     /// Whether `width × height` is one of its sizes.
     pub fn allows(&self, width: u32, height: u32) -> bool {
         let on = |v: u32, min: u32, max: u32, step: u32| {
-            (min..=max).contains(&v) && (v - min) % step.max(1) == 0
+            (min..=max).contains(&v) && (v - min).is_multiple_of(step.max(1))
         };
         match *self {
             FrameSize::Discrete {
