@@ -563,3 +563,75 @@ fn the_foxglove_layout_names_recorded_topics_and_fields() {
         assert!(order.contains(id), "{id} is not placed in the layout");
     }
 }
+
+/// A JPEG camera's images are recorded as JPEG (`foxglove.CompressedImage`) and read back
+/// decoded, like raw ones; chunk inputs stay raw.
+#[test]
+fn images_of_jpeg_sources_are_recorded_as_jpeg() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("jpeg.mcap");
+    let (w, h) = (32u32, 24u32);
+    let smooth: Vec<u8> = (0..2 * w * h)
+        .flat_map(|i| {
+            let (x, y) = (i % w, (i / w) % h);
+            [(x * 7) as u8, (y * 9) as u8, 128]
+        })
+        .collect();
+    let recorder = Recorder::create(
+        &path,
+        RecordOptions {
+            jpeg_views: vec!["front".into()],
+            ..options()
+        },
+    )
+    .unwrap();
+    recorder
+        .sender()
+        .try_record(Record::Observation {
+            step: 0,
+            time_ns: 5,
+            state: vec![0.0],
+            frames: vec![(5, 1), (5, 1)],
+            images: Some(Images {
+                views: vec!["front".into(), "wrist".into()],
+                height: h,
+                width: w,
+                data: smooth.clone(),
+            }),
+            keypoints: vec![],
+        })
+        .unwrap();
+    let stats = recorder.finish().unwrap();
+    assert_eq!(stats.malformed, 0);
+    let recording = read_recording(&path).unwrap();
+    assert_eq!(
+        recording.channels["/mowam/camera/front"].schema_name,
+        "foxglove.CompressedImage"
+    );
+    assert_eq!(
+        recording.channels["/mowam/camera/wrist"].schema_name,
+        "foxglove.RawImage"
+    );
+    use base64::Engine as _;
+    let front = recording
+        .messages
+        .iter()
+        .find(|m| m.topic == "/mowam/camera/front")
+        .unwrap();
+    assert_eq!(front.data["format"], "jpeg");
+    assert_eq!(
+        (front.data["width"].as_u64(), front.data["height"].as_u64()),
+        (Some(32), Some(24))
+    );
+    let pixels = base64::engine::general_purpose::STANDARD
+        .decode(front.data["data"].as_str().unwrap())
+        .unwrap();
+    let per_view = (w * h * 3) as usize;
+    let worst = pixels
+        .iter()
+        .zip(&smooth[..per_view])
+        .map(|(a, b)| a.abs_diff(*b))
+        .max()
+        .unwrap();
+    assert!(worst <= 24, "JPEG at quality 90 changed a pixel by {worst}");
+}

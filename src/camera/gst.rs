@@ -505,6 +505,13 @@ impl GstSource {
 }
 
 impl ViewSource for GstSource {
+    fn is_jpeg(&self) -> bool {
+        // Known once caps are: a pipeline that has not negotiated yet counts as raw.
+        self.converter
+            .as_ref()
+            .is_some_and(|c| c.source().format == PixelFormat::Mjpeg)
+    }
+
     fn next_frame(
         &mut self,
         out: &mut [u8],

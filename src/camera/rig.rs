@@ -90,6 +90,11 @@ pub trait Cameras: Send {
     fn keypoints(&self) -> Vec<(String, [f32; 6])> {
         Vec::new()
     }
+
+    /// Views whose source delivers JPEG frames (their recorded images are JPEG as well).
+    fn jpeg_views(&self) -> Vec<String> {
+        Vec::new()
+    }
 }
 
 /// A frame that has been delivered: its stamp, when the grabber had it, and its pixels.
@@ -232,6 +237,7 @@ fn mark_down(link: &GrabLink, e: CameraError) {
 struct RigView {
     name: String,
     describe: String,
+    jpeg: bool,
     period: Option<Duration>,
     link: Arc<GrabLink>,
     thread: Option<JoinHandle<()>>,
@@ -344,6 +350,7 @@ impl CameraRig {
                 let _ = link.free.push(vec![0u8; frame_len].into_boxed_slice());
             }
             let describe = input.source.describe();
+            let jpeg = input.source.is_jpeg();
             let period = input.source.frame_period();
             let name = format!("mowam-cam-{}", input.view);
             let thread = {
@@ -361,6 +368,7 @@ impl CameraRig {
             views.push(RigView {
                 name: input.view,
                 describe,
+                jpeg,
                 period,
                 link,
                 thread: Some(thread),
@@ -606,6 +614,14 @@ impl Cameras for CameraRig {
             .map(|v| format!("{}: {}", v.name, v.describe))
             .collect()
     }
+
+    fn jpeg_views(&self) -> Vec<String> {
+        self.views
+            .iter()
+            .filter(|v| v.jpeg)
+            .map(|v| v.name.clone())
+            .collect()
+    }
 }
 
 impl CameraRig {
@@ -674,6 +690,10 @@ impl Cameras for SharedRig {
 
     fn describe(&self) -> Vec<String> {
         self.with(|r| r.describe())
+    }
+
+    fn jpeg_views(&self) -> Vec<String> {
+        self.with(|r| r.jpeg_views())
     }
 }
 

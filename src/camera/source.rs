@@ -102,6 +102,12 @@ pub trait ViewSource: Send {
 
     /// One line for the terminal: kind, device or pipeline, format, size and rate.
     fn describe(&self) -> String;
+
+    /// Whether the source delivers JPEG frames (as negotiated when it opened): a recording
+    /// then stores its images as JPEG too (`foxglove.CompressedImage`).
+    fn is_jpeg(&self) -> bool {
+        false
+    }
 }
 
 /// Maps CLOCK_MONOTONIC timestamps (what V4L2 and GStreamer's system clock give) onto a

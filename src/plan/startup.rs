@@ -54,7 +54,7 @@ pub fn start_up(
     if let PolicySpec::Remote(spec) = plan.policy.clone() {
         // No ONNX Runtime on this side: the server runs the graphs.
         let (source, lines) = remote_start(plan, spec)?;
-        let recording = Recording::open(plan, engine_config.encoder_reuse)?;
+        let recording = Recording::open(plan, engine_config.encoder_reuse, jpeg_views(&cameras))?;
         return Ok(Started {
             source,
             lines: camera_lines + &lines,
@@ -85,7 +85,7 @@ pub fn start_up(
     if let Some(line) = apply_budget(plan, &engine)? {
         let _ = writeln!(lines, "{line}");
     }
-    let recording = Recording::open(plan, encoder_reuse)?;
+    let recording = Recording::open(plan, encoder_reuse, jpeg_views(&cameras))?;
     Ok(Started {
         source: PolicySource::local(plan.bundle.clone(), engine),
         lines: camera_lines + &lines,
@@ -181,6 +181,7 @@ impl Recording {
     pub fn open(
         plan: &RunPlan,
         encoder_reuse: crate::policy::EncoderReuse,
+        jpeg_views: Vec<String>,
     ) -> Result<Option<Self>, crate::Error> {
         let (path, image_every) = match plan.record.clone() {
             Some((p, every)) => (Some(p), every),
@@ -193,6 +194,7 @@ impl Recording {
                 image_every,
                 live: plan.live.clone(),
                 views: plan.bundle.manifest.observation.views.clone(),
+                jpeg_views,
                 metadata: vec![("mowam.policy".into(), policy_metadata(plan, encoder_reuse))],
                 ..RecordOptions::default()
             },
@@ -248,6 +250,12 @@ impl Recording {
         }
         Ok(line)
     }
+}
+
+/// The views of the real cameras whose sources deliver JPEG.
+fn jpeg_views(cameras: &Option<crate::camera::SharedRig>) -> Vec<String> {
+    use crate::camera::Cameras;
+    cameras.as_ref().map(|c| c.jpeg_views()).unwrap_or_default()
 }
 
 /// What `replay` needs to compute the run's chunks again: the bundle, the instruction, K, the

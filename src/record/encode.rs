@@ -11,8 +11,8 @@ use std::collections::VecDeque;
 
 use foxglove::{
     schemas::{
-        points_annotation, Color, FrameTransform, ImageAnnotations, Log, Point2, PointsAnnotation,
-        Quaternion, RawImage, TextAnnotation, Timestamp, Vector3,
+        points_annotation, Color, CompressedImage, FrameTransform, ImageAnnotations, Log, Point2,
+        PointsAnnotation, Quaternion, RawImage, TextAnnotation, Timestamp, Vector3,
     },
     Encode,
 };
@@ -71,13 +71,14 @@ pub(crate) enum SchemaKind {
     Episode,
     Log,
     RawImage,
+    CompressedImage,
     ImageAnnotations,
     FrameTransform,
 }
 
 impl SchemaKind {
     /// Every kind, for registering the schemas up front.
-    pub(crate) const ALL: [SchemaKind; 11] = [
+    pub(crate) const ALL: [SchemaKind; 12] = [
         Self::ObservationState,
         Self::Chunk,
         Self::Action,
@@ -87,6 +88,7 @@ impl SchemaKind {
         Self::Episode,
         Self::Log,
         Self::RawImage,
+        Self::CompressedImage,
         Self::ImageAnnotations,
         Self::FrameTransform,
     ];
@@ -115,6 +117,7 @@ impl SchemaKind {
             Self::Episode => mowam("Episode"),
             Self::Log => foxglove(Log::get_schema()),
             Self::RawImage => foxglove(RawImage::get_schema()),
+            Self::CompressedImage => foxglove(CompressedImage::get_schema()),
             Self::ImageAnnotations => foxglove(ImageAnnotations::get_schema()),
             Self::FrameTransform => foxglove(FrameTransform::get_schema()),
         }
@@ -153,6 +156,8 @@ pub(crate) enum OutTopic {
     Fixed(&'static str),
     /// `/mowam/camera/<view>`.
     Camera(String),
+    /// `/mowam/camera/<view>` of a JPEG source (`foxglove.CompressedImage`).
+    CompressedCamera(String),
     /// `/mowam/camera/<view>/annotations`.
     Annotations(String),
     /// `/mowam/chunk/input/<view>`.
@@ -164,7 +169,9 @@ impl OutTopic {
     pub(crate) fn name(&self) -> String {
         match self {
             Self::Fixed(t) => (*t).to_owned(),
-            Self::Camera(v) => format!("{}{v}", topics::CAMERA_PREFIX),
+            Self::Camera(v) | Self::CompressedCamera(v) => {
+                format!("{}{v}", topics::CAMERA_PREFIX)
+            }
             Self::Annotations(v) => {
                 format!("{}{v}{}", topics::CAMERA_PREFIX, topics::ANNOTATIONS_SUFFIX)
             }
@@ -180,6 +187,7 @@ impl OutTopic {
                 .find(|(topic, _)| topic == t)
                 .map_or(SchemaKind::Log, |(_, k)| *k),
             Self::Camera(_) | Self::ChunkInput(_) => SchemaKind::RawImage,
+            Self::CompressedCamera(_) => SchemaKind::CompressedImage,
             Self::Annotations(_) => SchemaKind::ImageAnnotations,
         }
     }
@@ -213,12 +221,22 @@ type ViewKeypointsList = Vec<(String, [f32; 6])>;
 /// recent keypoints).
 #[derive(Debug, Default)]
 pub(crate) struct Encoder {
+    /// Views whose camera images are written as JPEG (their source is JPEG).
+    jpeg_views: Vec<String>,
     tracks: Option<Tracks>,
     /// `(step, keypoints per view)` of recent observations, oldest first.
     keypoints: VecDeque<(u64, ViewKeypointsList)>,
 }
 
 impl Encoder {
+    /// An encoder that writes the camera images of `jpeg_views` as JPEG.
+    pub(crate) fn new(jpeg_views: Vec<String>) -> Self {
+        Self {
+            jpeg_views,
+            ..Self::default()
+        }
+    }
+
     /// Encodes a record into its messages (an observation with images makes one image and one
     /// annotation message per view; a chunk with its input, one image per view).
     ///
@@ -243,10 +261,13 @@ impl Encoder {
                 keypoints,
             } => {
                 // Check the images before writing anything, so a bad record is skipped whole.
-                let image_msgs = match images {
+                let mut image_msgs = match images {
                     Some(images) => encode_images(images, *time_ns, frames, OutTopic::Camera)?,
                     None => Vec::new(),
                 };
+                if let Some(images) = images {
+                    self.compress_jpeg_views(images, &mut image_msgs);
+                }
                 if !keypoints.is_empty() {
                     if self.keypoints.len() == KEYPOINT_HISTORY {
                         self.keypoints.pop_front();
@@ -490,6 +511,42 @@ impl Encoder {
             }
         }
         Ok(())
+    }
+
+    /// Re-encodes the images of JPEG sources as JPEG (quality 90): smaller, and no worse than
+    /// what the camera sent. A frame the encoder refuses stays raw.
+    fn compress_jpeg_views(&self, images: &Images, msgs: &mut [(Outgoing, u64)]) {
+        if self.jpeg_views.is_empty() {
+            return;
+        }
+        let per_view = images.width as usize * images.height as usize * 3;
+        for (v, (msg, exposure)) in msgs.iter_mut().enumerate() {
+            let view = &images.views[v];
+            if !self.jpeg_views.contains(view) {
+                continue;
+            }
+            let (Ok(w), Ok(h)) = (u16::try_from(images.width), u16::try_from(images.height)) else {
+                continue;
+            };
+            let pixels = &images.data[v * per_view..(v + 1) * per_view];
+            let mut jpeg = Vec::new();
+            let encoded = jpeg_encoder::Encoder::new(&mut jpeg, 90).encode(
+                pixels,
+                w,
+                h,
+                jpeg_encoder::ColorType::Rgb,
+            );
+            if encoded.is_ok() {
+                msg.topic = OutTopic::CompressedCamera(view.clone());
+                msg.body = CompressedImage {
+                    timestamp: Some(timestamp(*exposure)),
+                    frame_id: view.clone(),
+                    data: foxglove::bytes::Bytes::from(jpeg),
+                    format: "jpeg".into(),
+                }
+                .encode_to_vec();
+            }
+        }
     }
 
     /// The annotations of one view's image at observation `step`: every candidate's predicted

@@ -8,7 +8,9 @@
 //! infinities as `null`.
 
 use base64::Engine as _;
-use foxglove::schemas::{FrameTransform, ImageAnnotations, Log, RawImage, Timestamp};
+use foxglove::schemas::{
+    CompressedImage, FrameTransform, ImageAnnotations, Log, RawImage, Timestamp,
+};
 use prost::Message as _;
 use serde_json::{json, Value};
 
@@ -110,6 +112,27 @@ pub(crate) fn protobuf_to_json(schema_name: &str, data: &[u8]) -> Result<Value, 
                 "data": base64::engine::general_purpose::STANDARD.encode(&m.data),
             })
         }
+        // A JPEG camera's image, decoded: the same view as a raw image, plus its `format`.
+        "foxglove.CompressedImage" => {
+            let m = CompressedImage::decode(data).map_err(bad)?;
+            if m.format != "jpeg" {
+                return Err(format!(
+                    "a compressed image in format {:?}; mowam writes jpeg only",
+                    m.format
+                ));
+            }
+            let (width, height, rgb) = decode_jpeg(&m.data)?;
+            json!({
+                "timestamp": time(m.timestamp),
+                "frame_id": m.frame_id,
+                "width": width,
+                "height": height,
+                "encoding": "rgb8",
+                "step": width * 3,
+                "data": base64::engine::general_purpose::STANDARD.encode(&rgb),
+                "format": m.format,
+            })
+        }
         "foxglove.ImageAnnotations" => {
             let m = ImageAnnotations::decode(data).map_err(bad)?;
             json!({
@@ -141,6 +164,31 @@ pub(crate) fn protobuf_to_json(schema_name: &str, data: &[u8]) -> Result<Value, 
             ))
         }
     })
+}
+
+/// A JPEG as `(width, height, RGB bytes)`.
+fn decode_jpeg(data: &[u8]) -> Result<(usize, usize, Vec<u8>), String> {
+    use zune_jpeg::zune_core::{
+        bytestream::ZCursor, colorspace::ColorSpace, options::DecoderOptions,
+    };
+    // Sides beyond any camera's: a damaged header must not ask for gigabytes.
+    let options = DecoderOptions::new_fast()
+        .jpeg_set_out_colorspace(ColorSpace::RGB)
+        .set_max_width(16_384)
+        .set_max_height(16_384);
+    // The decoder is not trusted with damaged bytes not to panic.
+    std::panic::catch_unwind(|| {
+        let mut d = zune_jpeg::JpegDecoder::new_with_options(ZCursor::new(data), options);
+        d.decode_headers().map_err(|e| e.to_string())?;
+        let (w, h) = d.dimensions().ok_or("no image size")?;
+        let rgb = d.decode().map_err(|e| e.to_string())?;
+        if rgb.len() != w * h * 3 {
+            return Err(format!("decoded {} bytes for {w}×{h} RGB", rgb.len()));
+        }
+        Ok((w, h, rgb))
+    })
+    .unwrap_or_else(|_| Err("the JPEG decoder failed on it".into()))
+    .map_err(|e| format!("a JPEG image that does not decode: {e}"))
 }
 
 fn time(t: Option<Timestamp>) -> Value {

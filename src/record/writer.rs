@@ -47,6 +47,9 @@ pub struct RecordOptions {
     /// Camera views whose channels the live view advertises from the start (with the fixed
     /// channels); channels of other views appear with their first image.
     pub views: Vec<String>,
+    /// Views whose camera source is JPEG: their `/mowam/camera/<view>` images are written as
+    /// JPEG (`foxglove.CompressedImage`). Chunk inputs stay raw (replay is bit for bit).
+    pub jpeg_views: Vec<String>,
 }
 
 impl Default for RecordOptions {
@@ -59,6 +62,7 @@ impl Default for RecordOptions {
             live: None,
             metadata: Vec::new(),
             views: Vec::new(),
+            jpeg_views: Vec::new(),
         }
     }
 }
@@ -121,7 +125,11 @@ impl Recorder {
             .map(|(t, _)| OutTopic::Fixed(t))
             .chain(options.views.iter().flat_map(|v| {
                 [
-                    OutTopic::Camera(v.clone()),
+                    if options.jpeg_views.contains(v) {
+                        OutTopic::CompressedCamera(v.clone())
+                    } else {
+                        OutTopic::Camera(v.clone())
+                    },
                     OutTopic::Annotations(v.clone()),
                     OutTopic::ChunkInput(v.clone()),
                 ]
@@ -153,7 +161,7 @@ impl Recorder {
         let writer = Writer {
             file,
             live,
-            encoder: Encoder::default(),
+            encoder: Encoder::new(options.jpeg_views.clone()),
             counts: BTreeMap::new(),
             malformed: 0,
             last_time_ns: 0,

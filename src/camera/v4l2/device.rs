@@ -505,6 +505,10 @@ fn set_rate(
 }
 
 impl ViewSource for V4l2Source {
+    fn is_jpeg(&self) -> bool {
+        self.converter.source().format == PixelFormat::Mjpeg
+    }
+
     fn next_frame(
         &mut self,
         out: &mut [u8],

@@ -659,7 +659,10 @@ mod tests {
         };
         assert_eq!(r.controller.handle(0, &HostMessage::Setpoint(sp)), None);
         // The ticks of a stall (shorter than the watchdog's hold), run back to back: what
-        // the wall clock sees as no time at all between them.
+        // the wall clock sees as no time at all between them. Catch-up skipping is off: a
+        // loaded machine (qemu under a CPU hog) can add tens of ms before the first of them,
+        // and skipped ticks are not what this test measures.
+        r.catch_up = Duration::from_secs(3600);
         stall(&mut r, Duration::from_millis(90));
         let mut fastest = 0.0f32;
         let mut ticks = 0;
