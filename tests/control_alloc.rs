@@ -193,11 +193,14 @@ fn steady_state_allocations(transition: Transition, live: Live) -> (u64, u64) {
         );
     }
     let chunks = p.progress.read().1 - chunks_before;
+    // Still connected through the counted ticks (it exits once the server closes, below).
+    if let Some(v) = viewer.as_mut() {
+        assert!(v.is_running(), "the viewer failed:\n{}", v.stderr());
+    }
     let report = p.finish(ticks, Duration::ZERO).unwrap();
     let stats = recorder.finish().unwrap();
     assert!(report.executor.ticks > 250);
     if let Some(mut v) = viewer {
-        assert!(v.is_running(), "the viewer failed:\n{}", v.stderr());
         v.drain();
         let errors = v.events("error");
         assert!(errors.is_empty(), "the viewer could not decode: {errors:?}");
