@@ -442,14 +442,20 @@ fn a_recording_exports_its_observations_with_images_and_needs_its_instruction() 
     let tmp = tempfile::tempdir().unwrap();
     let rec = recording(tmp.path());
     let out = tmp.path().join("ds");
-    // The run's instruction is in the recording (format 2): no --task needed.
+    // The run's instruction (the tiny bundle's first) is in the recording (format 2): no
+    // --task needed, and it becomes the dataset's task.
     let recording = mowam::record::read_recording(&rec).unwrap();
     assert_eq!(
         recording.metadata["mowam.policy"]["instruction"],
-        "reach the red cube"
+        "pick up the red cube"
     );
     let (code, stdout, stderr) = run(mowam_run().arg("export-lerobot").arg(&rec).arg(&out));
     assert_eq!(code, 0, "{stdout}{stderr}");
+    let tasks = rows(&out.join("meta/tasks.parquet"));
+    assert_eq!(
+        field(&tasks[0], "task"),
+        &Field::Str("pick up the red cube".into())
+    );
     let info = info(&out);
     assert_eq!(info["total_episodes"], 2, "{stdout}");
     // Observations with images 20 control steps apart at 20 Hz.
