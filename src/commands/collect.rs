@@ -286,36 +286,20 @@ pub fn run(req: &CollectRequest) -> Result<String, TaskError> {
     // Ctrl-C stops after the episode in progress; meta.json then lists what was written.
     let _ = crate::record::interrupt_flag();
     write_meta(req, &config, &entries, false)?;
-    'tasks: for (j, &task) in req.tasks.iter().enumerate() {
-        let mut successes = 0;
-        for i in 0..req.episodes {
-            if crate::record::interrupted() {
-                break 'tasks;
-            }
-            let seed = req.seed + (j as u64) * u64::from(req.episodes) + u64::from(i);
-            let e = record_episode(task, &config, seed, req.random_start)?;
-            let file = format!("episode_{index:05}.npz");
-            write_episode(&req.out.join(&file), &e)?;
-            successes += u32::from(e.success_tick.is_some());
-            entries.push(serde_json::json!({
-                "file": file,
-                "task": task.text(),
-                "seed": seed,
-                "steps": e.action.nrows(),
-                "success": e.success_tick.is_some(),
-                "success_tick": e.success_tick,
-            }));
-            index += 1;
-            write_meta(req, &config, &entries, false)?;
-        }
-        let _ = writeln!(
-            out,
-            "{:<34} {} episodes, expert succeeded in {successes} ({:.0} %)",
-            task.text(),
-            req.episodes,
-            100.0 * f64::from(successes) / f64::from(req.episodes)
-        );
-    }
+    each_episode(req, &config, &mut out, |task, seed, e| {
+        let file = format!("episode_{index:05}.npz");
+        write_episode(&req.out.join(&file), &e)?;
+        entries.push(serde_json::json!({
+            "file": file,
+            "task": task.text(),
+            "seed": seed,
+            "steps": e.action.nrows(),
+            "success": e.success_tick.is_some(),
+            "success_tick": e.success_tick,
+        }));
+        index += 1;
+        write_meta(req, &config, &entries, false)
+    })?;
     let complete = index == req.episodes as usize * req.tasks.len();
     write_meta(req, &config, &entries, complete)?;
     let _ = writeln!(out, "wrote {index} episodes to {}", req.out.display());
@@ -326,6 +310,37 @@ pub fn run(req: &CollectRequest) -> Result<String, TaskError> {
         );
     }
     Ok(out)
+}
+
+/// Records every requested episode in order (episode *i* of the *j*-th task on scene seed
+/// `seed + j·episodes + i`), handing each to `keep`, and writes each task's line to `out`.
+/// Ctrl-C stops after the episode in progress.
+fn each_episode(
+    req: &CollectRequest,
+    config: &SimConfig,
+    out: &mut String,
+    mut keep: impl FnMut(Task, u64, Episode) -> Result<(), TaskError>,
+) -> Result<(), TaskError> {
+    for (j, &task) in req.tasks.iter().enumerate() {
+        let mut successes = 0;
+        for i in 0..req.episodes {
+            if crate::record::interrupted() {
+                return Ok(());
+            }
+            let seed = req.seed + (j as u64) * u64::from(req.episodes) + u64::from(i);
+            let e = record_episode(task, config, seed, req.random_start)?;
+            successes += u32::from(e.success_tick.is_some());
+            keep(task, seed, e)?;
+        }
+        let _ = writeln!(
+            out,
+            "{:<34} {} episodes, expert succeeded in {successes} ({:.0} %)",
+            task.text(),
+            req.episodes,
+            100.0 * f64::from(successes) / f64::from(req.episodes)
+        );
+    }
+    Ok(())
 }
 
 /// `--format lerobot`: every episode goes straight into a LeRobot v3.0 dataset, built in a
@@ -354,30 +369,14 @@ fn run_lerobot(req: &CollectRequest) -> Result<String, TaskError> {
     let mut writer = LeRobotWriter::create(&req.out, spec, req.out.exists())?;
     let _ = crate::record::interrupt_flag();
     let mut out = String::new();
-    'tasks: for (j, &task) in req.tasks.iter().enumerate() {
-        let mut successes = 0;
-        for i in 0..req.episodes {
-            if crate::record::interrupted() {
-                break 'tasks;
-            }
-            let seed = req.seed + (j as u64) * u64::from(req.episodes) + u64::from(i);
-            let e = record_episode(task, &config, seed, req.random_start)?;
-            successes += u32::from(e.success_tick.is_some());
-            writer.add_episode(&EpisodeFrames {
-                task: task.text().to_string(),
-                state: e.state,
-                action: e.action,
-                images: e.images,
-            })?;
-        }
-        let _ = writeln!(
-            out,
-            "{:<34} {} episodes, expert succeeded in {successes} ({:.0} %)",
-            task.text(),
-            req.episodes,
-            100.0 * f64::from(successes) / f64::from(req.episodes)
-        );
-    }
+    each_episode(req, &config, &mut out, |task, _, e| {
+        Ok(writer.add_episode(&EpisodeFrames {
+            task: task.text().to_string(),
+            state: e.state,
+            action: e.action,
+            images: e.images,
+        })?)
+    })?;
     let written = writer.episodes();
     if written == 0 {
         let _ = writeln!(

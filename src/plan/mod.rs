@@ -183,12 +183,12 @@ pub struct RunPlan {
     pub mode: Mode,
     /// The simulated scene (sim robot) or the twin that renders stand-in images (serial).
     pub sim: SimConfig,
-    /// MCAP file and how often it stores images.
-    pub record: Option<(PathBuf, u32)>,
+    /// MCAP file to record to.
+    pub record: Option<PathBuf>,
     /// Live view address.
     pub live: Option<String>,
-    /// How often the live view gets images (every Nth observation) when there is no file.
-    pub live_image_every: u32,
+    /// Images with every Nth observation, for the file and the live view alike (0: none).
+    pub image_every: u32,
     /// Print progress while running.
     pub progress: bool,
     /// `--latency-budget` (ms).
@@ -210,10 +210,9 @@ impl RunPlan {
         let record = req
             .record
             .clone()
-            .or_else(|| req.config.record.path.clone())
-            .map(|p| (p, req.config.record.image_every.unwrap_or(10)));
+            .or_else(|| req.config.record.path.clone());
         // Values and output paths first: a typo must not cost a bundle check or a run.
-        check_outputs(req, record.as_ref().map(|(p, _)| p.as_path()))?;
+        check_outputs(req, record.as_deref())?;
         let bundle = Bundle::open(&req.model)?;
         let (language, instruction) =
             crate::commands::instruction_language(&bundle, req.instruction.as_deref())?;
@@ -277,7 +276,7 @@ impl RunPlan {
             sim,
             record,
             live: req.live.clone().or_else(|| c.record.live.clone()),
-            live_image_every: c.record.image_every.unwrap_or(10),
+            image_every: c.record.image_every.unwrap_or(10),
             progress: req.progress,
             latency_budget: req.latency_budget,
             trace: req.trace.clone(),

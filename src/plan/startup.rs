@@ -183,11 +183,10 @@ impl Recording {
         encoder_reuse: crate::policy::EncoderReuse,
         jpeg_views: Vec<String>,
     ) -> Result<Option<Self>, crate::Error> {
-        let (path, image_every) = match plan.record.clone() {
-            Some((p, every)) => (Some(p), every),
-            None if plan.live.is_some() => (None, plan.live_image_every),
-            None => return Ok(None),
-        };
+        if plan.record.is_none() && plan.live.is_none() {
+            return Ok(None);
+        }
+        let (path, image_every) = (plan.record.clone(), plan.image_every);
         let recorder = Recorder::open(
             path.as_deref(),
             RecordOptions {

@@ -353,8 +353,7 @@ struct Writer {
 }
 
 impl Writer {
-    fn write(&mut self, record: Record) -> Result<(), RecordError> {
-        let mut record = record;
+    fn write(&mut self, mut record: Record) -> Result<(), RecordError> {
         if let Record::Episode { .. } = record {
             // Each episode's clock starts at 0: put it 1 ms after what is written so far.
             self.offset = if self.wrote_any {
